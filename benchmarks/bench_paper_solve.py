@@ -3,10 +3,14 @@
 For the builtin teacup under a bundled probe (Mitsuba truth when installed, else the transport's own
 image), at N ∈ {977, 3000} directions and 128² / 256² images, the PCA-reduced problem (A*, b*) of
 `sparselight.methods.paper.PaperBasis` (image scaled to max 1, λ = 0.01, m by the "auto" rule) is
-solved by our l1_ls reimplementation, scikit-learn's Lasso(positive=True) and cvxpy (Clarabel),
-timed in the same run (best of 3). The paper: 11.8 s in MATLAB on a 1.73 GHz Core Duo laptop.
+solved by our l1_ls reimplementation (Newton systems by Cholesky, the default, and by PCG as in the
+original), scikit-learn's Lasso(positive=True) and cvxpy (Clarabel), timed in the same run (best of
+--repeats, one BLAS thread as in `PaperMethod`). The paper: 11.8 s in MATLAB on a 1.73 GHz Core Duo
+laptop; the target is well under 0.1 s. The image size changes only the basis work: m is capped at
+N/2 either way, so the reduced problem has the same shape at 128² and 256².
 
     python benchmarks/bench_paper_solve.py [--sizes 128 256] [--directions 977 3000]
+        [--solvers l1ls l1ls-pcg sklearn cvxpy] [--repeats 3]
 """
 
 import argparse
@@ -14,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_solvers import compare_solvers  # noqa: E402
@@ -30,6 +35,8 @@ def main():
     ap.add_argument("--directions", type=int, nargs="+", default=[977, 3000])
     ap.add_argument("--probe", default="pedestrian_overpass")
     ap.add_argument("--spp", type=int, default=1)
+    ap.add_argument("--solvers", nargs="+", default=["l1ls", "l1ls-pcg", "sklearn", "cvxpy"])
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     env = bundled_probe(args.probe)
     print(f"{'size':>5s} {'N':>5s} {'m':>5s} {'solver':>8s} {'time (s)':>9s} {'objective':>12s} {'excess':>9s} {'KKT':>9s} {'status':>10s}")
@@ -48,7 +55,9 @@ def main():
             m = basis.auto_components()
             A, y = basis.pca_problem(b / b.max(), m)
             t_basis = time.perf_counter() - t0
-            for row in compare_solvers(A, y, 0.01):
+            with threadpool_limits(1, user_api="blas"):
+                rows = compare_solvers(A, y, 0.01, repeats=args.repeats, solvers=args.solvers)
+            for row in rows:
                 print(f"{size:5d} {n:5d} {m:5d} {row['solver']:>8s} {row['time_s']:9.3f} {row['objective']:12.6g} {row['excess']:9.2e} {row['kkt']:9.2e} {str(row['status']):>10s}")
             print(f"{'':17s} basis (Gram, PCA, projection): {t_basis:.2f} s")
 

@@ -12,7 +12,8 @@ scale), plus Gaussian noise of 1 % of the RMS of y.
 Each solver is timed with ``time.perf_counter``, best of 3, on the same problem:
 
 - ``l1ls``: :func:`sparselight.solvers.l1ls_nonneg` at its default relative gap 1e-3 (the setting
-  of the paper).
+  of the paper), Newton systems by Cholesky (its "auto" choice at these sizes).
+- ``l1ls-pcg``: the same with ``newton_solver="pcg"``, the original's truncated Newton.
 - ``sklearn``: ``Lasso(alpha=λ / (2m), positive=True, fit_intercept=False, tol=1e-6,
   max_iter=100000)`` (scikit-learn minimises (1/(2m))‖y − Ax‖² + α‖x‖₁). Its default tol=1e-4
   is relative to ‖y‖² and, on these problems, stops after ~10 epochs at an objective 2-3 times
@@ -63,9 +64,13 @@ def _objective(A, y, lam, x):
     return float(r @ r) + lam * float(np.sum(x))
 
 
-def _solve_l1ls(A, y, lam):
-    res = l1ls_nonneg(A, y, lam)
-    return res.x, res.status, f"{res.n_newton} Newton / {res.n_pcg} PCG"
+def _solve_l1ls(A, y, lam, newton_solver="auto"):
+    res = l1ls_nonneg(A, y, lam, newton_solver=newton_solver)
+    return res.x, res.status, f"{res.n_newton} Newton ({res.newton_solver}) / {res.n_pcg} PCG"
+
+
+def _solve_l1ls_pcg(A, y, lam):
+    return _solve_l1ls(A, y, lam, "pcg")
 
 
 def _solve_sklearn(A, y, lam):
@@ -94,10 +99,11 @@ def _solve_cvxpy(A, y, lam):
     return xv, str(prob.status), f"{iters} IPM"
 
 
-SOLVERS = {"l1ls": _solve_l1ls, "sklearn": _solve_sklearn, "cvxpy": _solve_cvxpy}
+SOLVERS = {"l1ls": _solve_l1ls, "l1ls-pcg": _solve_l1ls_pcg, "sklearn": _solve_sklearn,
+           "cvxpy": _solve_cvxpy}
 
 
-def compare_solvers(A, y, lam, *, repeats=3, solvers=("l1ls", "sklearn", "cvxpy")) -> list[dict]:
+def compare_solvers(A, y, lam, *, repeats=3, solvers=("l1ls", "l1ls-pcg", "sklearn", "cvxpy")) -> list[dict]:
     """Time each solver on min ‖Ax − y‖² + λ Σx, x ≥ 0, and report accuracy.
 
     Parameters
@@ -110,7 +116,7 @@ def compare_solvers(A, y, lam, *, repeats=3, solvers=("l1ls", "sklearn", "cvxpy"
         λ (no ½ before the square, as in Kim et al. 2007).
     repeats : int, default=3
         Each solver runs this many times; the best wall time is reported.
-    solvers : sequence of {"l1ls", "sklearn", "cvxpy"}
+    solvers : sequence of {"l1ls", "l1ls-pcg", "sklearn", "cvxpy"}
         Which solvers to run, in order.
 
     Returns
@@ -173,8 +179,8 @@ def main(argv=None):
                         help="BLAS threads (default 1; 0 leaves the library default)")
     parser.add_argument("--y-max", type=float, default=Y_MAX,
                         help=f"scale of y, max|y| (default {Y_MAX:g}); λ stays {LAM}")
-    parser.add_argument("--solvers", default="l1ls,sklearn,cvxpy",
-                        help="comma-separated subset of l1ls,sklearn,cvxpy")
+    parser.add_argument("--solvers", default="l1ls,l1ls-pcg,sklearn,cvxpy",
+                        help="comma-separated subset of l1ls,l1ls-pcg,sklearn,cvxpy")
     args = parser.parse_args(argv)
     if args.blas_threads > 0:
         from threadpoolctl import threadpool_limits

@@ -64,9 +64,11 @@ def test_anchor_closed_form_is_a_kkt_point():
     assert kkt_violation(A_ANCHOR, Y_ANCHOR, 0.01, x) < 1e-14
 
 
-def test_anchor_tight_tolerance():
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_anchor_tight_tolerance(newton_solver):
     # tol = 1e-8 (not the default 1e-3, which leaves |x − x*| ≈ 1.6e-3): measured |x − x*| ≈ 5.6e-9.
-    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-8)
+    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-8, newton_solver=newton_solver)
+    assert res.newton_solver == newton_solver
     assert isinstance(res, L1LSResult)
     assert res.status == "solved" and res.solved
     assert res.gap < 1e-8
@@ -77,8 +79,9 @@ def test_anchor_tight_tolerance():
     assert res.x.dtype == np.float64 and res.x.shape == (4,)
 
 
-def test_anchor_default_tolerance_certifies_the_gap():
-    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01)
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_anchor_default_tolerance_certifies_the_gap(newton_solver):
+    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, newton_solver=newton_solver)
     assert res.status == "solved"
     assert res.gap < 1e-3
     last = res.history[-1]
@@ -90,8 +93,9 @@ def test_anchor_default_tolerance_certifies_the_gap():
     np.testing.assert_allclose(res.x, X_ANCHOR, atol=2e-3)  # measured 1.6e-3
 
 
-def test_history_and_counts_are_consistent():
-    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-6)
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_history_and_counts_are_consistent(newton_solver):
+    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-6, newton_solver=newton_solver)
     assert len(res.history) == res.n_newton + 1
     assert sum(h["pcg_iter"] for h in res.history) == res.n_pcg
     assert {"gap", "rel_gap", "primal", "dual", "step", "pcg_iter", "pcg_flag", "t"} <= set(
@@ -111,10 +115,11 @@ def test_history_and_counts_are_consistent():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_random_default_tol_kkt_and_objective(seed):
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_random_default_tol_kkt_and_objective(seed, newton_solver):
     A, y, _ = sparse_problem(seed)
     lam = 0.01
-    res = l1ls_nonneg(A, y, lam)
+    res = l1ls_nonneg(A, y, lam, newton_solver=newton_solver)
     assert res.status == "solved"
     assert np.all(res.x > 0)
     # measured over seeds 0-4: KKT ≤ 3.0e-4
@@ -126,11 +131,12 @@ def test_random_default_tol_kkt_and_objective(seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_random_agrees_with_sklearn_lasso(seed):
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_random_agrees_with_sklearn_lasso(seed, newton_solver):
     A, y, _ = sparse_problem(seed)
     m = A.shape[0]
     lam = 0.01
-    res = l1ls_nonneg(A, y, lam, tol=1e-8)
+    res = l1ls_nonneg(A, y, lam, tol=1e-8, newton_solver=newton_solver)
     assert res.status == "solved"
     # measured over seeds 0-4: KKT ≤ 2.0e-7
     assert kkt_violation(A, y, lam, res.x) < 2e-6
@@ -172,6 +178,38 @@ def test_sparse_recovery_support():
     top = np.sort(np.argsort(res.x)[-8:])
     np.testing.assert_array_equal(top, np.flatnonzero(x_true))
     np.testing.assert_allclose(res.x, x_true, atol=2e-3)
+
+
+@pytest.mark.parametrize("shape", [(40, 90), (90, 40)])
+def test_newton_cholesky_solves_the_newton_system_exactly(shape):
+    # m < n goes through the Woodbury form, m >= n through the Hessian itself.
+    rng = np.random.default_rng(7)
+    A = rng.standard_normal(shape)
+    d1 = 10.0 ** rng.uniform(-6, 6, shape[1])  # barrier terms span many decades near the end
+    rhs = rng.standard_normal(shape[1])
+    H = 2.0 * A.T @ A + np.diag(d1)
+    dx = l1ls_module._newton_cholesky(A, None, d1, rhs)
+    np.testing.assert_allclose(H @ dx, rhs, rtol=0, atol=1e-8 * np.abs(rhs).max() * np.linalg.cond(H) ** 0.5)
+    np.testing.assert_allclose(dx, np.linalg.solve(H, rhs), rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cholesky_and_pcg_take_the_same_path(seed):
+    A, y, _ = sparse_problem(seed)
+    chol = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
+    pcg = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="pcg")
+    assert chol.n_pcg == 0 and pcg.n_pcg > 0
+    # Same barrier schedule and stopping rule; exact Newton directions need no more steps than
+    # truncated ones (measured: 48 vs 51 and equal for these seeds).
+    assert chol.n_newton <= pcg.n_newton
+    np.testing.assert_allclose(chol.x, pcg.x, atol=1e-6)
+
+
+def test_auto_newton_solver_picks_cholesky_for_small_problems(monkeypatch):
+    A, y, _ = sparse_problem(0)
+    assert l1ls_nonneg(A, y, 0.01).newton_solver == "cholesky"
+    monkeypatch.setattr(l1ls_module, "_DIRECT_MAX", 10)
+    assert l1ls_nonneg(A, y, 0.01).newton_solver == "pcg"
 
 
 def test_non_unit_columns_and_gram_option_agree():
@@ -235,7 +273,7 @@ def test_line_search_failure_reports_failed(monkeypatch):
         return np.full_like(b, -1e40), 1, 0
 
     monkeypatch.setattr(l1ls_module, "_pcg", bad_direction)
-    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01)
+    res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, newton_solver="pcg")
     assert res.status == "failed" and not res.solved
     assert res.n_newton == 0
     assert res.history[-1]["step"] == 0.0
@@ -243,7 +281,7 @@ def test_line_search_failure_reports_failed(monkeypatch):
 
 def test_pcg_limit_is_reported_in_history():
     A, y, _ = sparse_problem(1)
-    res = l1ls_nonneg(A, y, 0.01, max_pcg=1)
+    res = l1ls_nonneg(A, y, 0.01, max_pcg=1, newton_solver="pcg")
     assert any(h["pcg_flag"] == 1 for h in res.history)
     assert all(h["pcg_iter"] <= 1 for h in res.history)
 
@@ -367,6 +405,7 @@ def test_validation_of_arrays(A, y, match):
         (dict(lam=0.01, max_newton=2.5), "'max_newton' parameter"),
         (dict(lam=0.01, max_newton=True), "'max_newton' parameter"),
         (dict(lam=0.01, max_pcg=0), r"'max_pcg' parameter .* int in \[1, inf\)"),
+        (dict(lam=0.01, newton_solver="lu"), "'newton_solver' parameter .* one of"),
         (dict(lam=0.01, x0=np.ones(3)), r"x0 must have shape \(n,\), n=4; got \(3,\)"),
         (dict(lam=0.01, x0=np.array([1.0, 0.0, 1.0, 1.0])), "x0 must be strictly positive"),
         (dict(lam=0.01, x0=np.array([1.0, np.nan, 1.0, 1.0])), "x0 must be finite"),

@@ -42,6 +42,10 @@ class PaperMethod(Method):
         Fig. 12; as in Wright et al. 2009), applied to the residuals without centring.
     tol : float, default=1e-3
         Relative duality-gap tolerance of l1_ls (its default).
+    newton_solver : {"auto", "cholesky", "pcg"}, default="auto"
+        How l1_ls solves its Newton systems (`sparselight.solvers.l1ls_nonneg`): "pcg" is the
+        original's truncated Newton; "auto" factorises them exactly at the paper's sizes, which
+        is 7× faster with the same Newton steps and result.
     random_state : int, default=0
         Seed of the random projection.
 
@@ -67,15 +71,17 @@ class PaperMethod(Method):
         "n_components": [Interval(Integral, 1, None), Options("auto")],
         "projection": [Options("pca", "random")],
         "tol": [Interval(Real, 0, 1, closed="neither")],
+        "newton_solver": [Options("auto", "cholesky", "pcg")],
         "random_state": [Interval(Integral, 0, None)],
     }
 
-    def __init__(self, lam=0.01, *, max_sources=100, n_components="auto", projection="pca", tol=1e-3, random_state=0):
+    def __init__(self, lam=0.01, *, max_sources=100, n_components="auto", projection="pca", tol=1e-3, newton_solver="auto", random_state=0):
         self.lam = lam
         self.max_sources = max_sources
         self.n_components = n_components
         self.projection = projection
         self.tol = tol
+        self.newton_solver = newton_solver
         self.random_state = random_state
 
     def _fit(self, transport, b):
@@ -95,7 +101,7 @@ class PaperMethod(Method):
                 else:
                     A_red, b_red = basis.random_problem(b[:, c] * scale, m, self.random_state)
             with self._timed("solve_s"):
-                res = l1ls_nonneg(A_red, b_red, self.lam, tol=self.tol)
+                res = l1ls_nonneg(A_red, b_red, self.lam, tol=self.tol, newton_solver=self.newton_solver)
             status.append(res.status)
             n_newton += res.n_newton
             n_pcg += res.n_pcg

@@ -3,8 +3,18 @@
 This is a numpy/scipy reimplementation of ``l1_ls_nonneg`` (Kim, Koh, Lustig, Boyd & Gorinevsky,
 2007), the solver Mei, Ling & Jacobs (TIP 2011, Sec. 5) use for their Eq. (11). The algorithm,
 its defaults and its stopping rule follow ``paper/l1_ls_notes.md`` ("the notes"; comments cite
-its step numbers). The one deliberate change: the Jacobi preconditioner uses the true diagonal
-of 2AᵀA (the original assumes unit-norm columns, diag = 2, wrong for a PCA-reduced A).
+its step numbers). Two deliberate changes, neither of which changes the iterates beyond the
+Newton system's solve tolerance:
+
+- The Jacobi preconditioner uses the true diagonal of 2AᵀA (the original assumes unit-norm
+  columns, diag = 2, wrong for a PCA-reduced A).
+- Small problems solve the Newton system exactly by Cholesky instead of by PCG
+  (``newton_solver="auto"``). l1_ls is built for problems too large to factorise; the paper's
+  reduced problem (m = 488, n = 977) is not. There PCG needs 100–250 iterations per Newton step
+  (AᵀA is ill-conditioned: neighbouring directions' shadow images are nearly parallel), each a
+  memory-bound pass over A, while one Cholesky of the m × m Woodbury form costs about as much as
+  20 of them (measured: l1_ls 0.9 s with PCG, 0.13 s with Cholesky, same Newton steps and
+  result). ``newton_solver="pcg"`` runs the original truncated-Newton path.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 
 from ._threads import single_blas_thread
 
@@ -26,6 +37,11 @@ _LS_BETA = 0.5  # step shrink factor of the backtracking line search
 _LS_MAX_ITER = 100  # backtracking steps before the method reports "failed"
 _PCG_MAX_RTOL = 0.1  # loosest relative PCG tolerance (notes step 5: "min(0.1, ...)")
 _STEP_FOR_T_UPDATE = 0.5  # t is raised only after a step of at least this length
+# "auto" factorises the Newton system when min(m, n) is at most this: the factor is min(m, n)²
+# doubles (128 MB here) and one factorisation costs ~min(m, n)² max(m, n) flops, about 20–40 PCG
+# iterations' worth for the reduced problems of the paper method (m ≤ n/2, n ≤ 3000).
+_DIRECT_MAX = 4000
+_NEWTON_SOLVERS = ("auto", "cholesky", "pcg")
 
 
 @dataclass(frozen=True)
@@ -52,7 +68,9 @@ class L1LSResult:
         ``"gap"`` (absolute), ``"rel_gap"``, ``"t"`` (barrier parameter used for the following
         Newton step), ``"step"`` (accepted line-search step length, ``nan`` if no step followed),
         ``"pcg_iter"`` and ``"pcg_flag"`` (0 converged, 1 hit ``max_pcg``, 4 breakdown; -1 if no
-        step followed).
+        step followed or the step was solved by Cholesky).
+    newton_solver : {"cholesky", "pcg"}
+        How the Newton systems were solved.
     """
 
     x: np.ndarray
@@ -61,6 +79,7 @@ class L1LSResult:
     n_pcg: int
     gap: float
     history: list = field(default_factory=list, repr=False)
+    newton_solver: str = "pcg"
 
     @property
     def solved(self) -> bool:
@@ -169,6 +188,29 @@ def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
     return x, max_iter, 1
 
 
+def _newton_cholesky(A, gram, d1, rhs):
+    """Solve (2AᵀA + diag(d1)) Δx = rhs exactly; A (m, n), gram AᵀA (n, n) or None, d1 > 0 (n,).
+
+    For m < n by the Woodbury identity: with u = rhs / d1,
+    Δx = u − D⁻¹Aᵀ (½ I + A D⁻¹ Aᵀ)⁻¹ A u, D = diag(d1), one m × m Cholesky
+    (min(m, n)² max(m, n) flops, BLAS syrk). Otherwise one n × n Cholesky of the Hessian itself.
+    """
+    m, n = A.shape
+    if m < n:
+        inv_d = 1.0 / d1
+        u = inv_d * rhs
+        # 2·(A D^-1/2)(A D^-1/2)ᵀ + I = 2 (½ I + A D⁻¹ Aᵀ); lower triangle only.
+        M = scipy.linalg.blas.dsyrk(2.0, A * np.sqrt(inv_d), lower=1)
+        M[np.diag_indices(m)] += 1.0
+        factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
+        w = scipy.linalg.cho_solve(factor, A @ u, check_finite=False)
+        return u - inv_d * (2.0 * (A.T @ w))
+    H = 2.0 * (A.T @ A if gram is None else gram)
+    H[np.diag_indices(n)] += d1
+    factor = scipy.linalg.cho_factor(H, lower=True, overwrite_a=True, check_finite=False)
+    return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+
+
 # ---------------------------------------------------------------------------------------------
 # The solver
 # ---------------------------------------------------------------------------------------------
@@ -186,6 +228,7 @@ def l1ls_nonneg(
     eta=1e-3,
     x0=None,
     gram=None,
+    newton_solver="auto",
 ) -> L1LSResult:
     """Solve min ‖A x − y‖² + λ Σ x_i subject to x ≥ 0 by truncated-Newton interior point.
 
@@ -215,6 +258,13 @@ def l1ls_nonneg(
         instead of 2mn per iteration, which pays only for m ≳ n (measured, 2-core CPU:
         m = n = 1000 0.11 s vs 0.17 s; m = 500, n = 977 no gain; m = 200, n = 3000 eight times
         slower). It is trusted, not recomputed (only its shape and finiteness are checked).
+        The Cholesky path uses it for m ≥ n.
+    newton_solver : {"auto", "cholesky", "pcg"}, default="auto"
+        How each Newton system is solved: "pcg", the original's truncated Newton (Jacobi PCG to
+        the tolerance below, ``max_pcg``, ``eta``); "cholesky", exactly, by one Cholesky
+        factorisation per Newton step (of the m × m Woodbury form when m < n); "auto",
+        "cholesky" when min(m, n) ≤ 4000, else "pcg". Both take the same Newton steps up to the
+        PCG tolerance and stop by the same duality-gap rule.
 
     Returns
     -------
@@ -243,14 +293,15 @@ def l1ls_nonneg(
     The method stops when (primal − dual) / |dual| < ``tol``. After a step of length ≥ 0.5 the
     barrier parameter is raised, t ← max(min(2n / gap, 2t), t), starting from
     t₀ = min(max(1, 1/λ), n / 10⁻³). The Newton system (2AᵀA + diag(1/(t x²))) Δx = −∇φ_t is
-    solved matrix-free by PCG with the Jacobi preconditioner 1 / (2 diag(AᵀA) + 1/(t x²)),
-    warm-started from the previous Δx; its relative tolerance is min(0.1, η·gap / min(1, ‖∇φ_t‖)),
-    cut tenfold when the previous PCG needed no iteration. A backtracking line search (α = 0.01,
-    β = 0.5, at most 100 steps) keeps x > 0.
+    solved either exactly by Cholesky or, as in the original, matrix-free by PCG with the Jacobi
+    preconditioner 1 / (2 diag(AᵀA) + 1/(t x²)), warm-started from the previous Δx, to the
+    relative tolerance min(0.1, η·gap / min(1, ‖∇φ_t‖)), cut tenfold when the previous PCG needed
+    no iteration. A backtracking line search (α = 0.01, β = 0.5, at most 100 steps) keeps x > 0.
 
-    One change to the MATLAB original besides the preconditioner: the line search evaluates trial
-    residuals as z + s·AΔx (one product with A per Newton step rather than one per trial step);
-    the residual itself is recomputed as Ax − y at the start of every Newton step.
+    Changes to the MATLAB original besides the preconditioner and the Cholesky option: the line
+    search evaluates trial residuals as z + s·AΔx (one product with A per Newton step rather than
+    one per trial step); the residual itself is recomputed as Ax − y at the start of every Newton
+    step.
 
     References
     ----------
@@ -276,6 +327,13 @@ def l1ls_nonneg(
     eta = _check_real_param(eta, "eta", 0.0, low_open=True)
     max_newton = _check_int_param(max_newton, "max_newton", 0)
     max_pcg = _check_int_param(max_pcg, "max_pcg", 1)
+    if newton_solver not in _NEWTON_SOLVERS:
+        raise ValueError(
+            f"The 'newton_solver' parameter of l1ls_nonneg must be one of {_NEWTON_SOLVERS}. "
+            f"Got {newton_solver!r} instead."
+        )
+    if newton_solver == "auto":
+        newton_solver = "cholesky" if min(m, n) <= _DIRECT_MAX else "pcg"
     if x0 is None:
         x = np.ones(n)
     else:
@@ -304,7 +362,7 @@ def l1ls_nonneg(
         hist = [dict(primal=yy, dual=yy, gap=0.0, rel_gap=0.0, t=math.nan, step=math.nan,
                      pcg_iter=0, pcg_flag=-1)]
         return L1LSResult(x=np.zeros(n), status="solved", n_newton=0, n_pcg=0, gap=0.0,
-                          history=hist)
+                          history=hist, newton_solver=newton_solver)
 
     # Jacobi preconditioner: true diagonal of the Hessian 2AᵀA (unit columns would give 2).
     diag_ata2 = 2.0 * (np.einsum("ij,ij->j", A, A) if gram is None else np.diag(gram).copy())
@@ -352,23 +410,26 @@ def l1ls_nonneg(
         if step >= _STEP_FOR_T_UPDATE and gap > 0.0:
             t = max(min(n * _MU / gap, _MU * t), t)
 
-        # Notes step 5: Newton system (2AᵀA + diag(d1)) Δx = −g by PCG.
+        # Notes step 5: Newton system (2AᵀA + diag(d1)) Δx = −g, by PCG or exactly.
         inv_x = 1.0 / x
         d1 = inv_x * inv_x / t
         grad = 2.0 * Atz + lam - inv_x / t
-        inv_precond = 1.0 / (diag_ata2 + d1)
-        norm_g = float(np.linalg.norm(grad))
-        pcg_rtol = min(_PCG_MAX_RTOL, eta * gap / min(1.0, norm_g))
-        if k != 0 and pcg_iter == 0:
-            pcg_rtol *= 0.1
-        if gram is None:
-            def hess_mv(v):
-                return 2.0 * (At @ (A @ v)) + d1 * v
+        if newton_solver == "cholesky":
+            dx, pcg_iter, pcg_flag = _newton_cholesky(A, gram, d1, -grad), 0, -1
         else:
-            def hess_mv(v):
-                return 2.0 * (gram @ v) + d1 * v
-        dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, inv_precond, pcg_rtol, max_pcg)
-        n_pcg_total += pcg_iter
+            inv_precond = 1.0 / (diag_ata2 + d1)
+            norm_g = float(np.linalg.norm(grad))
+            pcg_rtol = min(_PCG_MAX_RTOL, eta * gap / min(1.0, norm_g))
+            if k != 0 and pcg_iter == 0:
+                pcg_rtol *= 0.1
+            if gram is None:
+                def hess_mv(v):
+                    return 2.0 * (At @ (A @ v)) + d1 * v
+            else:
+                def hess_mv(v):
+                    return 2.0 * (gram @ v) + d1 * v
+            dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, inv_precond, pcg_rtol, max_pcg)
+            n_pcg_total += pcg_iter
 
         # Notes step 6: backtracking line search on φ_t (α = 0.01, β = 0.5).
         phi = float(z @ z) + lam * float(x.sum()) - float(np.log(x).sum()) / t
@@ -395,7 +456,7 @@ def l1ls_nonneg(
         x = new_x
 
     return L1LSResult(x=x, status=status, n_newton=n_newton, n_pcg=n_pcg_total, gap=rel_gap,
-                      history=history)
+                      history=history, newton_solver=newton_solver)
 
 
 def kkt_violation(A, y, lam, x) -> float:
