@@ -44,6 +44,23 @@ def test_synth_recover_render_envmap_round_trip(tmp_path, capsys):
     assert read_image(env).shape == (32, 64, 3)
 
 
+def test_negative_sh_radiance_is_written_as_zero_with_a_note(tmp_path, capsys):
+    # An SH lighting that rings below zero: ambient 1 minus a strong linear term along +y.
+    from sparselight.lighting import Lighting
+
+    sh = np.zeros((1, 9))
+    sh[0, 0], sh[0, 1] = 1.0, 2.5
+    light = tmp_path / "ringing.json"
+    Lighting(sh, np.zeros((0, 3)), np.zeros((0, 1)), method="sh").save(light)
+    img, env = tmp_path / "r.exr", tmp_path / "e.exr"
+    code, _, err = _run(capsys, "render", "teacup", "--lighting", light, "--out", img, *SMALL)
+    assert code == 0 and "were negative" in err
+    assert read_image(img).min() == 0.0  # readable again: no negative radiance in the file
+    code, _, err = _run(capsys, "envmap", light, "--out", env, "--width", "32")
+    assert code == 0 and "were negative" in err
+    assert read_image(env).min() == 0.0
+
+
 def test_param_passes_hyper_parameters(tmp_path, capsys):
     img = tmp_path / "i.exr"
     _run(capsys, "synth", "flagpole", "--envmap", "interior", "--out", img, "--gray", "--quiet", *SMALL)

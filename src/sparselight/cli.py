@@ -190,6 +190,19 @@ def _parse_params(items):
     return params
 
 
+def _radiance(ctx, values, what):
+    """``values`` clipped at 0 for writing: a 9-term SH lighting can ring below zero away from its
+    peaks, and a file of negative radiance is unphysical (and refused as input by every command)."""
+    import numpy as np
+
+    values = np.asarray(values)
+    n_neg = int(np.count_nonzero(values < 0))
+    if n_neg:
+        ctx.say(f"note: {what}: {n_neg} of {values.size} values were negative (SH ringing, minimum "
+                f"{float(values.min()):.3g}); written as 0")
+    return np.maximum(values, 0)
+
+
 def cmd_recover(ctx):
     from .io import read_image, write_image
     from .methods import get_method
@@ -222,7 +235,7 @@ def cmd_recover(ctx):
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
     if a.render:
-        write_image(a.render, tr.to_image(fitted))
+        write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
 
@@ -250,7 +263,7 @@ def cmd_render(ctx):
     lighting = Lighting.load(a.lighting)
     scene = ctx.scene(a.scene)
     tr = ctx.transport(scene)
-    write_image(a.out, tr.to_image(lighting.render(tr)))
+    write_image(a.out, _radiance(ctx, tr.to_image(lighting.render(tr)), a.out))
     ctx.say(f"rendered {scene.name} under {a.lighting} -> {a.out}")
     ctx.summary.update(out=str(a.out), scene=scene.name)
 
@@ -304,7 +317,7 @@ def cmd_envmap(ctx):
 
     a = ctx.args
     lighting = Lighting.load(a.lighting)
-    write_exr(a.out, lighting.to_envmap(a.width))
+    write_exr(a.out, _radiance(ctx, lighting.to_envmap(a.width), a.out))
     ctx.say(f"{a.lighting} -> {a.out} ({a.width}x{a.width // 2})")
     ctx.summary.update(out=str(a.out))
 
