@@ -16,17 +16,27 @@ Prints tables (not a test):
      rendered with N = 1000 directions at 4×4 sub-pixels (off-grid sources ray traced).
 
 2. The angle between the strongest recovered source and the probe's sun (stand-in setting).
-3. Fit timings at N = 1000, 128²: the solve without the cached Gram products, and with the
-   off-grid refinement's ray tracing.
+3. Timings against issue #8's targets, N = 1000, 128², 2×2 sub-pixels, on both scenes, for the
+   images of the grace and quarry_01 probes (in-model and, unless --quick, stand-in), best of 3
+   after a warm-up:
 
-Usage: ``python benchmarks/bench_sparse.py [--cache DIR] [--probes DIR] [--quick]``.
-Transports are built on first use and cached (the N = 4000, 16-spp ones take minutes).
+   - **fit** = ``solve_s``: everything that depends on the image — Tᵀb, the cross-validated λ
+     path of every fold, the final selection on all pixels and the per-channel refit, SH and
+     observability. Not included: ``basis_s``, the image-independent Gram data (TᵀT, its
+     harmonic projection and the folds' training and held-out pieces, the analogue of the
+     paper's basis), computed once per transport and shared by every image (printed apart).
+     Target < 0.05 s.
+   - **refine** = ``refine_s``: the off-grid refinement, its shadow ray tracing included.
+     Target: fit + refine < 2 s.
+
+Usage: ``python benchmarks/bench_sparse.py [--cache DIR] [--probes DIR] [--quick] [--timing]``.
+``--timing`` prints the timings only. Transports are built on first use and cached (the
+N = 4000, 16-spp ones take minutes).
 """
 
 import argparse
 import os
 import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +50,7 @@ from sparselight.sphere import equirect_directions, equirect_solid_angle
 from sparselight.transport import build_transport
 
 SCENES = ("teacup", "table-chairs")
+TIMING_PROBES = ("grace", "quarry_01")
 FIT = (1000, 4)  # N, spp of the fitting transport
 EVAL = (1000, 16)  # rendering of recovered lighting in the stand-in setting
 TRUTH = (4000, 16)  # truth transport of the stand-in setting
@@ -112,7 +123,9 @@ def main():
     parser.add_argument("--probes", type=Path, default=Path("/work/shared/probes"))
     parser.add_argument("--quick", action="store_true", help="in-model setting only (no fine transports)")
     parser.add_argument("--setting", choices=("in-model", "stand-in"), help="run one setting only")
+    parser.add_argument("--timing", action="store_true", help="timings only (no RMS tables)")
     args = parser.parse_args()
+    load_before = os.getloadavg()
 
     probes = sorted(p for p in args.probes.iterdir() if p.suffix.lower() in (".exr", ".hdr"))
     settings = ("in-model",) if args.quick else ("in-model", "stand-in")
@@ -129,6 +142,8 @@ def main():
 
     rows, suns, timing_images = [], [], {}
     for probe in probes:
+        if args.timing and probe.stem not in TIMING_PROBES:
+            continue
         env = read_envmap(probe)
         sun = find_sun(env)
         if args.quick:
@@ -136,8 +151,11 @@ def main():
         else:
             truths = truth_images(env, sun, transports)
         for setting in settings:
-            if probe.stem in ("grace", "quarry_01"):
-                timing_images[f"{probe.stem} {setting}"] = transports[SCENES[0]]["fit"].to_image(truths[SCENES[0]][setting])
+            if probe.stem in TIMING_PROBES:
+                for n in SCENES:
+                    timing_images[(n, f"{probe.stem} {setting}")] = transports[n]["fit"].to_image(truths[n][setting])
+            if args.timing:
+                continue
             res = {m: evaluate(f, transports, truths, setting) for m, f in methods.items()}
             for pair in res["paper"]:
                 rows.append((setting, probe.stem, pair, {m: res[m][pair][:2] for m in methods}, res["sparse"][pair][2]))
@@ -148,7 +166,7 @@ def main():
                         suns.append((probe.stem, pair[0], m, angle_deg(strongest, sun[0]) if strongest is not None else np.nan))
             print(f"  done {probe.stem} {setting}", flush=True)
 
-    for setting in settings:
+    for setting in settings if not args.timing else ():
         print(f"\n## Recovery and transfer RMS ({setting}; 255 = truth's max)\n")
         print(f"{'probe':<20} {'fit → render':<26} {'rec paper':>9} {'rec sparse':>10} {'tra paper':>9} {'tra sparse':>10} {'ratio':>6} {'λ/λmax':>8} {'k':>4}")
         tr_ratio, rec_ratio = [], []
@@ -173,27 +191,55 @@ def main():
                 v = {m: a for p, sc, m, a in suns if p == probe and sc == scene}
                 print(f"{probe:<20} {scene:<14} {v['paper']:7.2f} {v['sparse']:7.2f}")
 
-    print("\n## Fit timings on teacup, N = 1000, 128² (median of 3 after a warm-up; seconds)\n")
-    print("basis_s: Gram data cached per transport (first fit only); solve_s: the fit itself;")
-    print("refine_s: off-grid refinement including its ray tracing.\n")
-    tr = transports[SCENES[0]]["fit"]
-    for label, img in timing_images.items():
-        ratio = SparseMethod(refine=False).fit(tr, img).params["lambda_ratio"]
-        for name, factory in (("paper", PaperMethod), ("sparse, refine=False", lambda: SparseMethod(refine=False)),
-                              ("sparse", SparseMethod),
-                              ("sparse, fixed λ, no refine", lambda: SparseMethod(refine=False, lambda_ratio=ratio))):
-            factory().fit(tr, img)  # warm-up: caches the Gram data
-            runs = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                L = factory().fit(tr, img)
-                runs.append((time.perf_counter() - t0, L.timings))
-            med = statistics.median(r[0] for r in runs)
-            solve = statistics.median(r[1].get("solve_s", 0.0) for r in runs)
-            refine = statistics.median(r[1].get("refine_s", 0.0) for r in runs)
-            extra = f"k={L.n_sources}" if name != "paper" else ""
-            print(f"{label:<20} {name:<27} total {med:7.3f}  solve_s {solve:7.3f}  refine_s {refine:7.3f}  {extra}")
-    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine)")
+    print_timings(transports, timing_images, load_before)
+
+
+def best_of(factory, transport, image, repeats=3):
+    """Fit once to warm up (the Gram data get cached), then ``repeats`` times.
+
+    Returns ({timing key: fastest seconds over the repeats}, the last Lighting).
+    """
+    factory().fit(transport, image)
+    runs = [factory().fit(transport, image) for _ in range(repeats)]
+    return {key: min(L.timings.get(key, 0.0) for L in runs) for key in ("solve_s", "refine_s")}, runs[-1]
+
+
+def print_timings(transports, timing_images, load_before):
+    print(f"\n## Timings against issue #8, N = {FIT[0]}, 128², {FIT[1]} sub-pixels (best of 3 after a warm-up; seconds)\n")
+    print("fit = solve_s: everything that depends on the image (Tᵀb, the folds' λ paths, final selection, refit, SH);")
+    print("basis_s, the image-independent Gram data cached on the transport, is excluded and printed once per scene.")
+    print("refine = refine_s: the off-grid refinement with its ray tracing. Targets: fit < 0.05 s, fit + refine < 2 s.\n")
+    print(f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} {'λ/λmax':>8} {'fixed-λ fit':>11}")
+    verdict = {"fit": [], "total": []}
+    for name in SCENES:
+        tr = transports[name]["fit"]
+        basis = None
+        for (scene, label), img in timing_images.items():
+            if scene != name:
+                continue
+            if basis is None:
+                forget_gram_data(tr)
+                basis = SparseMethod(refine=False).fit(tr, img).timings["basis_s"]
+                print(f"{name:<13} {'(basis_s, once)':<20} {basis:7.3f}")
+            timings, L = best_of(SparseMethod, tr, img)
+            fixed, _ = best_of(lambda: SparseMethod(refine=False, lambda_ratio=L.params["lambda_ratio"]), tr, img)
+            fit, refine = timings["solve_s"], timings.get("refine_s", 0.0)
+            ok_fit, ok_total = fit < 0.05, fit + refine < 2.0
+            verdict["fit"].append(ok_fit)
+            verdict["total"].append(ok_total)
+            print(f"{name:<13} {label:<20} {fit:7.3f} {'PASS' if ok_fit else 'FAIL':4} {refine:7.3f} {fit + refine:8.3f} {'PASS' if ok_total else 'FAIL':4} "
+                  f"{L.params['n_support']:4d} {L.params['n_traces']:6d} {L.params['lambda_ratio']:8.1e} {fixed['solve_s']:11.3f}")
+    print(f"\nfit < 0.05 s: {sum(verdict['fit'])}/{len(verdict['fit'])} PASS; fit + refine < 2 s: {sum(verdict['total'])}/{len(verdict['total'])} PASS")
+    print("k: sources selected (n_support); fixed-λ fit: the same image with lambda_ratio given (no cross-validation).")
+    print(f"load average (1, 5, 15 min) before: {', '.join(f'{v:.1f}' for v in load_before)}; after: "
+          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores (shared machine: other jobs inflate these)")
+
+
+def forget_gram_data(transport):
+    """Forget the method's Gram data cached for ``transport``, so that the next fit measures basis_s (TᵀT itself stays cached)."""
+    from sparselight.methods import sparse
+
+    sparse._CACHE.pop(transport, None)
 
 
 if __name__ == "__main__":

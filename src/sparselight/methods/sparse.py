@@ -2,8 +2,9 @@
 
 Beyond the paper's Algorithm 1 (`sparselight.methods.paper`), which it keeps as a baseline:
 
-- **No PCA.** The fit works in the full pixel space; the data enter only through the exact Gram
-  products TᵀT (cached by the transport), HᵀT and Tᵀb, all in float64.
+- **No PCA.** The fit works in the full pixel space; the data enter only through the exact
+  Gram products TᵀT, HᵀT and their per-fold pieces (computed once per transport and cached with
+  it) and the image's Tᵀb, all in float64.
 - **Scale-free λ.** λ is chosen by K-fold cross-validation over held-out *blocks* of pixels on a
   path of ratios λ/λ_max, so scaling the image scales the lighting and changes nothing else.
 - **One support for all channels.** Sources are selected on the luminance (the mean of the
@@ -13,13 +14,18 @@ Beyond the paper's Algorithm 1 (`sparselight.methods.paper`), which it keeps as 
   on the residual, re-tracing their shadows (`Transport.source_images`), within a fixed ray budget.
 - **What the image cannot tell.** `observability` measures, per direction, how much of a source's
   image the harmonic subspace cannot explain — zero where its shadow is out of view.
+
+Every quadratic problem (the lasso path of each fold, the refits, the refinement's local fits) is
+solved exactly by one warm-started active-set solver, `_ActiveSet`, and checked against its KKT
+conditions.
 """
 
 import weakref
 from numbers import Integral, Real
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve, cholesky, solve_triangular
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg.lapack import dtrtri
 
 from ..errors import InputError
 from ..lighting import Lighting
@@ -30,16 +36,26 @@ __all__ = ["SparseMethod", "observability", "plot_observability", "solve_nonneg_
 
 _EPS = np.finfo(np.float64).eps
 
-# Active-set solver (`_nnqp`). A dual value w_j = q_j − (Q x)_j counts as positive above
-# _DUAL_RTOL × (the magnitude of q and Qx): far above round-off of the O(N)-term products
+# Active-set solver (`_ActiveSet`). A dual value w_j = f_j − (Q x)_j counts as positive above
+# _DUAL_RTOL × (the magnitude of f and Qx): far above round-off of the O(N)-term products
 # (~N·eps ≈ 2e-13 at N = 1000) and far below any change that could alter the fit.
 _DUAL_RTOL = 1e-10
+# Free coefficients must make their dual values vanish; where one of them is above this (scaled),
+# the solve is refined once by the residual (iterative refinement), which restores it to round-off.
+_ACCURACY_RTOL = 1e-9
 # An index enters a passive set of size k only if the Cholesky pivot of Q[P, P] keeps a fraction
 # above 10·k·eps of its diagonal (the backward error of a Cholesky factor of order k is ~k·eps):
 # a smaller pivot means the column lies in the span of the passive ones to working precision.
 _PIVOT_FACTOR = 10.0
-# Most indices entering the passive set together (see `_ActiveSet.solve`).
-_BATCH = 32
+# Indices entering by one pivoting step: those with a dual value above _ENTER_FRACTION of the
+# largest, at most _BATCH of them (the largest first).
+_ENTER_FRACTION = 0.25
+_BATCH = 64
+# Block principal pivoting (Kim & Park 2011): exchanges of every infeasible index allowed without
+# reducing their number before falling back to exchanging one (Murty's rule, which terminates).
+_BACKUP = 3
+# Fraction of the factor's positions held at zero by the Schur complement before they are removed.
+_HELD_FRACTION = 0.25
 # Largest scaled KKT violation accepted from a solve (see `_kkt`); a larger one raises.
 _KKT_TOL = 1e-7
 
@@ -52,326 +68,443 @@ _LAMBDA_MIN_RATIO = 1e-4
 _PER_DECADE = 4
 _PATIENCE = 3
 
+# Rows of T converted to float64 at a time by `_adjoint` (Tᵀb): a 64 × N block stays in cache,
+# which made the exact float64 product 1.2× the cost of a float32 one (128², N = 1000; a float32
+# product is not enough: the held-out errors of the cross-validation are differences of terms
+# up to 10⁸ times larger on noise-free images).
+_ADJOINT_ROWS = 64
+
+# The refinement's pattern search stops when its step is below this fraction of a grid spacing;
+# the step shrinks by _SEARCH_SHRINK after each round that does not move to the ring.
+_SEARCH_STOP = 1.0 / 32.0
+_SEARCH_SHRINK = 0.5
+
 # Module-level cache of image-independent Gram data per transport (the transport caches TᵀT
 # itself). Weak keys: the entry disappears with its transport.
 _CACHE = weakref.WeakKeyDictionary()
 
 
 # ----------------------------------------------------------------------------------------------
-# Exact non-negative lasso in Gram form
+# Exact non-negative least squares in Gram form, warm-started
 # ----------------------------------------------------------------------------------------------
-class _GramRows:
-    """Rows of a symmetric PSD matrix Q (N × N), given by a function of row indices, cached.
+class _Factor:
+    """The inverse Cholesky factor of Q[P, P] for a growing, ordered index set P, and what solves need.
 
-    Q is never formed unless asked for; ``rows(idx)`` returns Q[idx, :] as a (k, N) array.
+    Position i < k holds index ``idx[i]`` of P. With Q[P, P] = UᵀU (U upper triangular) it keeps
+
+    - ``Ui`` = U⁻¹ (k, k), upper triangular, so that a solve is two matrix–vector products;
+    - ``rows`` = Q[P, :] (k, N), so that Q z = zᵀ rows for z supported on P;
+    - ``W`` = U⁻ᵀ F[P] and ``V`` = Q[P, P]⁻¹ F[P] (k, m) for the linear terms F (N, m) given at
+      construction, so that the minimiser on P for any f = F c is V c, O(k);
+    - Schur columns ``X[:, c]`` = Q[P, P]⁻¹ e_p (k,) of positions p = ``xpos[c]`` held at zero
+      (`schur_solve`);
+    - optionally ``blk`` = B[P, P] (k, k) of another symmetric matrix, ``block_fn(rows, cols, Q_rows)``.
+
+    All of them are updated when a block of b indices is appended (bordering, O(k² b) in matrix
+    products); `drop` removes positions. Buffers are allocated for P = all N indices at once:
+    the pages of a numpy.zeros/empty array cost nothing until written.
     """
 
-    def __init__(self, n, row_fn):
-        self.n = n
-        self._row_fn = row_fn
-        self._rows = {}
-
-    def rows(self, idx):
-        idx = [int(i) for i in idx]
-        missing = [i for i in idx if i not in self._rows]
-        if missing:
-            block = self._row_fn(np.asarray(missing))
-            for i, r in zip(missing, block):
-                self._rows[i] = r
-        if not idx:
-            return np.zeros((0, self.n))
-        return np.stack([self._rows[i] for i in idx])
-
-
-class _DenseRows:
-    """`_GramRows` over an explicit matrix."""
-
-    def __init__(self, Q):
+    def __init__(self, Q, F, block_fn=None):
         self.Q = Q
-        self.n = Q.shape[0]
+        self.N = Q.shape[0]
+        self.F = np.ascontiguousarray(F, dtype=np.float64).reshape(self.N, -1)
+        self.block_fn = block_fn
+        self.pos = np.full(self.N, -1)  # position of each index, −1 outside P
+        N, m = self.N, self.F.shape[1]
+        self.k = 0
+        self.idx = np.empty(N, dtype=np.int64)
+        self.Ui = np.zeros((N, N))
+        self.rows = np.empty((N, N))
+        self.W = np.zeros((N, m))
+        self.V = np.zeros((N, m))
+        self.X = np.zeros((N, 16))
+        self.xpos = np.zeros(0, dtype=np.int64)  # position of each Schur column
+        self.blk = np.zeros((N, N)) if self.block_fn is not None else None
 
-    def rows(self, idx):
-        return self.Q[np.asarray(idx, dtype=int)]
+    @property
+    def indices(self):
+        """(k,) the indices of P in position order."""
+        return self.idx[: self.k]
+
+    def append(self, B, *, rows=None, blk=None):
+        """Append the indices B (in order) unless numerically dependent; return a mask of those accepted.
+
+        ``rows`` (b, N) = Q[B] and ``blk`` (b, k + b), the tracked block's rows of B against the
+        positions after the append, may be given when already known.
+
+        With L = U⁻ᵀ Q[P, B] and S = Q[B, B] − LᵀL = U₂₂ᵀU₂₂ (the Schur complement), the new
+        inverse factor is [[U⁻¹, −U⁻¹ L U₂₂⁻¹], [0, U₂₂⁻¹]]. An index enters only if its pivot in
+        S keeps a fraction above _PIVOT_FACTOR·k·eps of its diagonal Q_jj.
+        """
+        B = np.asarray(B, dtype=np.int64)
+        b, k = len(B), self.k
+        if b == 0:
+            return np.zeros(0, dtype=bool)
+        RB = self.Q[B] if rows is None else rows  # (b, N)
+        L = self.Ui[:k, :k].T @ RB[:, self.idx[:k]].T  # (k, b)
+        S = RB[:, B] - L.T @ L
+        ok, Lc = _pivots(0.5 * (S + S.T), RB[np.arange(b), B], k)  # S = U₂₂ᵀU₂₂, U₂₂ = Lcᵀ
+        if not ok.all():
+            B, RB, L = B[ok], RB[ok], L[:, ok]
+            blk = None if blk is None else blk[ok][:, np.concatenate([np.ones(k, dtype=bool), ok])]
+            b = len(B)
+            if b == 0:
+                return ok
+        Ui22, _ = dtrtri(Lc.T, lower=0)  # U₂₂⁻¹ (Lcᵀ is Fortran-ordered: no copy)
+        Y = -(self.Ui[:k, :k] @ (L @ Ui22))  # (k, b)
+        n = k + b
+        self.Ui[:k, k:n] = Y
+        self.Ui[k:n, k:n] = Ui22
+        self.rows[k:n] = RB
+        self.idx[k:n] = B
+        self.pos[B] = np.arange(k, n)
+        # Linear terms: U⁻ᵀ f gains W_B = U₂₂⁻ᵀ(F_B − Lᵀ W); V becomes [V + Y W_B; U₂₂⁻¹ W_B].
+        WB = Ui22.T @ (self.F[B] - L.T @ self.W[:k])
+        self.V[:k] += Y @ WB
+        self.V[k:n] = Ui22 @ WB
+        self.W[k:n] = WB
+        # Schur columns: the same update with f = e_p, whose new part of U⁻ᵀ e_p is row p of Y.
+        nx = len(self.xpos)
+        if nx:
+            YR = Y[self.xpos].T  # (b, nx)
+            self.X[:k, :nx] += Y @ YR
+            self.X[k:n, :nx] = Ui22 @ YR
+        if self.blk is not None:
+            new = self.block_fn(B, self.idx[:n], RB[:, self.idx[:n]]) if blk is None else blk  # (b, n)
+            self.blk[k:n, :n] = new
+            self.blk[:k, k:n] = new[:, :k].T
+        self.k = n
+        return ok
+
+    def drop(self, positions):
+        """Remove the given positions; return a mask of the remaining old positions that stayed (in order).
+
+        The factor of the positions before the first dropped one, n, is kept as it is; V and the
+        Schur columns lose the contribution of the part of U⁻¹ beyond n,
+        (Q[P', P']⁻¹ r)[:n] = (U⁻¹ U⁻ᵀ r)[:n] − U⁻¹[:n, n:] (U⁻ᵀ r)[n:], and the kept positions
+        after n are appended again from their stored rows: O(n² (k − n)), nothing when the dropped
+        positions are the last ones.
+        """
+        k = self.k
+        gone = np.zeros(k, dtype=bool)
+        gone[positions] = True
+        if not gone.any():
+            return np.ones(k, dtype=bool)
+        n = int(np.argmax(gone))
+        tail = np.flatnonzero(~gone[n:]) + n
+        rows = self.rows[tail].copy()
+        blk = self.blk[tail][:, np.concatenate([np.arange(n), tail])] if self.blk is not None else None
+        B = self.idx[tail].copy()
+        Ui_tail = self.Ui[:n, n:k]
+        self.V[:n] -= Ui_tail @ self.W[n:k]
+        keep = self.xpos < n
+        self.X[:k, : int(keep.sum())] = self.X[:k, np.flatnonzero(keep)]
+        self.xpos = self.xpos[keep]
+        if len(self.xpos):
+            self.X[:n, : len(self.xpos)] -= Ui_tail @ self.Ui[self.xpos, n:k].T
+        self.pos[self.idx[n:k]] = -1
+        self.k = n
+        stayed = ~gone
+        stayed[tail] = self.append(B, rows=rows, blk=blk)
+        return stayed
+
+    def solve(self, r):
+        """Q[P, P]⁻¹ r for r (k,) or (k, m) on the positions: two products with U⁻¹."""
+        Uik = self.Ui[: self.k, : self.k]
+        return Uik @ (Uik.T @ r)
+
+    def schur_solve(self, base, R):
+        """The minimiser on P with the positions R held at zero, from base = Q[P, P]⁻¹ f[P].
+
+        With X = Q[P, P]⁻¹ E_R (cached columns), the multipliers ν solve (E_Rᵀ X) ν = base_R and
+        z = base − X ν. ν_j = f_j − (Q z)_j is the dual value of held position j.
+
+        Returns z (k,) with z_R = 0 and ν (|R|,).
+        """
+        if len(R) == 0:
+            return base.copy(), np.zeros(0)
+        cols = self._xcols(R)  # first: it may reallocate X
+        XR = self.X[: self.k, cols]
+        nu = np.linalg.solve(XR[R], base[R])
+        z = base - XR @ nu
+        z[R] = 0.0
+        return z, nu
+
+    def _xcols(self, R):
+        """Columns of X for the positions R, computing the missing ones (one product with U⁻¹)."""
+        col = np.full(self.k, -1)
+        col[self.xpos] = np.arange(len(self.xpos))
+        missing = R[col[R] < 0]
+        if len(missing):
+            k, nx = self.k, len(self.xpos)
+            if nx + len(missing) > self.X.shape[1]:
+                X = np.zeros((self.N, max(2 * self.X.shape[1], nx + len(missing))))
+                X[:k, :nx] = self.X[:k, :nx]
+                self.X = X
+            self.X[:k, nx : nx + len(missing)] = self.Ui[:k, :k] @ self.Ui[missing, :k].T
+            col[missing] = nx + np.arange(len(missing))
+            self.xpos = np.concatenate([self.xpos, missing])
+        return col[R]
+
+    def keep_columns(self, R):
+        """Drop the cached Schur columns of positions not in R (they cost O(k b) per append)."""
+        keep = np.isin(self.xpos, R)
+        if not keep.all():
+            nx = int(keep.sum())
+            self.X[: self.k, :nx] = self.X[: self.k, np.flatnonzero(keep)]
+            self.xpos = self.xpos[keep]
+
+    def refresh(self):
+        """Recompute V, W and the Schur columns from U⁻¹ (round-off accumulated by the updates)."""
+        k = self.k
+        Uik = self.Ui[:k, :k]
+        self.W[:k] = Uik.T @ self.F[self.idx[:k]]
+        self.V[:k] = Uik @ self.W[:k]
+        if len(self.xpos):
+            self.X[:k, : len(self.xpos)] = Uik @ self.Ui[self.xpos, :k].T
+
+    def Qz(self, z):
+        """Q z for z (k,) given on the positions: (N,)."""
+        return z @ self.rows[: self.k] if self.k else np.zeros(self.N)
 
 
-def _kkt(Qx, q, x):
-    """Scaled KKT violation of min ½xᵀQx − qᵀx, x ≥ 0, with w = q − Qx.
+def _pivots(S, qbb, k):
+    """Which of a block's indices enter a factor of order k, and the Cholesky factor of S on those.
 
-    max(max_{x_j = 0} w_j, max_{x_j > 0} |w_j|) / max(‖q‖∞, ‖Qx‖∞).
+    Greedy in order on the Schur complement S (b, b): index j enters if its pivot keeps a fraction
+    above _PIVOT_FACTOR·(k + 1 + entered)·eps of its diagonal qbb[j]. Returns (mask (b,), lower
+    factor of S[mask, mask]).
     """
-    w = q - Qx
+    b = len(qbb)
+    try:
+        Lc = np.linalg.cholesky(S)
+        if np.all(qbb > 0) and np.all(np.diag(Lc) ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
+            return np.ones(b, dtype=bool), Lc
+    except np.linalg.LinAlgError:
+        pass
+    ok = np.zeros(b, dtype=bool)
+    acc, Lc = [], np.zeros((0, 0))
+    for j in range(b):
+        l = solve_triangular(Lc, S[acc, j], lower=True, check_finite=False) if acc else np.zeros(0)
+        d2 = S[j, j] - l @ l
+        if qbb[j] > 0 and d2 > _PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS * qbb[j]:
+            n = len(acc)
+            grown = np.zeros((n + 1, n + 1))
+            grown[:n, :n], grown[n, :n], grown[n, n] = Lc, l, np.sqrt(d2)
+            Lc = grown
+            acc.append(j)
+            ok[j] = True
+    return ok, Lc
+
+
+def _kkt(w, x, scale):
+    """Scaled KKT violation of min ½xᵀQx − fᵀx, x ≥ 0, from the dual values w = f − Qx.
+
+    max(max_{x_j = 0} w_j, max_{x_j > 0} |w_j|) / scale, scale = max(‖f‖∞, ‖Qx‖∞).
+    """
     viol = np.where(x > 0, np.abs(w), np.maximum(w, 0.0))
-    scale = max(float(np.abs(q).max(initial=0.0)), float(np.abs(Qx).max(initial=0.0)))
     return float(viol.max(initial=0.0)) / scale if scale > 0 else 0.0
 
 
-class _Cholesky:
-    """Upper Cholesky factor U (Q[P, P] = UᵀU) for an ordered passive set P, updated in place.
-
-    Rows Q[j, :] of the passive indices live in reusable slots, so that Q x = Σ_j x_j Q[j, :] is
-    one matrix-vector product and removing an index moves no rows. Appending an index costs
-    O(k²) (one triangular solve), removing one O(k²) (a vectorised rank-one update of the
-    trailing block), so a whole λ path never refactors.
-    """
-
-    def __init__(self, Q, n):
-        self.Q = Q
-        self.n = n
-        self.U = np.zeros((64, 64))
-        self.rows = np.empty((64, n))
-        self.P = []  # indices, in factor order
-        self.slot = []  # row slot of each position
-        self.free = []  # slots of removed indices
-        self.n_slots = 0
-
-    @property
-    def k(self):
-        return len(self.P)
-
-    def _take_slot(self, row):
-        if self.free:
-            sl = self.free.pop()
-        else:
-            sl = self.n_slots
-            self.n_slots += 1
-            if sl >= len(self.rows):
-                rows = np.empty((2 * len(self.rows), self.n))
-                rows[:sl] = self.rows[:sl]
-                self.rows = rows
-        self.rows[sl] = row
-        return sl
-
-    def _room(self, k):
-        if k > len(self.U):
-            U = np.zeros((max(k, 2 * len(self.U)),) * 2)
-            U[: self.k, : self.k] = self.U[: self.k, : self.k]
-            self.U = U
-
-    def append(self, j, row=None):
-        """Add index j unless its column is numerically in the span of P's (`_PIVOT_FACTOR`)."""
-        k = self.k
-        self._room(k + 1)
-        r = self.Q.rows([j])[0] if row is None else row
-        qjj = float(r[j])
-        if k:
-            l = solve_triangular(self.U[:k, :k], r[self.P], trans="T", check_finite=False)
-            d2 = qjj - float(l @ l)
-        else:
-            l, d2 = np.zeros(0), qjj
-        if not (qjj > 0 and d2 > _PIVOT_FACTOR * max(k, 1) * _EPS * qjj):
-            return False
-        self.U[:k, k] = l
-        self.U[k, : k + 1] = 0.0
-        self.U[k, k] = np.sqrt(d2)
-        self.P.append(int(j))
-        self.slot.append(self._take_slot(r))
-        return True
-
-    def factor(self, P):
-        """From the empty state to passive set P by one factorisation; return the indices left out.
-
-        Columns whose Cholesky pivot is too small (`_PIVOT_FACTOR`: dependent on the others to
-        working precision) are left out and the rest refactored once; if Q[P, P] is not
-        positive definite at all, P is grown one index at a time instead.
-        """
-        P = [int(p) for p in P]
-        if not P:
-            return []
-        rows = self.Q.rows(P)
-        dropped = []
-        for attempt in range(2):
-            QPP = rows[:, P]
-            try:
-                U = cholesky(0.5 * (QPP + QPP.T), lower=False, check_finite=False)
-            except LinAlgError:
-                return dropped + [p for p, r in zip(P, rows) if not self.append(p, r)]
-            small = np.diag(U) ** 2 <= _PIVOT_FACTOR * len(P) * _EPS * np.maximum(np.diag(QPP), 1e-300)
-            if not small.any():
-                break
-            if attempt == 1:
-                return dropped + [p for p, r in zip(P, rows) if not self.append(p, r)]
-            dropped += [p for p, bad in zip(P, small) if bad]
-            P, rows = [p for p, bad in zip(P, small) if not bad], rows[~small]
-            if not P:
-                return dropped
-        k = len(P)
-        self._room(k)
-        self.U[:k, :k] = U
-        self.P = P
-        self.slot = [self._take_slot(r) for r in rows]
-        return dropped
-
-    def pop(self):
-        """Remove the last index (the leading factor is unchanged)."""
-        self.P.pop()
-        self.free.append(self.slot.pop())
-
-    def remove(self, pos):
-        """Remove the index at position ``pos``: delete its row and column, update the trailing block.
-
-        With x the deleted row right of the diagonal, the trailing block U₂₂ must become the
-        factor of U₂₂ᵀU₂₂ + xxᵀ = U₂₂ᵀ(I + ppᵀ)U₂₂, p = U₂₂⁻ᵀx. I + ppᵀ = VᵀV has the closed
-        form V_jj = √(σ_j/σ_{j−1}), V_ji = p_j p_i / √(σ_j σ_{j−1}) (i > j), σ_j = 1 + Σ_{i≤j} p_i²
-        (Gill, Golub, Murray & Saunders 1974, method C1), so U₂₂ ← V U₂₂ with cumulative sums.
-        """
-        k = self.k
-        U = self.U
-        x = U[pos, pos + 1 : k].copy()
-        U[pos : k - 1, :k] = U[pos + 1 : k, :k]
-        U[: k - 1, pos : k - 1] = U[: k - 1, pos + 1 : k]
-        U[k - 1, :k] = 0.0
-        U[:k, k - 1] = 0.0
-        del self.P[pos]
-        self.free.append(self.slot.pop(pos))
-        m = k - 1 - pos
-        if m == 0 or not np.any(x):
-            return
-        U22 = U[pos : k - 1, pos : k - 1]
-        p = solve_triangular(U22, x, trans="T", check_finite=False)
-        sigma = 1.0 + np.cumsum(p * p)
-        sigma_prev = np.concatenate([[1.0], sigma[:-1]])
-        W = p[:, None] * U22
-        S = np.zeros_like(W)
-        S[:-1] = np.cumsum(W[::-1], axis=0)[::-1][1:]  # S_j = Σ_{i>j} p_i U_i
-        U[pos : k - 1, pos : k - 1] = np.sqrt(sigma / sigma_prev)[:, None] * U22 + (p / np.sqrt(sigma * sigma_prev))[:, None] * S
-
-    def solve(self, q):
-        """s = Q[P, P]⁻¹ q[P]."""
-        k = self.k
-        z = solve_triangular(self.U[:k, :k], q[self.P], trans="T", check_finite=False)
-        return solve_triangular(self.U[:k, :k], z, check_finite=False)
-
-    def Qx(self, x):
-        if not self.k:
-            return np.zeros(self.n)
-        xs = np.zeros(self.n_slots)
-        xs[self.slot] = x[self.P]
-        return xs @ self.rows[: self.n_slots]
-
-
 class _ActiveSet:
-    """min ½ xᵀ Q x − qᵀ x subject to x ≥ 0 by Lawson–Hanson, warm-started from the last solve.
+    """min ½ xᵀQx − fᵀx subject to x ≥ 0, for f = F c, warm-started from the previous solve.
 
-    Successive calls with different q (a λ path: q − dλ for decreasing λ) reuse the passive set
-    and its Cholesky factor, so the whole path costs about as much as its last point.
+    Parameters
+    ----------
+    Q : (N, N) float64, symmetric positive semidefinite (e.g. Tᵀ(I − P)T)
+    F : (N, m) float64
+        The linear terms: each solve takes a combination F c (a λ path: F = [q, 1], c = [1, −μ]).
+    block_fn : callable, optional
+        ``block_fn(rows, cols, Q[rows][:, cols])`` -> B[rows][:, cols] of a symmetric matrix whose
+        block on the passive set is kept in factor order (``fac.blk``; the cross-validation's
+        held-out Gram).
 
     Notes
     -----
-    Lawson & Hanson (1995, Ch. 23): the index with the largest dual value w_j = q_j − (Qx)_j > 0
-    enters the passive set P; the unconstrained minimiser on P is taken if positive, otherwise
-    x moves toward it until a coordinate reaches 0 and leaves P. An entering index whose pivot
-    is below 10·k·eps of its diagonal (dependent on P to working precision), or whose
-    coefficient would not be positive, is skipped until P next shrinks.
+    Block principal pivoting (Júdice & Pires 1994; Kim & Park, SIAM J. Sci. Comput. 33(6), 2011):
+    from the current passive set, solve on it; every passive coefficient ≤ 0 leaves and every
+    other index with a positive dual value w_j = f_j − (Qx)_j enters (up to _BATCH at a time,
+    largest w first), until none is left; when an exchange does not reduce the number of
+    infeasible indices _BACKUP times running, only the one of largest index is exchanged
+    (Murty's rule), which terminates. The passive set lives in a `_Factor` grown by blocks: an
+    index that leaves is *held* at zero by a Schur complement instead of a downdate and re-enters
+    for free; held positions are removed (`_Factor.drop`) when they are the last ones (free: the
+    usual case of an index that enters with a coefficient ≤ 0, which is then skipped until the
+    end of the solve, as in Lawson & Hanson) or exceed _HELD_FRACTION of the factor. A λ path
+    (f = q − μ1 for decreasing μ) therefore costs about one bordered factorisation of its last
+    support, O(k³). Indices whose pivot is below 10·k·eps of their diagonal (dependent on the
+    passive ones to working precision) are skipped too. A solve ends when no index is
+    infeasible; its KKT conditions are then checked on the dual values w = f − Qx computed from
+    Q's rows, with one step of iterative refinement if the free ones are not at round-off.
     """
 
-    def __init__(self, Q):
-        self.Q = Q
-        self.n = Q.n
-        self.chol = _Cholesky(Q, self.n)
-        self.x = np.zeros(self.n)
+    def __init__(self, Q, F, block_fn=None):
+        self.fac = _Factor(Q, F, block_fn)
+        self.held = np.zeros(0, dtype=bool)  # per position: held at zero
+        self.z = np.zeros(0)  # the solution on the positions
         self.n_iter = 0
 
-    def solve(self, q, *, max_iter=None):
-        """Solve for this q from the current state; return (x copy, scaled KKT violation)."""
-        N, chol, x = self.n, self.chol, self.x
-        batch = 4
-        stop = self.n_iter + (max(3 * N, 100) if max_iter is None else max_iter)
-        in_p = np.zeros(N, dtype=bool)
-        in_p[chol.P] = True
-        skipped = np.zeros(N, dtype=bool)
-        q_scale = float(np.abs(q).max(initial=0.0))
-        new = None  # the index that just entered
-        need_solve = chol.k > 0  # a warm start: x > 0 on P is feasible, but not optimal for this q
+    def start(self, indices):
+        """Put ``indices`` in the passive set before the first solve (a warm start)."""
+        self.fac.append(indices)
+        self.held = np.zeros(self.fac.k, dtype=bool)
+
+    def x(self):
+        """The last solution as an (N,) vector."""
+        out = np.zeros(self.fac.N)
+        out[self.fac.indices] = self.z
+        return out
+
+    @property
+    def support(self):
+        """(s,) indices with a positive coefficient, in position order."""
+        return self.fac.indices[self.z > 0]
+
+    def _drop_held(self, positions=None):
+        """Remove held positions (all of them by default) from the factor."""
+        stayed = self.fac.drop(np.flatnonzero(self.held) if positions is None else positions)
+        self.held = self.held[stayed]
+
+    def solve(self, c, *, max_iter=None):
+        """Solve for f = F c from the current state; return the scaled KKT violation (`_kkt`)."""
+        fac = self.fac
+        c = np.asarray(c, dtype=np.float64)
+        f = fac.F @ c
+        N = fac.N
+        skip = np.zeros(N, dtype=bool)
+        best, backup, restarts = np.inf, _BACKUP, 10
+        fac.keep_columns(np.flatnonzero(self.held))
+        stop = self.n_iter + (10 * N + 100 if max_iter is None else max_iter)
         while True:
-            # Inner loop: solve on P; step back toward feasibility while some coefficient is ≤ 0.
-            while need_solve and chol.k and self.n_iter < stop:
-                self.n_iter += 1
-                sol = chol.solve(q)
-                if new is not None and not sol[-1] > 0:  # Lawson & Hanson: reject the entering index
-                    chol.pop()
-                    in_p[new] = False
-                    skipped[new] = True
-                    new = None
-                    break
-                if new is not None:
-                    skipped[:] = False  # P grew: skipped candidates may qualify again
-                new = None
-                P = np.asarray(chol.P)
-                if float(sol.min()) > 0.0:
-                    x[P] = sol
-                    break
-                xp = x[P]
-                neg = np.flatnonzero(sol <= 0.0)
-                ratios = xp[neg] / (xp[neg] - sol[neg])
-                i = int(np.argmin(ratios))
-                xp = xp + float(ratios[i]) * (sol - xp)
-                xp[neg[i]] = 0.0
-                x[P] = np.maximum(xp, 0.0)
-                for pos in np.flatnonzero(xp <= 0.0)[::-1]:
-                    x[P[pos]] = 0.0
-                    in_p[P[pos]] = False
-                    chol.remove(int(pos))
-                skipped[:] = False
-            need_solve = False
-            # Outer loop: the most violated dual constraints enter. Lawson & Hanson add one; on a
-            # λ path dozens qualify at once, so up to `batch` of those with w_j ≥ ½ max w enter
-            # together (one solve instead of one per index); any whose coefficient comes out ≤ 0
-            # leave again at once, and a batch that gains nothing falls back to single entries.
-            Qx = chol.Qx(x)
-            scale = max(q_scale, float(np.abs(Qx).max(initial=0.0)))
-            cand = np.where(in_p | skipped, -np.inf, q - Qx)
-            j = int(np.argmax(cand))
-            if not cand[j] > _DUAL_RTOL * scale or self.n_iter >= stop:
+            self.n_iter += 1
+            k = fac.k
+            R = np.flatnonzero(self.held)
+            z, nu = fac.schur_solve(fac.V[:k] @ c, R)
+            Qz = fac.Qz(z)
+            w = f - Qz
+            scale = max(float(np.abs(f).max(initial=0.0)), float(np.abs(Qz).max(initial=0.0)))
+            tol = _DUAL_RTOL * scale
+            free = ~self.held
+            neg = np.flatnonzero(free & (z <= 0.0))
+            back = R[nu > tol]
+            out = np.flatnonzero((fac.pos < 0) & ~skip & (w > tol))
+            n_inf = len(neg) + len(back) + len(out)
+            if n_inf == 0 and k and np.abs(w[fac.indices[free]]).max(initial=0.0) > _ACCURACY_RTOL * scale:
+                # The free duals should vanish: refine once by the residual, refresh what the
+                # factor maintains, and look again.
+                dz, dnu = fac.schur_solve(fac.solve(np.where(free, w[fac.indices], 0.0)), R)
+                z, nu = z + dz, nu + dnu
+                Qz = fac.Qz(z)
+                w = f - Qz
+                fac.refresh()
+                neg = np.flatnonzero(free & (z <= 0.0))
+                back = R[nu > tol]
+                out = np.flatnonzero((fac.pos < 0) & ~skip & (w > tol))
+                n_inf = len(neg) + len(back) + len(out)
+            if n_inf == 0 or self.n_iter >= stop:
+                if n_inf == 0 and restarts and np.any(skip & (w > tol)):
+                    # Skipped indices still want to enter: give them another chance, without the
+                    # held positions (on which a skipped index may be all that depends).
+                    self._drop_held()
+                    skip[:] = False
+                    restarts -= 1
+                    continue
                 break
-            if batch > 1:
-                top = np.flatnonzero(cand >= 0.5 * cand[j])
-                top = top[np.argsort(-cand[top])][:batch]
+            if n_inf < best:
+                best, backup = n_inf, _BACKUP
+            elif backup > 0:
+                backup -= 1
+            else:  # Murty's rule: exchange only the infeasible index of largest number
+                j = max(int(v) for v in np.concatenate([fac.indices[neg], fac.indices[back], out]))
+                p = fac.pos[j]
+                neg, back, out = (np.array([p]) if p >= 0 and free[p] else neg[:0], np.array([p]) if p >= 0 and not free[p] else back[:0],
+                                  np.array([j]) if p < 0 else out[:0])
+            self.held[neg] = True
+            self.held[back] = False
+            # Held positions at the end of the factor (typically indices that just entered with a
+            # coefficient ≤ 0) are dropped for free; as in Lawson–Hanson they are skipped until
+            # the end of this solve, when any of them still wanting to enter is reconsidered.
+            n = len(self.held) - int(np.argmin(self.held[::-1])) if not self.held.all() else 0
+            if n < fac.k:
+                skip[fac.indices[n:]] = True
+                self._drop_held(np.arange(n, fac.k))
+            if len(out):
+                out = out[w[out] >= _ENTER_FRACTION * w[out].max()]
+                out = out[np.argsort(-w[out], kind="stable")[:_BATCH]]
+                ok = fac.append(out)
+                skip[out[~ok]] = True
+                self.held = np.concatenate([self.held, np.zeros(int(ok.sum()), dtype=bool)])
+            if self.held.sum() > max(16, _HELD_FRACTION * fac.k):
+                self._drop_held()
+        self.z = np.where(self.held, 0.0, z)
+        x = np.zeros(N)
+        x[fac.indices] = self.z
+        return _kkt(w, x, scale)
+
+    def refit(self, c, *, check=False):
+        """NNLS for f = F c restricted to the current support: (z on the positions, KKT violation or None).
+
+        From the unconstrained minimiser on the support, block principal pivoting over leaving and
+        re-entering support indices only (held positions stay at zero, nothing is appended, the
+        solver's state is unchanged). With ``check``, the KKT violation of the restricted problem
+        is computed from Q's rows (one (k, N) product) and refined once if above _ACCURACY_RTOL.
+        """
+        fac = self.fac
+        k = fac.k
+        c = np.asarray(c, dtype=np.float64)
+        base = fac.V[:k] @ c
+        f_P = fac.F[fac.indices] @ c
+        fixed = self.held | (self.z <= 0)
+        held = fixed.copy()
+        best, backup = np.inf, _BACKUP
+        for _ in range(10 * k + 100):
+            R = np.flatnonzero(held)
+            z, nu = fac.schur_solve(base, R)
+            # Q z on P is f_P − w_P with w = 0 on the free positions and ν on the held ones.
+            scale = max(float(np.abs(f_P).max(initial=0.0)), float(np.abs(f_P[R] - nu).max(initial=0.0)))
+            neg = np.flatnonzero(~held & (z <= 0.0))
+            back = R[(nu > _DUAL_RTOL * scale) & ~fixed[R]]
+            n_inf = len(neg) + len(back)
+            if n_inf == 0:
+                break
+            if n_inf < best:
+                best, backup = n_inf, _BACKUP
+            elif backup > 0:
+                backup -= 1
             else:
-                top = [j]
-            entered = []
-            for jj in top:
-                if chol.append(int(jj)):
-                    in_p[jj] = True
-                    entered.append(int(jj))
-                else:
-                    skipped[jj] = True
-            if not entered:
-                continue
-            if len(entered) == 1:
-                new = entered[0]
-            else:
-                new = None  # several entered: those that come out ≤ 0 are stepped out below
-                before = set(entered)
-            need_solve = True
-            if len(entered) > 1:
-                # Solve once; indices of the batch with a coefficient ≤ 0 leave with x = 0.
-                self.n_iter += 1
-                sol = chol.solve(q)
-                P = np.asarray(chol.P)
-                bad = [pos for pos in range(chol.k) if P[pos] in before and not sol[pos] > 0]
-                if len(bad) < len(entered):
-                    skipped[:] = False  # P grew: skipped candidates may qualify again
-                for pos in bad[::-1]:
-                    in_p[P[pos]] = False
-                    skipped[P[pos]] = True
-                    chol.remove(int(pos))
-                # Adapt: grow the batch while whole batches succeed, shrink it when some fail;
-                # a batch that gains nothing leaves one index at a time (plain Lawson–Hanson).
-                batch = min(_BATCH, 2 * batch) if not bad else (1 if len(bad) == len(entered) else max(1, len(entered) // 4))
-                need_solve = len(bad) < len(entered)
-        return x.copy(), _kkt(chol.Qx(x), q, x)
+                cand = np.concatenate([neg, back])
+                p = cand[np.argmax(fac.indices[cand])]
+                neg, back = (np.array([p]), neg[:0]) if not held[p] else (neg[:0], np.array([p]))
+            held[neg] = True
+            held[back] = False
+        if not check:
+            return z, None
+        on = ~fixed
+        for refine in (True, False):
+            w = f_P - fac.Qz(z)[fac.indices]
+            scale = max(float(np.abs(f_P[on]).max(initial=0.0)), float(np.abs((f_P - w)[on]).max(initial=0.0)))
+            if not (refine and np.abs(w[on & ~held]).max(initial=0.0) > _ACCURACY_RTOL * scale):
+                break
+            dz, _ = fac.schur_solve(fac.solve(np.where(~held, w, 0.0)), np.flatnonzero(held))
+            z = z + dz
+        return z, _kkt(w[on], z[on], scale)
 
 
-def _nnqp(Q, q, x0=None):
-    """One solve of min ½ xᵀQx − qᵀx, x ≥ 0 (see `_ActiveSet`), from x0's support if given; (x, kkt)."""
-    solver = _ActiveSet(Q)
-    if x0 is not None:
-        x0 = np.maximum(np.asarray(x0, dtype=np.float64), 0.0)
-        P = np.flatnonzero(x0 > 0)
-        dropped = solver.chol.factor(P)
-        solver.x[P] = x0[P]
-        solver.x[dropped] = 0.0
-    return solver.solve(q)
+def _nnls(Q, F, x0=None):
+    """min_{x ≥ 0} ½ xᵀQx − fᵀx for each column f of F (N, C), warm-started on the support of x0 (N, C).
+
+    Returns (x (N, C), largest scaled KKT violation).
+    """
+    F = np.asarray(F, dtype=np.float64).reshape(len(Q), -1)
+    out, kkt = np.zeros(F.shape), 0.0
+    for c in range(F.shape[1]):
+        solver = _ActiveSet(Q, F[:, c])
+        if x0 is not None:
+            solver.start(np.flatnonzero(x0[:, min(c, x0.shape[1] - 1)] > 0))
+        kkt = max(kkt, solver.solve([1.0]))
+        out[:, c] = solver.x()
+    return out, kkt
 
 
 def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
@@ -379,7 +512,7 @@ def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
 
     Minimises ½ xᵀ Q x − qᵀ x + λ Σ_k x_k subject to x ≥ 0, i.e. ½‖A x − y‖² + λ‖x‖₁ with
     Q = AᵀA and q = Aᵀy. With x ≥ 0 the ℓ1 term is linear, so this is non-negative least squares
-    with the linear term q − λ, solved by the Lawson–Hanson active-set method.
+    with the linear term q − λ, solved by the active-set method of `_ActiveSet`.
 
     Parameters
     ----------
@@ -387,7 +520,7 @@ def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
     q : (N,) array_like
     lam : float ≥ 0
     x0 : (N,) array_like, optional
-        Warm start (e.g. the solution at a larger λ).
+        Warm start (e.g. the solution at a larger λ): its support starts the passive set.
 
     Returns
     -------
@@ -402,37 +535,49 @@ def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
         raise ValueError(f"Q must be (N, N) and q (N,); got {Q.shape} and {q.shape}")
     if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(q))):
         raise ValueError("Q and q must be finite")
-    x, kkt = _nnqp(_DenseRows(Q), q - float(lam), x0)
-    return x, kkt
+    x, kkt = _nnls(0.5 * (Q + Q.T), (q - float(lam))[:, None], None if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 1))
+    return x[:, 0], kkt
+
+
+def _adjoint(transport, V):
+    """Tᵀ V for pixel values V (d,) or (d, m): (N,) or (N, m) float64, exact products of the float32 T.
+
+    T is converted to float64 `_ADJOINT_ROWS` rows at a time into one buffer that stays in cache,
+    so the conversion costs little beyond the product itself.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    V2 = V.reshape(len(V), -1)
+    T = transport.T
+    out = np.zeros((T.shape[1], V2.shape[1]))
+    buf = np.empty((_ADJOINT_ROWS, T.shape[1]))
+    for start in range(0, len(V2), _ADJOINT_ROWS):
+        block = buf[: min(_ADJOINT_ROWS, len(V2) - start)]
+        np.copyto(block, T[start : start + _ADJOINT_ROWS])
+        out += block.T @ V2[start : start + _ADJOINT_ROWS]
+    return out.reshape((T.shape[1],) + V.shape[1:])
 
 
 # ----------------------------------------------------------------------------------------------
 # Image-independent Gram data of a transport (cached per transport)
 # ----------------------------------------------------------------------------------------------
 class _Projected:
-    """Harmonic-projected Gram data of a set of pixels: Q = Tᵀ(I − P)T without forming it.
+    """Harmonic-projected Gram data of a set of pixels, Q = Tᵀ(I − P)T formed once.
 
     With H = T Y_Ω (harmonic images, DESIGN.md §2 step 4) and G = TᵀT on these pixels:
-    A = HᵀT = Y_Ωᵀ G (9 × N), M = HᵀH = A Y_Ω (9 × 9), Q = G − Aᵀ M⁻¹ A.
+    A = HᵀT = Y_Ωᵀ G (9, N), M = HᵀH = A Y_Ω (9, 9), Q = G − Aᵀ M⁻¹ A (N, N), all float64.
     """
 
-    def __init__(self, G_rows, Y_omega, A):
+    def __init__(self, G, Y_omega, A):
         self.Y_omega = Y_omega
         self.A = A
         self.M = A @ Y_omega
         self.Minv_A = np.linalg.solve(self.M, A)
-        self._G_rows = G_rows  # callable: idx -> G[idx, :]
-
-    def gram_rows(self):
-        """A fresh row cache of Q (one per solve sequence; rows are reused across a λ path)."""
-        return _GramRows(self.A.shape[1], lambda idx: self._G_rows(idx) - self.A[:, idx].T @ self.Minv_A)
+        Q = G - A.T @ self.Minv_A
+        self.Q = _readonly(0.5 * (Q + Q.T))
 
     def sh_fit(self, h, S, s):
         """SH coefficients c = M⁻¹(Hᵀv − A_S s) given h = Hᵀv (9,) or (9, C)."""
         return np.linalg.solve(self.M, h - self.A[:, S] @ s)
-
-    def diag(self, G_diag):
-        return np.maximum(G_diag - np.einsum("jk,jk->k", self.A, self.Minv_A), 0.0)
 
     def project(self, u):
         """q = Tᵀ(I − P)v from u = Tᵀv (N,) or (N, C): u − Aᵀ M⁻¹ Y_Ωᵀ u."""
@@ -458,7 +603,12 @@ def _fold_layout(transport, n_folds, block_fraction, seed):
 
 
 def _gram_data(transport, n_folds, block_fraction, seed):
-    """Cached per (transport, folds): Y_Ω, the full projected Gram data and each fold's."""
+    """Cached per (transport, folds): Y_Ω, the full projected Gram data and each fold's.
+
+    Fold f holds out the pixels of its tiles: G = G_train + G_held, with G_held = T_heldᵀT_held
+    from the held-out rows alone; its training problem `_Projected(G − G_held, ...)` is formed
+    once, and the held-out block needed for its error is G − Q_train − A_trainᵀ M_train⁻¹ A_train.
+    """
     entry = _CACHE.setdefault(transport, {})
     key = (n_folds, float(block_fraction), int(seed))
     if key in entry:
@@ -467,9 +617,8 @@ def _gram_data(transport, n_folds, block_fraction, seed):
     if base is None:
         Y_omega = real_sh(2, transport.omega) * transport.solid_angle[:, None]  # (N, 9): H = T Y_Ω
         G = transport.gram
-        full = _Projected(lambda idx: G[idx], Y_omega, Y_omega.T @ G)
-        diag_Q = full.diag(np.diag(G))
-        base = {"Y_omega": Y_omega, "full": full, "diag_Q": diag_Q}
+        full = _Projected(G, Y_omega, Y_omega.T @ G)
+        base = {"Y_omega": Y_omega, "full": full, "diag_Q": np.maximum(np.diag(full.Q), 0.0)}
         entry["base"] = base
     Y_omega, G = base["Y_omega"], transport.gram
     fold = _fold_layout(transport, n_folds, block_fraction, seed) if n_folds >= 2 else None
@@ -481,12 +630,22 @@ def _gram_data(transport, n_folds, block_fraction, seed):
             blk = transport.T[rows[start : start + 4096]].astype(np.float64)
             G_ho += blk.T @ blk
         A_ho = Y_omega.T @ G_ho
-        A_tr = base["full"].A - A_ho
-        tr = _Projected(lambda idx, G_ho=G_ho: G[idx] - G_ho[idx], Y_omega, A_tr)
-        folds.append({"G_ho": G_ho, "A_ho": A_ho, "M_ho": A_ho @ Y_omega, "train": tr, "n_pixels": len(rows)})
+        train = _Projected(G - G_ho, Y_omega, base["full"].A - A_ho)
+        del G_ho
+        folds.append({"A_ho": A_ho, "M_ho": A_ho @ Y_omega, "train": train, "n_pixels": len(rows)})
     data = {**base, "fold": fold, "folds": folds}
     entry[key] = data
     return data
+
+
+def _held_out_block(G, train):
+    """block_fn(rows, cols, Q_train[rows][:, cols]) -> G_held[rows][:, cols], from G_held = G − Q_train − A_trainᵀ M_train⁻¹ A_train."""
+    A_t, Minv_A_t = train.A.T.copy(), train.Minv_A.T.copy()  # (N, 9): gathers of rows are contiguous
+
+    def block(r, c, q_rc):
+        return G[np.ix_(r, c)] - q_rc - A_t[r] @ Minv_A_t[c].T
+
+    return block
 
 
 # ----------------------------------------------------------------------------------------------
@@ -510,6 +669,8 @@ def observability(transport):
 # ----------------------------------------------------------------------------------------------
 # The method
 # ----------------------------------------------------------------------------------------------
+
+
 class SparseMethod(Method):
     """Sparse directional sources + 9 SH, exact and scale-free: the recommended method.
 
@@ -591,10 +752,13 @@ class SparseMethod(Method):
        really sits on the grid stays there. After the last move kept, one global NNLS refit of
        all sources (warm-started) lets the far ones adapt to the new shadows.
 
-    Cost: the Gram data of the folds (K matrices N × N, float64: 40 MB at N = 1000) is computed
-    once per transport and cached with it (`basis_s`); a fit then costs K + 1 active-set paths
-    (`solve_s`), O(N k) per entering source, and the refinement at most ``max_traces`` shadow
-    traces (`refine_s`).
+    Cost: the image-independent Gram data (Q on all pixels and on each fold's training pixels,
+    K + 1 matrices N × N in float64: 48 MB at N = 1000) is computed once per transport and
+    cached with it (`basis_s`). A fit (`solve_s`) is then one pass over T for Tᵀb, the K folds'
+    warm-started λ paths (`_ActiveSet`; each about one bordered factorisation of its largest
+    support, O(k³)) and one solve on all pixels warm-started on the folds' supports at the chosen
+    λ; with ``lambda_ratio`` fixed, only the last. The refinement (`refine_s`) ray traces at most
+    ``max_traces`` shadow images.
 
     The rendered image is H c + Σ_k s_k T_k: sources of irradiance s_k at ω_k plus SH radiance c
     (`Lighting`), which transfers to other scenes as is.
@@ -625,9 +789,11 @@ class SparseMethod(Method):
         self.random_state = random_state
         self.lambda_ratio = lambda_ratio
 
+
     # -- the fit -----------------------------------------------------------------------------
     def _fit(self, transport, b):
         d, C = b.shape
+        N = transport.n_directions
         K = self.cv_folds if self.lambda_ratio is None else 0
         with self._timed("basis_s"):
             data = _gram_data(transport, K, self.block_fraction, self.random_state)
@@ -636,7 +802,7 @@ class SparseMethod(Method):
             y = b.mean(axis=1)  # luminance of the albedo-corrected channels
             # One pass over T: Tᵀb per channel and Tᵀ(y on fold f) per fold.
             V = np.concatenate([b] + ([y[:, None] * (fold[:, None] == np.arange(K))] if K else []), axis=1)
-            U = transport.adjoint(V)
+            U = _adjoint(transport, V)
             Utb, u_ho = U[:, :C], U[:, C:]
             u_y = Utb.mean(axis=1)
             q_y = full.project(u_y)
@@ -644,24 +810,30 @@ class SparseMethod(Method):
             # Path: ratio 1 stands for "no sources" (the SH fit alone), then 10^(−j/4), j = 1 … 16.
             ratios = 10.0 ** (-np.arange(0, _PER_DECADE * int(round(-np.log10(_LAMBDA_MIN_RATIO))) + 1) / _PER_DECADE)
             if self.lambda_ratio is None:
-                with _single_threaded_blas():
-                    path = self._cross_validate(data, y, u_y, u_ho, lam_max, ratios)
+                path, supports = self._cross_validate(transport, data, y, u_y, u_ho, lam_max, ratios)
                 j = self._choose(path)
-                ratio = float(ratios[j])
+                ratio, guess = float(ratios[j]), supports[j]
             else:
                 ratios, path = ratios[:0], []
                 ratio = float(self.lambda_ratio)
-                j = 1 if ratio < 1 else 0
+                j, guess = (1 if ratio < 1 else 0), ()
             self.cv_path_ = _readonly(np.column_stack([ratios[: len(path)], np.asarray(path).reshape(-1, 2)]))
-            # Final selection on all pixels, then the per-channel refit on the support.
+            # Final selection on all pixels, warm-started on the folds' supports at λ, then the
+            # per-channel refit on its support: F = [q_y, 1, q_1 … q_C].
+            solver = _ActiveSet(full.Q, np.column_stack([q_y, np.ones(N), full.project(Utb)]))
             kkt = 0.0
-            solver = _ActiveSet(full.gram_rows())
-            with _single_threaded_blas():
-                if j > 0 and lam_max > 0:
-                    _, kkt = solver.solve(q_y - d * lam_max * ratio)
-                S, s, kkt_refit = _refit_support(solver, full.project(Utb))
+            if j > 0 and lam_max > 0:
+                solver.start(guess)
+                kkt = solver.solve(np.concatenate([[1.0, -d * lam_max * ratio], np.zeros(C)]))
+            on = solver.z > 0
+            order = np.argsort(solver.fac.indices[on])
+            S = solver.fac.indices[on][order]
+            s = np.zeros((len(S), C))
+            for c in range(C):
+                z, kkt_c = solver.refit(np.eye(2 + C)[2 + c], check=True)
+                s[:, c] = np.maximum(z[on][order], 0.0)
+                kkt = max(kkt, kkt_c)
             self.support_ = S
-            kkt = max(kkt, kkt_refit)
             sh = full.sh_fit(Y_omega.T @ Utb, S, s).T  # (C, 9)
             obs = np.sqrt(data["diag_Q"])
             obs = obs / obs.max() if obs.max() > 0 else obs
@@ -673,7 +845,7 @@ class SparseMethod(Method):
         refined = []
         self.n_traces_ = 0
         if self.refine and len(S) and self.refine_sources and self.max_traces:
-            with self._timed("refine_s"), _single_threaded_blas():
+            with self._timed("refine_s"):
                 directions, s, sh, source_obs, refined, kkt_r = self._refine(transport, data, b, Utb, S, s)
             kkt = max(kkt, kkt_r)
         keep = np.any(s > 0, axis=1)
@@ -700,48 +872,64 @@ class SparseMethod(Method):
         }
         return Lighting(sh, directions, s, params=params)
 
-    def _cross_validate(self, data, y, u_y, u_ho, lam_max, ratios):
-        """Mean squared held-out error per pixel (and its standard error) along the λ path."""
-        Y_omega, fold = data["Y_omega"], data["fold"]
-        d = len(y)
-        folds = data["folds"]
+    def _cross_validate(self, transport, data, y, u_y, u_ho, lam_max, ratios):
+        """Cross-validated error along the λ path.
+
+        Each fold runs its own warm-started lasso path on its training pixels (`_ActiveSet` on the
+        fold's cached Q_train) and, at every λ, refits the luminance without the ℓ1 bias on the
+        support and scores it on the held-out pixels in Gram form:
+
+            ‖y_ho − H_ho c − T_ho z‖² = yᵀy − 2(cᵀh + zᵀu) + cᵀM_ho c + 2cᵀA_ho z + zᵀG_ho z
+
+        (h = H_hoᵀy_ho, u = T_hoᵀy_ho, G_ho on the support kept by the solver, O(k²)).
+
+        Returns
+        -------
+        path : list of (mean squared held-out error per pixel, its standard error) per λ
+        supports : list of (s,) int, the union of the folds' supports per λ (the final fit's warm start)
+        """
+        Y_omega, fold, G = data["Y_omega"], data["fold"], transport.gram
+        d, N = len(y), transport.n_directions
         states = []
-        for f, fd in enumerate(folds):
+        for f, fd in enumerate(data["folds"]):
+            if not fd["n_pixels"]:
+                continue
             tr = fd["train"]
             u_tr = u_y - u_ho[:, f]
             y_ho = y[fold == f]
             states.append({
-                "solver": _ActiveSet(tr.gram_rows()), "q": tr.project(u_tr), "h_tr": Y_omega.T @ u_tr,
-                "u_ho": u_ho[:, f], "h_ho": Y_omega.T @ u_ho[:, f], "yy": float(y_ho @ y_ho),
+                "fd": fd, "solver": _ActiveSet(tr.Q, np.column_stack([tr.project(u_tr), np.ones(N)]), _held_out_block(G, tr)),
+                "h_tr": Y_omega.T @ u_tr, "u_ho": u_ho[:, f], "h_ho": Y_omega.T @ u_ho[:, f], "yy": float(y_ho @ y_ho),
                 "d_tr": d - fd["n_pixels"],
             })
-        path, best, since_best = [], np.inf, 0
-        live = [(fd, st) for fd, st in zip(folds, states) if fd["n_pixels"]]
-        if len(live) < 2:
-            raise InputError(f"cross-validation needs pixels in at least 2 of the {len(folds)} folds; the image is too small for block_fraction={self.block_fraction}")
+        if len(states) < 2:
+            raise InputError(f"cross-validation needs pixels in at least 2 of the {len(data['folds'])} folds; the image is too small for block_fraction={self.block_fraction}")
+        path, supports, best, since_best = [], [], np.inf, 0
         for j, ratio in enumerate(ratios):
-            errs = []
-            for fd, st in live:
-                tr = fd["train"]
+            errs, union = [], []
+            for st in states:
+                fd, solver, tr = st["fd"], st["solver"], st["fd"]["train"]
                 if j > 0 and lam_max > 0:
-                    st["solver"].solve(st["q"] - st["d_tr"] * lam_max * ratio)
-                S, s, _ = _refit_support(st["solver"], st["q"][:, None])
-                s = s[:, 0]
-                c = tr.sh_fit(st["h_tr"], S, s)
-                # ‖y_ho − H_ho c − T_ho,S s‖² in Gram form on the held-out pixels.
-                A_S = fd["A_ho"][:, S]
-                err = (st["yy"] - 2.0 * (c @ st["h_ho"] + s @ st["u_ho"][S]) + c @ fd["M_ho"] @ c
-                       + 2.0 * c @ (A_S @ s) + s @ fd["G_ho"][np.ix_(S, S)] @ s)
+                    solver.solve([1.0, -st["d_tr"] * lam_max * ratio])
+                    union.append(solver.support)
+                    z, _ = solver.refit([1.0, 0.0])
+                else:
+                    z = np.zeros(solver.fac.k)
+                idx, k = solver.fac.indices, solver.fac.k
+                c = np.linalg.solve(tr.M, st["h_tr"] - tr.A[:, idx] @ z)
+                err = (st["yy"] - 2.0 * (c @ st["h_ho"] + z @ st["u_ho"][idx]) + c @ fd["M_ho"] @ c
+                       + 2.0 * c @ (fd["A_ho"][:, idx] @ z) + z @ (solver.fac.blk[:k, :k] @ z))
                 errs.append(max(err, 0.0) / fd["n_pixels"])
             errs = np.array(errs)
             path.append((float(np.mean(errs)), float(np.std(errs, ddof=1) / np.sqrt(len(errs)))))
+            supports.append(np.unique(np.concatenate(union)) if union else np.zeros(0, dtype=np.int64))
             if path[-1][0] < best:
                 best, since_best = path[-1][0], 0
             elif path[-1][0] > best:  # a plateau (same supports) is not evidence of overfitting
                 since_best += 1
                 if since_best >= _PATIENCE:
                     break
-        return path
+        return path, supports
 
     def _choose(self, path):
         err = np.array([p[0] for p in path])
@@ -782,7 +970,7 @@ class SparseMethod(Method):
                 gain = np.sum(np.maximum(tr, 0.0) ** 2, axis=1) / np.where(tt > 0, tt, np.inf)
                 return -gain, t
 
-            omega, image, n_traces = _pattern_search(start, objective, 0.5 * spacing, spacing / 32.0, budget)
+            omega, image, n_traces = _pattern_search(start, objective, 0.5 * spacing, _SEARCH_STOP * spacing, budget)
             budget -= n_traces
             self.n_traces_ += n_traces
             k_new = cols.add(omega, image)
@@ -796,12 +984,11 @@ class SparseMethod(Method):
             # Refit the sources near the light (within twice the merge radius, the new one
             # included, warm-started) with all others fixed, in exact Gram form.
             idx = np.flatnonzero((E_before.mean(axis=1) > 0) | (np.arange(len(cols)) == k_new))
-            Q, q = cols._problem(idx)
+            Q, q = cols.problem(idx)
             near = np.arccos(np.clip(cols.directions[idx] @ omega, -1.0, 1.0)) <= 2.0 * self.merge_radius * spacing
             near &= ~np.isin(idx, same)
             far = ~near & ~np.isin(idx, same)
-            E_loc, kkt_i = _refit(_DenseRows(Q[np.ix_(near, near)]), np.arange(int(near.sum())),
-                                  q[near] - Q[np.ix_(near, far)] @ E_try[idx[far]], x0=E_try[idx[near]])
+            E_loc, kkt_i = _nnls(Q[np.ix_(near, near)], q[near] - Q[np.ix_(near, far)] @ E_try[idx[far]], x0=E_try[idx[near]])
             kkt = max(kkt, kkt_i)
             E_after = E_try.copy()
             E_after[idx[near]] = E_loc
@@ -825,13 +1012,17 @@ class SparseMethod(Method):
         if any(r["accepted"] for r in refined):
             # The moves were kept on local refits; one global refit (warm-started) lets every
             # other source adapt to the new shadows. NNLS: it can only lower the residual.
-            E_act, kkt_g, _ = cols.refit(active, x0=E[active])
+            Q, q = cols.problem(active)
+            E_act, kkt_g = _nnls(Q, q, x0=E[active])
             kkt = max(kkt, kkt_g)
             E[:] = 0.0
             E[active] = E_act
             active = np.flatnonzero(E.mean(axis=1) > 0)
-        sh = cols.sh(active, E[active]).T
-        obs = np.sqrt(cols.residual_norm2(active)) / max(float(np.sqrt(data["diag_Q"]).max()), 1e-300)
+        BtB, HtB, _ = cols.gram(active)
+        sh = np.linalg.solve(cols.full.M, cols.Y_omega.T @ Utb - HtB @ E[active]).T
+        # ‖(I − P) B_k‖² per source, over the largest on the grid (`observability`).
+        res2 = np.maximum(np.diag(BtB) - np.einsum("jk,jk->k", HtB, np.linalg.solve(cols.full.M, HtB)), 0.0)
+        obs = np.sqrt(res2) / max(float(np.sqrt(data["diag_Q"]).max()), 1e-300)
         return cols.directions[active], E[active], sh, obs, refined, kkt
 
 
@@ -845,7 +1036,7 @@ class _Columns:
         self.b = b
         self.Utb = Utb  # Tᵀb (N, C)
         self.directions = transport.omega[S].copy()
-        self.grid = [int(k) for k in S]  # grid index, or −1 for a traced column
+        self.grid = np.asarray(S, dtype=np.int64)  # grid index of each column, or −1 for a traced one
         self.traced = {}  # column -> (image (d,), Tᵀ image (N,))
 
     def __len__(self):
@@ -853,17 +1044,16 @@ class _Columns:
 
     def add(self, omega, image):
         k = len(self.grid)
-        self.grid.append(-1)
+        self.grid = np.append(self.grid, -1)
         self.directions = np.vstack([self.directions, omega])
-        self.traced[k] = (image, self.transport.adjoint(image))
+        self.traced[k] = (image, _adjoint(self.transport, image))
         return k
 
     def render_all(self, E):
         """Σ_k B_k E_k over all columns (E (len, C)), with one product over the grid: (d, C) float64."""
+        on = self.grid >= 0
         W = np.zeros((self.transport.n_directions, E.shape[1]), dtype=np.float32)
-        grid = np.asarray(self.grid)
-        on = grid >= 0
-        np.add.at(W, grid[on], E[on].astype(np.float32))
+        np.add.at(W, self.grid[on], E[on].astype(np.float32))
         out = (self.transport.T @ W).astype(np.float64)
         for k in np.flatnonzero(~on):
             out += np.outer(self.traced[k][0], E[k])
@@ -872,118 +1062,46 @@ class _Columns:
     def render(self, idx, E):
         """Σ_k B_k E_k over the columns idx: (d, C) float64."""
         idx = np.asarray(idx, dtype=int)
-        grid = np.asarray(self.grid)[idx]
+        grid = self.grid[idx]
         on = grid >= 0
         out = (self.transport.T[:, grid[on]] @ E[on].astype(np.float32)).astype(np.float64)
         for k, e in zip(idx[~on], E[~on]):
             out += np.outer(self.traced[k][0], e)
         return out
 
-    def _cross(self, idx):
-        """Tᵀ B for the columns idx: (N, k)."""
-        G = self.transport.gram
-        return np.column_stack([G[:, self.grid[k]] if self.grid[k] >= 0 else self.traced[k][1] for k in idx])
-
-    def _gram(self, idx):
-        """BᵀB, HᵀB and Bᵀb for the columns idx, exact."""
-        TtB = self._cross(idx)
+    def gram(self, idx):
+        """BᵀB (k, k), HᵀB (9, k) and Bᵀb (k, C) for the columns idx, exact (grid parts from TᵀT)."""
+        idx = np.asarray(idx, dtype=int)
+        g = self.grid[idx]
+        on = g >= 0
+        TtB = np.empty((self.transport.n_directions, len(idx)))  # Tᵀ B
+        TtB[:, on] = self.transport.gram[g[on]].T  # TᵀT is symmetric: rows are columns
+        off = np.flatnonzero(~on)
+        for n in off:
+            TtB[:, n] = self.traced[idx[n]][1]
         BtB = np.empty((len(idx), len(idx)))
-        for n, k in enumerate(idx):
-            if self.grid[k] >= 0:
-                BtB[n] = TtB[self.grid[k]]
-            else:
-                img = self.traced[k][0]
-                BtB[n] = [img @ self.traced[m][0] if self.grid[m] < 0 else self.traced[k][1][self.grid[m]] for m in idx]
+        BtB[on] = TtB[g[on]]
+        for n in off:
+            img = self.traced[idx[n]][0]
+            BtB[n, on] = self.traced[idx[n]][1][g[on]]
+            BtB[n, off] = [img @ self.traced[idx[m]][0] for m in off]
         BtB = 0.5 * (BtB + BtB.T)
-        HtB = self.Y_omega.T @ TtB
-        Btb = np.vstack([self.Utb[self.grid[k]] if self.grid[k] >= 0 else self.traced[k][0] @ self.b for k in idx])
-        return BtB, HtB, Btb
+        Btb = np.empty((len(idx), self.b.shape[1]))
+        Btb[on] = self.Utb[g[on]]
+        for n in off:
+            Btb[n] = self.traced[idx[n]][0] @ self.b
+        return BtB, self.Y_omega.T @ TtB, Btb
 
-    def _problem(self, idx):
-        """Q = Bᵀ(I − P)B and q = Bᵀ(I − P)b for the columns idx (exact Gram form)."""
-        BtB, HtB, Btb = self._gram(idx)
+    def problem(self, idx):
+        """Q = Bᵀ(I − P)B (k, k) and q = Bᵀ(I − P)b (k, C) for the columns idx (exact Gram form)."""
+        BtB, HtB, Btb = self.gram(idx)
         Mi_HtB = np.linalg.solve(self.full.M, HtB)
         return BtB - HtB.T @ Mi_HtB, Btb - Mi_HtB.T @ (self.Y_omega.T @ self.Utb)
 
-    def refit(self, idx, x0=None):
-        """Per-channel NNLS with free SH on the columns idx: irradiance (k, C), KKT violation, objective."""
-        Q, q = self._problem(idx)
-        E, kkt = _refit(_DenseRows(Q), np.arange(len(idx)), q, x0=x0)
-        return E, kkt, _objective(Q, q, E)
-
-    def objective(self, idx, E):
-        """Σ_c ½ e_cᵀ Q e_c − q_cᵀ e_c = ½ Σ_c ‖(I − P)(b_c − B e_c)‖² − const."""
-        if not len(idx):
-            return 0.0
-        return _objective(*self._problem(idx), E)
-
-    def sh(self, idx, E):
-        _, HtB, _ = self._gram(idx) if len(idx) else (None, np.zeros((9, 0)), None)
-        return np.linalg.solve(self.full.M, self.Y_omega.T @ self.Utb - HtB @ E)
-
-    def residual_norm2(self, idx):
-        """‖(I − P) B_k‖² per column."""
-        if not len(idx):
-            return np.zeros(0)
-        BtB, HtB, _ = self._gram(idx)
-        return np.maximum(np.diag(BtB) - np.einsum("jk,jk->k", HtB, np.linalg.solve(self.full.M, HtB)), 0.0)
-
-
-def _single_threaded_blas():
-    """Limit BLAS to one thread for the active-set loops.
-
-    Their operations are small (k × k triangular solves, k × N products): a second BLAS thread
-    gains little on an idle machine, and on a loaded one its spin-waiting made the fit ~10×
-    slower (measured on 2 cores, load ≈ 5). Large products (Tᵀb) run outside this limit.
-    """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-        from contextlib import nullcontext
-
-        return nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
-
 
 def _objective(Q, q, E):
+    """Σ_c ½ e_cᵀ Q e_c − q_cᵀ e_c = ½ Σ_c ‖(I − P)(b_c − B e_c)‖² − const."""
     return float(0.5 * np.einsum("kc,kc->", E, Q @ E) - np.einsum("kc,kc->", q, E))
-
-
-def _refit_support(solver, q):
-    """The NNLS refit (per column of q, (N, C)) on the support of an `_ActiveSet`'s solution.
-
-    Reuses the solver's Cholesky factor of Q[S, S]: the unconstrained minimiser on S is the
-    answer whenever it is positive (the usual case); otherwise NNLS on S. Returns
-    (S sorted, s (|S|, C) in that order, KKT violation of the restricted problem).
-    """
-    P = np.asarray(solver.chol.P, dtype=int)
-    C = q.shape[1]
-    if len(P) == 0:
-        return P, np.zeros((0, C)), 0.0
-    sol = np.column_stack([solver.chol.solve(q[:, c]) for c in range(C)])
-    order = np.argsort(P)
-    if float(sol.min()) > 0.0:
-        return P[order], sol[order], 0.0
-    S = P[order]
-    s, kkt = _refit(solver.Q, S, q, x0=np.maximum(sol[order], 0.0))
-    return S, s, kkt
-
-
-def _refit(Qrows, S, q, x0=None):
-    """NNLS per channel on the support S: argmin_{s ≥ 0} ½ sᵀ Q_SS s − q_Sᵀ s; (|S|, C), max KKT."""
-    S = np.asarray(S, dtype=int)
-    C = q.shape[1]
-    if len(S) == 0:
-        return np.zeros((0, C)), 0.0
-    QSS = Qrows.rows(S)[:, S]
-    QSS = _DenseRows(0.5 * (QSS + QSS.T))
-    out = np.zeros((len(S), C))
-    kkt = 0.0
-    for c in range(C):
-        start = None if x0 is None else x0[:, min(c, x0.shape[1] - 1)]
-        out[:, c], k = _nnqp(QSS, q[S, c], start)
-        kkt = max(kkt, k)
-    return out, kkt
 
 
 def _pattern_search(start, objective, h0, h_min, budget):
@@ -1026,7 +1144,7 @@ def _pattern_search(start, objective, h0, h_min, budget):
         if improved:
             centre, f_c, img_c = cand_p[n], float(cand_f[n]), cand_img[n]
         if not (improved and n < 6):  # stay at this radius only after a move to the ring
-            h *= 0.5
+            h *= _SEARCH_SHRINK
     return dirs(centre[None])[0], img_c.astype(np.float64), used
 
 
