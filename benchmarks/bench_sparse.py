@@ -207,7 +207,8 @@ def best_of(factory, transport, image, repeats=3):
 def print_timings(transports, timing_images, load_before):
     print(f"\n## Timings against issue #8, N = {FIT[0]}, 128², {FIT[1]} sub-pixels (best of 3 after a warm-up; seconds)\n")
     print("fit = solve_s: everything that depends on the image (Tᵀb, the folds' λ paths, final selection, refit, SH);")
-    print("basis_s, the image-independent Gram data cached on the transport, is excluded and printed once per scene.")
+    print("basis_s, the method's image-independent Gram data cached per transport (its harmonic projection and the")
+    print("folds' pieces; TᵀT itself is cached on the transport), is excluded and printed once per scene.")
     print("refine = refine_s: the off-grid refinement with its ray tracing. Targets: fit < 0.05 s, fit + refine < 2 s.\n")
     print(f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} {'λ/λmax':>8} {'fixed-λ fit':>11}")
     verdict = {"fit": [], "total": []}
@@ -218,6 +219,7 @@ def print_timings(transports, timing_images, load_before):
             if scene != name:
                 continue
             if basis is None:
+                tr.gram  # TᵀT: cached on the transport for every method, not part of basis_s
                 forget_gram_data(tr)
                 basis = SparseMethod(refine=False).fit(tr, img).timings["basis_s"]
                 print(f"{name:<13} {'(basis_s, once)':<20} {basis:7.3f}")
@@ -236,7 +238,7 @@ def print_timings(transports, timing_images, load_before):
 
 
 def forget_gram_data(transport):
-    """Forget the method's Gram data cached for ``transport``, so that the next fit measures basis_s (TᵀT itself stays cached)."""
+    """Forget the method's Gram data cached for ``transport``, so that the next fit measures basis_s."""
     from sparselight.methods import sparse
 
     sparse._CACHE.pop(transport, None)
