@@ -25,7 +25,8 @@ from numbers import Integral, Real
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
-from scipy.linalg.lapack import dtrtri
+from scipy.linalg.blas import dtrmm
+from scipy.linalg.lapack import dgesv, dpotrf, dtrtri
 
 from ..errors import InputError
 from ..lighting import Lighting
@@ -142,17 +143,18 @@ class _Factor:
         if b == 0:
             return np.zeros(0, dtype=bool)
         RB = self.Q[B] if rows is None else rows  # (b, N)
-        L = self.Ui[:k, :k].T @ RB[:, self.idx[:k]].T  # (k, b)
-        S = RB[:, B] - L.T @ L
-        ok, Lc = _pivots(0.5 * (S + S.T), RB[np.arange(b), B], k)  # S = U₂₂ᵀU₂₂, U₂₂ = Lcᵀ
+        RBP, QBB = RB[:, self.idx[:k]], RB[:, B]  # Q[B, P] (b, k), Q[B, B] (b, b)
+        L = self.tri(RBP.T, transpose=True)  # (k, b)
+        S = QBB - L.T @ L
+        ok, U22 = _pivots(0.5 * (S + S.T), QBB.diagonal(), k)  # S = U₂₂ᵀU₂₂
         if not ok.all():
-            B, RB, L = B[ok], RB[ok], L[:, ok]
+            B, RB, L, RBP, QBB = B[ok], RB[ok], L[:, ok], RBP[ok], QBB[np.ix_(ok, ok)]
             blk = None if blk is None else blk[ok][:, np.concatenate([np.ones(k, dtype=bool), ok])]
             b = len(B)
             if b == 0:
                 return ok
-        Ui22, _ = dtrtri(Lc.T, lower=0)  # U₂₂⁻¹ (Lcᵀ is Fortran-ordered: no copy)
-        Y = -(self.Ui[:k, :k] @ (L @ Ui22))  # (k, b)
+        Ui22, _ = dtrtri(U22, lower=0)  # U₂₂⁻¹
+        Y = self.tri(L @ Ui22, alpha=-1.0)  # (k, b)
         n = k + b
         self.Ui[:k, k:n] = Y
         self.Ui[k:n, k:n] = Ui22
@@ -171,7 +173,7 @@ class _Factor:
             self.X[:k, :nx] += Y @ YR
             self.X[k:n, :nx] = Ui22 @ YR
         if self.blk is not None:
-            new = self.block_fn(B, self.idx[:n], RB[:, self.idx[:n]]) if blk is None else blk  # (b, n)
+            new = self.block_fn(B, self.idx[:n], np.hstack([RBP, QBB])) if blk is None else blk  # (b, n)
             self.blk[k:n, :n] = new
             self.blk[:k, k:n] = new[:, :k].T
         self.k = n
@@ -209,6 +211,15 @@ class _Factor:
         stayed[tail] = self.append(B, rows=rows, blk=blk)
         return stayed
 
+    def tri(self, B, *, alpha=1.0, transpose=False):
+        """alpha · U⁻¹ B, or alpha · U⁻ᵀ B with ``transpose``, for B (k, b): (k, b), by BLAS dtrmm.
+
+        dtrmm reads only the triangle, half of what a general product reads. Ui is C-ordered, so
+        its Fortran view Ui.T holds U⁻ᵀ (lower triangular) with leading dimension N; dtrmm uses its
+        leading k × k block in place.
+        """
+        return dtrmm(alpha, self.Ui.T, B, lower=1, trans_a=0 if transpose else 1)
+
     def solve(self, r):
         """Q[P, P]⁻¹ r for r (k,) or (k, m) on the positions: two products with U⁻¹."""
         Uik = self.Ui[: self.k, : self.k]
@@ -226,7 +237,9 @@ class _Factor:
             return base.copy(), np.zeros(0)
         cols = self._xcols(R)  # first: it may reallocate X
         XR = self.X[: self.k, cols]
-        nu = np.linalg.solve(XR[R], base[R])
+        *_, nu, info = dgesv(XR[R], base[R])  # LAPACK directly: np.linalg.solve's wrapping costs more than the solve
+        if info:
+            raise np.linalg.LinAlgError("singular Schur complement of the held positions")
         z = base - XR @ nu
         z[R] = 0.0
         return z, nu
@@ -242,14 +255,14 @@ class _Factor:
                 X = np.zeros((self.N, max(2 * self.X.shape[1], nx + len(missing))))
                 X[:k, :nx] = self.X[:k, :nx]
                 self.X = X
-            self.X[:k, nx : nx + len(missing)] = self.Ui[:k, :k] @ self.Ui[missing, :k].T
+            self.X[:k, nx : nx + len(missing)] = self.tri(self.Ui[missing, :k].T)
             col[missing] = nx + np.arange(len(missing))
             self.xpos = np.concatenate([self.xpos, missing])
         return col[R]
 
-    def keep_columns(self, R):
-        """Drop the cached Schur columns of positions not in R (they cost O(k b) per append)."""
-        keep = np.isin(self.xpos, R)
+    def keep_columns(self, mask):
+        """Drop the cached Schur columns of positions p with mask[p] False (they cost O(k b) per append)."""
+        keep = mask[self.xpos]
         if not keep.all():
             nx = int(keep.sum())
             self.X[: self.k, :nx] = self.X[: self.k, np.flatnonzero(keep)]
@@ -273,16 +286,13 @@ def _pivots(S, qbb, k):
     """Which of a block's indices enter a factor of order k, and the Cholesky factor of S on those.
 
     Greedy in order on the Schur complement S (b, b): index j enters if its pivot keeps a fraction
-    above _PIVOT_FACTOR·(k + 1 + entered)·eps of its diagonal qbb[j]. Returns (mask (b,), lower
-    factor of S[mask, mask]).
+    above _PIVOT_FACTOR·(k + 1 + entered)·eps of its diagonal qbb[j]. Returns (mask (b,), upper
+    factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
     """
     b = len(qbb)
-    try:
-        Lc = np.linalg.cholesky(S)
-        if np.all(qbb > 0) and np.all(np.diag(Lc) ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
-            return np.ones(b, dtype=bool), Lc
-    except np.linalg.LinAlgError:
-        pass
+    U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: the whole block at once, usually
+    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
+        return np.ones(b, dtype=bool), U
     ok = np.zeros(b, dtype=bool)
     acc, Lc = [], np.zeros((0, 0))
     for j in range(b):
@@ -295,7 +305,7 @@ def _pivots(S, qbb, k):
             Lc = grown
             acc.append(j)
             ok[j] = True
-    return ok, Lc
+    return ok, np.asfortranarray(Lc.T)
 
 
 def _kkt(w, x, scale):
@@ -371,10 +381,11 @@ class _ActiveSet:
         fac = self.fac
         c = np.asarray(c, dtype=np.float64)
         f = fac.F @ c
+        f_max = float(np.abs(f).max(initial=0.0))
         N = fac.N
         skip = np.zeros(N, dtype=bool)
         best, backup, restarts = np.inf, _BACKUP, 10
-        fac.keep_columns(np.flatnonzero(self.held))
+        fac.keep_columns(self.held)
         stop = self.n_iter + (10 * N + 100 if max_iter is None else max_iter)
         while True:
             self.n_iter += 1
@@ -383,7 +394,7 @@ class _ActiveSet:
             z, nu = fac.schur_solve(fac.V[:k] @ c, R)
             Qz = fac.Qz(z)
             w = f - Qz
-            scale = max(float(np.abs(f).max(initial=0.0)), float(np.abs(Qz).max(initial=0.0)))
+            scale = max(f_max, float(np.abs(Qz).max(initial=0.0)))
             tol = _DUAL_RTOL * scale
             free = ~self.held
             neg = np.flatnonzero(free & (z <= 0.0))
@@ -643,7 +654,7 @@ def _held_out_block(G, train):
     A_t, Minv_A_t = train.A.T.copy(), train.Minv_A.T.copy()  # (N, 9): gathers of rows are contiguous
 
     def block(r, c, q_rc):
-        return G[np.ix_(r, c)] - q_rc - A_t[r] @ Minv_A_t[c].T
+        return G[r][:, c] - q_rc - A_t[r] @ Minv_A_t[c].T
 
     return block
 
@@ -1111,7 +1122,8 @@ def _pattern_search(start, objective, h0, h_min, budget):
     Each round evaluates a hexagon of radius h around the centre in one batch, fits a quadratic
     to the 7 values and tries its minimum when it lies within 1.5 h; the best point becomes the
     centre. h halves unless the best point is on the ring (the minimum may lie further out).
-    Stops when h < h_min or the trace budget cannot pay for another round.
+    Stops when h < h_min or the trace budget cannot pay for another round. The start is traced in
+    one batch with the first hexagon (each `Transport.source_images` call has a set-up cost).
 
     Returns (ω, its image (d,), traces used).
     """
@@ -1124,12 +1136,15 @@ def _pattern_search(start, objective, h0, h_min, budget):
         return w / np.linalg.norm(w, axis=1, keepdims=True)
 
     hexagon = np.column_stack([np.cos(np.arange(6) * np.pi / 3), np.sin(np.arange(6) * np.pi / 3)])
-    f, imgs = objective(dirs(np.zeros((1, 2))))
-    centre, f_c, img_c = np.zeros(2), float(f[0]), imgs[:, 0]
-    used, h = 1, float(h0)
+    centre, h = np.zeros(2), float(h0)
+    first_ring = h >= h_min and 1 + 7 <= budget  # the loop below runs at least once
+    f, imgs = objective(dirs(np.vstack([centre, h * hexagon] if first_ring else [centre])))
+    f_c, img_c, used = float(f[0]), imgs[:, 0], 1
+    ring = (f[1:], imgs[:, 1:]) if first_ring else None
     while h >= h_min and used + 7 <= budget:
         pts = centre + h * hexagon
-        f, imgs = objective(dirs(pts))
+        f, imgs = objective(dirs(pts)) if ring is None else ring
+        ring = None
         used += 6
         cand_p, cand_f, cand_img = list(pts), list(f), list(imgs.T)
         q = _quadratic_min(np.vstack([centre, pts]) - centre, np.concatenate([[f_c], f]))
