@@ -1,8 +1,8 @@
 """The paper's experiments (`sparselight experiment paper`): a quick run must produce a complete report.
 
-Each quick run takes 30–40 s on two idle cores (fresh Mitsuba renders, ~70 method fits; about
-twice that when the cores are shared), under the one-minute line for ``@pytest.mark.slow``; the
-helpers below them are checked in milliseconds.
+A quick run with Mitsuba takes 60–110 s on two shared cores (fresh Mitsuba renders, ~70 method
+fits, four short fits of the differentiable-rendering peer); without Mitsuba about 30 s. The
+helpers below them are checked in milliseconds, the peer itself on a tiny scene in seconds.
 """
 
 import json
@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from sparselight.experiments import paper
-from sparselight.experiments.paper import run_paper_experiments
+from sparselight.experiments import paper, peer
+from sparselight.experiments.paper import PEER_LABELS, run_paper_experiments
 from sparselight.methods import COMPARISON
 
 QUICK_PROBES = ("interior", "pedestrian_overpass")
@@ -65,15 +65,32 @@ def _check_report(out, results):
                     assert cell["status"] == "ok" or cell["status"].startswith(("unavailable", "skipped", "failed")), cell
                 assert cells[probe]["paper"]["status"] == "ok" and cells[probe]["SH"]["status"] == "ok"
                 assert cells[probe]["paper"]["rms255"] >= 0 and cells[probe]["paper"]["rel_l2"] >= 0
+    pairs = {"teacup->table-chairs", "table-chairs->teacup"}
     for variant in ("renderer", "in_model"):
-        assert set(doc["tables"]["table3"][variant]) == {"teacup->table-chairs", "table-chairs->teacup"}
+        assert set(doc["tables"]["table3"][variant]) == pairs
+    # transfer under every probe: every method, both directions; Table 3 is its kitchen column
+    every = doc["tables"]["transfer_all_probes"]
+    assert sorted(every["renderer"]) == sorted(QUICK_PROBES)
+    for probe in QUICK_PROBES:
+        assert set(every["renderer"][probe]) == pairs
+        for k in pairs:
+            for label in ("SH", "paper"):
+                assert every["renderer"][probe][k][label]["rms255"] >= 0
+    assert every["renderer"]["interior"] == doc["tables"]["table3"]["renderer"]
+    for label in ("SH", "paper", "sparse"):
+        assert every["mean"][label]["cases"] == 2 * len(QUICK_PROBES) and every["mean"][label]["mean_rms255"] > 0
+    for what, target in (("transfer", 0.8), ("recovery", 1.0)):
+        r = doc["sparse_vs_paper"][what]
+        assert r["cases"] == 2 * len(QUICK_PROBES) and r["target"] == target
+        assert math.isclose(r["ratio"], r["mean_a"] / r["mean_b"]) and r["holds"] == (r["ratio"] <= target)
     # in the model, the paper's method is far better than SH (cast shadows matter)
     t1 = doc["tables"]["table1"]["in_model"]["interior"]
     assert t1["paper"]["rms255"] < 0.5 * t1["SH"]["rms255"]
     assert len(doc["fig13"]["in_model"]["rms255"]) == len(doc["fig13"]["ks"])
 
     md = (out / "report.md").read_text()
-    for heading in ("Table 1", "Table 2", "Table 3", "in-model", "Fig. 1", "Fig. 2", "Fig. 4", "Fig. 12", "Fig. 13", "grace"):
+    for heading in ("Table 1", "Table 2", "Table 3", "in-model", "Fig. 1", "Fig. 2", "Fig. 4", "Fig. 12", "Fig. 13", "grace",
+                    "Transfer under every probe", "Mean transfer RMS sparse / paper", "Mean recovery RMS sparse / paper", "The modern peer"):
         assert heading in md, heading
     for name in FIGURES:
         assert f"({name})" in md, f"report.md does not show {name}"
@@ -99,6 +116,23 @@ def test_quick_run_with_mitsuba(tmp_path, cache_dir):
     assert all(v is not None and v >= 0 for per in doc["truth"]["noise_rms255"].values() for v in per.values())
     assert any(line.startswith("[paper] table 1") for line in lines)
     assert results["wall_s"] < 180
+    # the modern peer (issue #5), where this Mitsuba can differentiate
+    if doc["peer"]["status"] != "available":
+        pytest.skip(f"no automatic-differentiation variant of Mitsuba: {doc['peer']['reason']}")
+    assert all(label in md for label in PEER_LABELS)
+    for table in ("table1", "table2"):
+        for probe in QUICK_PROBES:
+            budget, converged = (doc["tables"][table]["renderer"][probe][label] for label in PEER_LABELS)
+            for cell in (budget, converged):
+                assert cell["status"] == "ok", cell
+                assert 0 <= cell["rms255"] < 255 and cell["fit_s"] > 0 and cell["iterations"] >= 1
+            assert budget["iterations"] <= converged["iterations"] <= doc["peer"]["params"]["max_iter"]
+            assert budget["stop"].startswith(("budget", "converged", "iteration cap"))
+            assert all(doc["tables"][table]["in_model"][probe][label]["status"].startswith("not applicable") for label in PEER_LABELS)
+    for probe in QUICK_PROBES:
+        for cells in doc["tables"]["transfer_all_probes"]["renderer"][probe].values():
+            assert all(cells[label]["status"] == "ok" and cells[label]["rms255"] >= 0 for label in PEER_LABELS)
+    assert any(line.startswith("[paper]   Mitsuba AD") for line in lines)  # progress while it runs
 
 
 def test_quick_run_without_mitsuba_uses_labelled_fallback(tmp_path, cache_dir, monkeypatch):
@@ -108,6 +142,9 @@ def test_quick_run_without_mitsuba_uses_labelled_fallback(tmp_path, cache_dir, m
     assert doc["truth"]["mitsuba_variant"] is None
     assert doc["truth"]["renderer"].startswith("FALLBACK") and "FALLBACK" in md
     assert "N=1200" in doc["truth"]["renderer"]  # 4 × the fitting directions
+    assert doc["peer"]["status"] == "unavailable" and "Mitsuba" in doc["peer"]["reason"]
+    assert all(doc["tables"]["table1"]["renderer"][p][label]["status"] == "unavailable" for p in QUICK_PROBES for label in PEER_LABELS)
+    assert "UNAVAILABLE" in md
 
 
 def test_paper_numbers_cover_the_comparison():
@@ -181,3 +218,45 @@ def test_nonneg_ridge_matches_nnls_on_the_augmented_system(rng):
         obj = lambda v: np.sum((A @ v - y) ** 2) + lam * np.sum(v ** 2)  # noqa: E731
         assert obj(x) <= obj(ref) * (1 + 1e-9) + 1e-12
         np.testing.assert_allclose(x, ref, atol=1e-6 * max(1.0, np.abs(ref).max()))
+
+
+def test_mean_and_ratio_helpers():
+    a = [{"rms255": 2.0}, {"rms255": 4.0}, {"status": "failed: x"}]
+    b = [{"rms255": 5.0}, {"rms255": 5.0}, {"rms255": 9.0}]
+    assert paper._mean_rms(a) == {"mean_rms255": 3.0, "cases": 2}
+    r = paper._ratio(a, b, 0.8)  # only the cases where both have an RMS
+    assert r["cases"] == 2 and math.isclose(r["ratio"], 0.6) and r["holds"] is True
+    assert paper._ratio([], b, 1.0)["ratio"] is None
+
+
+@pytest.mark.mitsuba
+def test_peer_fits_a_nonnegative_upper_hemisphere_map():
+    pytest.importorskip("mitsuba")
+    if peer.peer_status()[0] is None:
+        pytest.skip(peer.peer_status()[1])
+    from sparselight.reference import envmap_to_mitsuba, render_mitsuba
+    from sparselight.scene import builtin_scene
+    from sparselight.transport import build_transport
+
+    scene = builtin_scene("teacup", 24, 24)
+    tr = build_transport(scene, 60, 1, cache=False)
+    env = np.full((8, 16, 3), 0.2, dtype=np.float32)
+    env[2, 5] = 40.0  # a small bright light above the horizon
+    # a map in Mitsuba's layout renders exactly as our map it came from
+    rendered = render_mitsuba(scene, envmap=env, spp=16, seed=3, sampler="independent")
+    np.testing.assert_allclose(render_mitsuba(scene, envmap_bitmap=envmap_to_mitsuba(env, 2), spp=16, seed=3, sampler="independent"),
+                               rendered, rtol=1e-5, atol=1e-7)
+    b = tr.from_image(render_mitsuba(scene, envmap=env, spp=64, sampler="independent").mean(axis=2))
+    lines = []
+    res = peer.fit_envmap(scene, tr.pixel_index, b, budget_s=0.0, max_iter=60, log=lines.append, log_every=20)
+    assert res.budget.iterations == 1 and res.budget.stop == "budget"
+    assert res.converged.iterations == 60 and res.converged.stop == "iteration cap" and len(res.losses) == 60
+    assert res.converged.wall_s >= res.budget.wall_s > 0 and len(lines) == 3
+    for state in (res.budget, res.converged):
+        m = state.bitmap
+        assert m.shape == (peer.ENVMAP_ROWS, peer.ENVMAP_WIDTH) and np.all(np.isfinite(m)) and np.all(m >= 0)
+        assert not np.any(m[peer.ENVMAP_ROWS // 2 + 1 :])  # nothing below the horizon
+        assert np.ptp(m[0]) == 0  # one zenith value
+        assert state.rgb.shape == m.shape + (3,)
+    assert res.initial_level > 0
+    assert np.mean(res.losses[-10:]) < 0.5 * np.mean(res.losses[:10])  # the fit improves

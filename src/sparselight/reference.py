@@ -382,6 +382,16 @@ def _check_sources(sources):
     return out
 
 
+def _check_bitmap(bitmap):
+    """A Mitsuba-layout envmap bitmap as contiguous (H′, W′, 3) float32, checked finite and ≥ 0."""
+    b = np.asarray(bitmap, dtype=np.float32)
+    if b.ndim != 3 or b.shape[2] != 3 or b.shape[0] < 2 or b.shape[1] < 1:
+        raise InputError(f"envmap_bitmap must have shape (H', W', 3) with H' >= 2; got {b.shape}")
+    if not np.all(np.isfinite(b)) or np.any(b < 0):
+        raise InputError("envmap_bitmap must hold finite radiance >= 0")
+    return np.ascontiguousarray(b)
+
+
 def _check_spp(spp, sampler):
     if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1:
         raise InputError(f"spp must be a positive integer; got {spp!r}")
@@ -391,7 +401,7 @@ def _check_spp(spp, sampler):
         raise InputError(f"sampler must be one of ldsampler, independent, stratified, multijitter; got {sampler!r}")
 
 
-def mitsuba_scene_dict(scene, *, envmap=None, sources=None, bounces=1, spp=1024, sampler="ldsampler", envmap_supersample=2):
+def mitsuba_scene_dict(scene, *, envmap=None, envmap_bitmap=None, sources=None, bounces=1, spp=1024, sampler="ldsampler", envmap_supersample=2):
     """A Mitsuba scene dict (for ``mi.load_dict``) of our scene under an envmap and/or directional sources.
 
     Parameters
@@ -400,6 +410,10 @@ def mitsuba_scene_dict(scene, *, envmap=None, sources=None, bounces=1, spp=1024,
     envmap : (H, 2H, C) or (H, 2H) array_like, optional
         Our equirectangular radiance map (DESIGN.md §1); resampled by `envmap_to_mitsuba`. Only its
         upper hemisphere lights the scene.
+    envmap_bitmap : (H′, W′, 3) array_like, optional
+        Instead of ``envmap``: a map already in Mitsuba's own layout (the module docstring; what
+        `envmap_to_mitsuba` returns, or one optimised in that layout), radiance ≥ 0, used as is
+        with ``to_world`` = `MITSUBA_ENVMAP_TO_WORLD`.
     sources : sequence of (omega, irradiance), optional
         Directional sources: ω (3,) toward the light, irradiance a number or (3,) RGB.
         Sources below the horizon are dropped.
@@ -450,16 +464,21 @@ def mitsuba_scene_dict(scene, *, envmap=None, sources=None, bounces=1, spp=1024,
     }
     for i, obj in enumerate(scene.objects):
         doc[f"object_{i:03d}"] = _mesh(mi, f"object_{i:03d}", obj.mesh, obj.albedo)
+    if envmap is not None and envmap_bitmap is not None:
+        raise InputError("give envmap or envmap_bitmap, not both")
+    bitmap = None
     if envmap is not None:
         if np.any(np.asarray(envmap) < 0):
             raise InputError("envmap has negative radiance; Mitsuba's envmap needs radiance >= 0 (split it, as render_mitsuba_lighting does)")
         bitmap = envmap_to_mitsuba(envmap, envmap_supersample)
-        if np.any(bitmap > 0):
-            doc["envmap"] = {
-                "type": "envmap",
-                "bitmap": mi.Bitmap(bitmap),
-                "to_world": mi.ScalarTransform4f(MITSUBA_ENVMAP_TO_WORLD.astype(np.float32)),
-            }
+    elif envmap_bitmap is not None:
+        bitmap = _check_bitmap(envmap_bitmap)
+    if bitmap is not None and np.any(bitmap > 0):
+        doc["envmap"] = {
+            "type": "envmap",
+            "bitmap": mi.Bitmap(bitmap),
+            "to_world": mi.ScalarTransform4f(MITSUBA_ENVMAP_TO_WORLD.astype(np.float32)),
+        }
     for i, (omega, irradiance) in enumerate(_check_sources(sources)):
         doc[f"source_{i:04d}"] = {
             "type": "directional",
@@ -498,13 +517,13 @@ def _render_dict(doc, spp, seed):
     return (total / spp).astype(np.float32)
 
 
-def render_mitsuba(scene, *, envmap=None, sources=None, spp=1024, bounces=1, seed=0, sampler="ldsampler", envmap_supersample=2):
+def render_mitsuba(scene, *, envmap=None, envmap_bitmap=None, sources=None, spp=1024, bounces=1, seed=0, sampler="ldsampler", envmap_supersample=2):
     """Render our scene with Mitsuba 3 under an envmap and/or directional sources.
 
     Parameters
     ----------
     scene : Scene
-    envmap, sources, bounces, sampler, envmap_supersample
+    envmap, envmap_bitmap, sources, bounces, sampler, envmap_supersample
         As in `mitsuba_scene_dict`.
     spp : int, default=1024
         Samples per pixel. Large renders run in passes of at most ~4 M samples, averaged.
@@ -517,7 +536,8 @@ def render_mitsuba(scene, *, envmap=None, sources=None, spp=1024, bounces=1, see
         Linear RGB radiance; pixels that see no geometry are 0.
     """
     doc = mitsuba_scene_dict(
-        scene, envmap=envmap, sources=sources, bounces=bounces, spp=spp, sampler=sampler, envmap_supersample=envmap_supersample
+        scene, envmap=envmap, envmap_bitmap=envmap_bitmap, sources=sources, bounces=bounces, spp=spp, sampler=sampler,
+        envmap_supersample=envmap_supersample,
     )
     return _render_dict(doc, spp, seed)[..., :3]
 

@@ -5,7 +5,14 @@
 - **Tables 1 and 2** (Sec. 6.2): lighting recovery on the teacup and on the table with chairs under
   each probe, by SH, NNL (100 and 300 DS), SDP, Haar, the paper's method and ``sparse`` (when
   registered), with RMS (the paper's metric, 255 scale), relative L2 and fit times.
-- **Table 3**: illumination transfer, teacup → table-chairs and back, under the kitchen stand-in.
+- **Table 3**: illumination transfer, teacup → table-chairs and back, under the kitchen stand-in;
+  and the same **transfer under every probe**, with each method's mean and the mean ratios
+  sparse / paper of transfer and recovery RMS (issue #8 asks for ≤ 0.8 and ≤ 1).
+- **The modern peer** (issue #5, `sparselight.experiments.peer`): Mitsuba 3's differentiable
+  renderer fitting a 64 × 32 environment map to the same image with Adam, at a wall-clock budget
+  and run to convergence, rows "Mitsuba AD (budget)" and "Mitsuba AD (converged)" in Tables 1–3
+  (truth from the renderer; its forward model is Mitsuba, not the transport, so the in-model rows
+  are "—"). Its maps are rendered back with Mitsuba on both scenes.
 - **Figures** 1 (flagpole, Sec. 3, plus PCA spectra), 2 (ℓ1 vs ℓ2 coefficients), 4 (harmonic
   images), 5–7 (truth vs every method; transfer), 12 (random projection vs PCA) and 13 (RMS vs
   number of directional sources kept, for a synthetic and a photo-like image).
@@ -49,6 +56,7 @@ from ..scene import builtin_scene
 from ..solvers import l1ls_nonneg
 from ..transport import build_transport, default_cache_dir
 from . import StepTimer, available_methods
+from . import peer
 
 __all__ = ["run_paper_experiments", "PAPER_TABLE1", "PAPER_TABLE2", "PAPER_TABLE3", "PROBES"]
 
@@ -79,6 +87,7 @@ PAPER_TABLE3 = {  # transfer under kitchen: (teacup → table-chair, table-chair
     "Haar": (18.09, 15.93),
     "paper": (7.26, 5.60),
 }
+PEER_LABELS = ("Mitsuba AD (budget)", "Mitsuba AD (converged)")  # the modern peer's rows (issue #5)
 PAPER_FIG12_TEACUP_RMS = 4.86  # Sec. 6.3.4: random projection instead of PCA, teacup
 PAPER_FIG13_PLATEAU = 50  # Sec. 6.4: "after ≈ 50 directional sources the error remains constant" (grace)
 
@@ -108,6 +117,7 @@ TRANSFER_PROBE = "interior"  # Table 3: "rendered with ... kitchen"
 FIG2_PROBE = "interior"  # Fig. 2: "the light probe in Figure 3 (a)" = kitchen
 FIG13_PROBES = ("grace", "interior")  # Fig. 13 uses grace; the kitchen stand-in when grace is missing
 SCENES = ("teacup", "table-chairs")
+_TRANSFER_KEYS = ("teacup->table-chairs", "table-chairs->teacup")
 
 _BOUNCES = 1  # direct light only: the paper's model (Eq. 1) has no interreflections
 _MITSUBA_SAMPLER = "ldsampler"
@@ -119,6 +129,9 @@ _TRUTH_VERSION = "sparselight.experiments.truth/1"
 # the transport, so truth and model see the same probe.
 _ENV_FLOOR = 1e-9
 _L1_LAMBDA = 0.01  # the paper's λ (Sec. 6.1.2), as in PaperMethod
+_PEER_EVAL_SEED = 2  # the peer's maps are rendered with a seed the truth (seeds 0, 1) does not use
+_NOT_IN_MODEL = "not applicable: the peer's forward model is Mitsuba, not the transport"
+_ISSUE8_TRANSFER_RATIO, _ISSUE8_RECOVERY_RATIO = 0.8, 1.0  # sparse / paper, mean RMS (issue #8)
 _FIG1_COUNTS = (1, 2, 4, 8, 16, 32)
 _FIG1_ELEVATION_DEG = 45.0
 
@@ -135,12 +148,16 @@ class _Config:
     fig13_ks: tuple
     method_budget_s: float
     ring: int
+    peer_budget_s: float  # the peer's wall-clock budget per fit (s)
+    peer_max_iter: int  # the peer's iteration cap when run to convergence
+    peer_eval_spp: int  # spp of the Mitsuba renders of the peer's maps (ldsampler, one render)
 
     @staticmethod
     def make(quick):
         if quick:
-            return _Config(True, 64, 300, 4, 256, (0, 1), 4, (5, 10, 20, 30, 50, 100, 200, 300), 45.0, 120)
-        return _Config(False, 128, 977, 4, 4096, (0, 1), 4, (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), 400.0, 360)
+            return _Config(True, 64, 300, 4, 256, (0, 1), 4, (5, 10, 20, 30, 50, 100, 200, 300), 45.0, 120, 2.0, 100, 256)
+        return _Config(False, 128, 977, 4, 4096, (0, 1), 4, (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), 400.0, 360,
+                       20.0, 400, 1024)
 
 
 # -- probes -------------------------------------------------------------------------------------
@@ -442,7 +459,10 @@ def _fig13(path, panels, title):
 def _fmt_cell(c):
     if c is None or "rms255" not in c:
         status = (c or {}).get("status", "n/a")
-        return "unavailable" if status == "unavailable" else ("skipped" if status.startswith("skipped") else "failed" if status.startswith("failed") else "n/a")
+        for word, shown in (("unavailable", "unavailable"), ("skipped", "skipped"), ("failed", "failed"), ("not applicable", "—")):
+            if status.startswith(word):
+                return shown
+        return "n/a"
     return f"{c['rms255']:.2f} ({c['rel_l2']:.3f})"
 
 
@@ -489,6 +509,88 @@ def _transfer_table(cells, labels):
     return markdown_table(header, rows)
 
 
+def _transfer_all_table(transfer_all, probes, labels, means):
+    """Markdown: per method, transfer RMS teacup → table-chairs / back under each probe, and the mean."""
+    header = ["method"] + [p["spec"].key for p in probes] + ["mean (cases)"]
+    rows = []
+    for label in labels:
+        row = [label]
+        for p in probes:
+            pair = [transfer_all[p["spec"].key][k].get(label) for k in _TRANSFER_KEYS]
+            row.append(" / ".join(f"{c['rms255']:.2f}" if c and "rms255" in c else _fmt_cell(c) for c in pair))
+        m = means.get(label)
+        row.append(f"{m['mean_rms255']:.2f} ({m['cases']})" if m and m["cases"] else "—")
+        rows.append(row)
+    return markdown_table(header, rows)
+
+
+def _mean_rms(cells):
+    """{"mean_rms255", "cases"} over the cells that hold an RMS."""
+    v = [c["rms255"] for c in cells if c and "rms255" in c]
+    return {"mean_rms255": float(np.mean(v)) if v else None, "cases": len(v)}
+
+
+def _ratio(cells_a, cells_b, target):
+    """Mean RMS of method a over method b, on the cases where both have one; with the target it must meet."""
+    both = [(a["rms255"], b["rms255"]) for a, b in zip(cells_a, cells_b) if a and b and "rms255" in a and "rms255" in b]
+    if not both:
+        return {"ratio": None, "cases": 0, "target": target, "holds": None}
+    ma, mb = (float(np.mean(v)) for v in zip(*both))
+    return {"mean_a": ma, "mean_b": mb, "ratio": ma / mb, "cases": len(both), "target": target, "holds": bool(ma / mb <= target)}
+
+
+# -- the modern peer ---------------------------------------------------------------------------------
+def _run_peer(cfg, scenes, fit, truth, pkeys, variant, log):
+    """The modern peer (`peer.fit_envmap`) on every scene and probe, its maps rendered by Mitsuba on both scenes.
+
+    Returns
+    -------
+    info : dict
+        Availability (with the reason when unavailable) and the one parameter set.
+    cells : dict
+        cells[(scene, probe)][label]: recovery cell (RMS against the renderer's truth, wall time,
+        iterations, stopping reason, final loss) for each of `PEER_LABELS`.
+    images : dict
+        images[(fitted on, rendered on, probe, label)]: (d,) gray Mitsuba render of that map
+        (``cfg.peer_eval_spp`` spp, ldsampler, seed `_PEER_EVAL_SEED`).
+    """
+    from ..reference import render_mitsuba
+
+    reason = "Mitsuba is unavailable (the peer renders with it)" if variant is None else peer.peer_status()[1]
+    info = {"labels": list(PEER_LABELS), "status": "unavailable" if reason else "available", "reason": reason,
+            "params": {"envmap": f"{peer.ENVMAP_WIDTH}x{peer.ENVMAP_ROWS - 1} gray, Mitsuba layout {peer.ENVMAP_ROWS}x{peer.ENVMAP_WIDTH}",
+                       "parametrisation": "L = L0 exp(u)", "spp_per_iteration": peer.SPP_PER_ITERATION, "learning_rate": peer.LEARNING_RATE,
+                       "window": peer.WINDOW, "rtol": peer.RTOL, "budget_s": cfg.peer_budget_s, "max_iter": cfg.peer_max_iter,
+                       "eval_spp": cfg.peer_eval_spp, "eval_sampler": _MITSUBA_SAMPLER}}
+    cells, images = {}, {}
+    if reason:
+        log(f"[paper] Mitsuba AD peer: unavailable ({reason})")
+        return info, cells, images
+    for key in pkeys:
+        for name in SCENES:
+            tag = f"Mitsuba AD {name} / {key}"
+            b = truth["renderer"][name][key]
+            try:
+                res = peer.fit_envmap(scenes[name], fit[name].pixel_index, b, budget_s=cfg.peer_budget_s, max_iter=cfg.peer_max_iter,
+                                      bounces=_BOUNCES, log=lambda line, tag=tag: log(f"[paper]   {tag}: {line}"))
+                states = dict(zip(PEER_LABELS, (res.budget, res.converged)))
+                for label, state in states.items():
+                    for dst in SCENES:
+                        img = render_mitsuba(scenes[dst], envmap_bitmap=state.rgb, spp=cfg.peer_eval_spp, bounces=_BOUNCES,
+                                             seed=_PEER_EVAL_SEED, sampler=_MITSUBA_SAMPLER)
+                        images[(name, dst, key, label)] = fit[dst].from_image(img.mean(axis=2))
+            except Exception as exc:  # the peer's failure is a result, not a crash
+                cells[(name, key)] = {label: {"status": f"failed: {type(exc).__name__}: {exc}"} for label in PEER_LABELS}
+                log(f"[paper] {tag}: FAILED ({type(exc).__name__}: {exc})")
+                continue
+            cells[(name, key)] = {label: {"status": "ok", **image_errors(b, images[(name, name, key, label)]), "fit_s": st.wall_s,
+                                          "iterations": st.iterations, "stop": st.stop, "loss": st.loss, "initial_level": res.initial_level}
+                                  for label, st in states.items()}
+            log(f"[paper] {tag}: " + "; ".join(f"{label.split('(')[1][:-1]} {c['iterations']} it, {c['fit_s']:.1f} s ({c['stop']}), RMS {c['rms255']:.2f}"
+                                              for label, c in cells[(name, key)].items()))
+    return info, cells, images
+
+
 # -- the run ------------------------------------------------------------------------------------------
 def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress=True, log=print):
     """Regenerate the paper's synthetic tables and figures; write a report into ``out``.
@@ -500,7 +602,10 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         and PNG figures.
     quick : bool, default=False
         A smoke test: 64² images, N = 300, two bundled probes (interior, pedestrian_overpass),
-        Mitsuba at 2 × 256 spp; otherwise 128², N = 977, every probe, Mitsuba at 2 × 4096 spp.
+        Mitsuba at 2 × 256 spp, the peer with a 2 s budget, at most 100 iterations, its maps
+        rendered at 256 spp; otherwise 128², N = 977, every probe, Mitsuba at 2 × 4096 spp, the
+        peer with a 20 s budget, at most 400 iterations, its maps rendered at 1024 spp (one render
+        each: at the truth's 2 × 4096 spp its 40 renders alone would take ~15 min here).
     probes : path-like, optional
         Folder of full-size probes. Default: ``../shared/probes`` beside the repository when it
         exists, else the bundled 256×128 copies (which lack grace; the report says so).
@@ -626,27 +731,65 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                 log(f"[paper] {'table 1' if name == 'teacup' else 'table 2'} ({v}) {name} / {key}: {msg}")
         step(f"tables 1-2 ({v})")
 
-    # --- Table 3: transfer under the kitchen stand-in ---
-    transfer = {v: {} for v in variants}
-    transfer_imgs = {}
+    # --- the modern peer: Mitsuba AD fitting an envmap to the renderer's truth (issue #5) ---
+    peer_info, peer_cells, peer_images = _run_peer(cfg, scenes, fit, truth, pkeys, variant, log)
+    for name in SCENES:
+        for key in pkeys:
+            for label in PEER_LABELS:
+                cell = peer_cells.get((name, key), {}).get(label, {"status": "unavailable"})
+                tables["renderer"][name][key][label] = cell
+                tables["in_model"][name][key][label] = {"status": _NOT_IN_MODEL}
+                if "rms255" in cell:
+                    recs[name].setdefault(key, []).append((label, fit[name].to_image(peer_images[(name, name, key, label)]), cell["rms255"]))
+    step("Mitsuba AD peer")
+
+    # --- transfer under every probe (renderer truth); Table 3 is its kitchen stand-in column ---
+    all_labels = labels + list(PEER_LABELS)
+    pairs = [k.split("->") for k in _TRANSFER_KEYS]
     tkey = TRANSFER_PROBE if TRANSFER_PROBE in pkeys else pkeys[0]
-    for v in variants:
-        for src, dst in (("teacup", "table-chairs"), ("table-chairs", "teacup")):
+    transfer_all, transfer_imgs = {}, {}
+    for key in pkeys:
+        for src, dst in pairs:
             k = f"{src}->{dst}"
-            cells = transfer[v].setdefault(k, {})
-            b = truth[v][dst][tkey]
-            for label in labels:
-                lighting = lightings[v][src].get(tkey, {}).get(label)
-                if lighting is None:
-                    cells[label] = {"status": tables[v][src][tkey][label]["status"]}
+            cells = transfer_all.setdefault(key, {}).setdefault(k, {})
+            b = truth["renderer"][dst][key]
+            for label in all_labels:
+                if label in PEER_LABELS:
+                    tra = peer_images.get((src, dst, key, label))
+                else:
+                    lighting = lightings["renderer"][src].get(key, {}).get(label)
+                    tra = lighting.render(fit[dst]) if lighting is not None else None
+                if tra is None:
+                    cells[label] = {"status": tables["renderer"][src][key][label]["status"]}
                     continue
-                tra = lighting.render(fit[dst])
-                e = image_errors(b, tra)
-                cells[label] = {"status": "ok", "rms255": e["rms255"], "rel_l2": e["rel_l2"]}
-                if v == "renderer":
-                    transfer_imgs.setdefault(k, []).append((label, fit[dst].to_image(tra), e["rms255"]))
-            log(f"[paper] table 3 ({v}) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
-    step("table 3")
+                cells[label] = {"status": "ok", **image_errors(b, tra)}
+                if key == tkey:
+                    transfer_imgs.setdefault(k, []).append((label, fit[dst].to_image(tra), cells[label]["rms255"]))
+            log(f"[paper] transfer ({key}) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
+    transfer = {"renderer": transfer_all[tkey], "in_model": {}}
+    for src, dst in pairs:
+        k = f"{src}->{dst}"
+        cells = transfer["in_model"].setdefault(k, {})
+        b = truth["in_model"][dst][tkey]
+        for label in all_labels:
+            lighting = lightings["in_model"][src].get(tkey, {}).get(label)
+            if lighting is None:
+                cells[label] = {"status": tables["in_model"][src][tkey][label]["status"]}
+                continue
+            cells[label] = {"status": "ok", **image_errors(b, lighting.render(fit[dst]))}
+        log(f"[paper] table 3 (in_model) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
+    transfer_cells = {label: [transfer_all[key][k].get(label) for key in pkeys for k in _TRANSFER_KEYS] for label in all_labels}
+    recovery_cells = {label: [tables["renderer"][name][key].get(label) for name in SCENES for key in pkeys] for label in all_labels}
+    transfer_means = {label: _mean_rms(c) for label, c in transfer_cells.items()}
+    sparse_vs_paper = {
+        "transfer": _ratio(transfer_cells.get("sparse", []), transfer_cells["paper"], _ISSUE8_TRANSFER_RATIO),
+        "recovery": _ratio(recovery_cells.get("sparse", []), recovery_cells["paper"], _ISSUE8_RECOVERY_RATIO),
+    }
+    for what, r in sparse_vs_paper.items():
+        if r["ratio"] is not None:
+            log(f"[paper] sparse / paper, mean {what} RMS: {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.3f} over {r['cases']} cases "
+                f"(target <= {r['target']}: {'holds' if r['holds'] else 'FAILS'})")
+    step("transfer")
 
     # --- Fig. 12: random projection instead of PCA (teacup) ---
     fig12 = {v: {} for v in variants}
@@ -826,7 +969,9 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                   "noise_rms255": noise, "floor": floors, "all_cached": bool(truth_cached) and all(truth_cached)},
         "methods": method_info,
         "tables": {"table1": {v: tables[v]["teacup"] for v in variants}, "table2": {v: tables[v]["table-chairs"] for v in variants},
-                   "table3": transfer},
+                   "table3": transfer, "transfer_all_probes": {"renderer": transfer_all, "mean": transfer_means}},
+        "sparse_vs_paper": sparse_vs_paper,
+        "peer": peer_info,
         "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2, "table3": PAPER_TABLE3, "fig12_teacup_rms": PAPER_FIG12_TEACUP_RMS},
         "fig1": fig1,
         "fig2": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fig2.items()},
@@ -840,7 +985,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": _cpu_count()},
     }
     results["wall_s"] = time.perf_counter() - t_start
-    _write_report(out, results, probe_list, labels, variant, renderer_label, cfg)
+    _write_report(out, results, probe_list, all_labels, variant, renderer_label, cfg)
     write_json(out / "results.json", results)
     log(f"[paper] report: {out / 'report.html'} ({results['wall_s']:.0f} s)")
     return results
@@ -1034,7 +1179,9 @@ Probes:
 Notes on probes:
 {notes}
 One parameter set for every scene and probe (no per-table tuning): sparselight.methods.COMPARISON, plus `sparse` when registered:
-{params}{skipped}{failures}"""
+{params}{skipped}{failures}
+- {' and '.join(PEER_LABELS)}: the modern peer, differentiable rendering (section "The modern peer")""" + (
+        f" — UNAVAILABLE: {results['peer']['reason']}" if results["peer"]["status"] == "unavailable" else "")
 
     def floor_table():
         header = ["scene"] + [f"{p['spec'].column}" for p in probe_list]
@@ -1067,6 +1214,51 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
         if f13.get("photo_like", {}).get("status") == "ok":
             rows.append(["photo-like fit vs clean truth"] + [f"{r:.2f}" for r in f13["photo_like"]["rms255_vs_clean_truth"]])
         return markdown_table(header, rows)
+
+    def transfer_all_text():
+        ta = t["transfer_all_probes"]
+        lines = [f"Lighting recovered from one scene under each probe, rendered on the other, against that scene's truth ({'Mitsuba' if variant else 'fallback truth'}) "
+                 "under the same probe; each cell reads teacup → table-chairs / table-chairs → teacup, RMS on the 255 scale. "
+                 "The kitchen column repeats Table 3.", "", _transfer_all_table(ta["renderer"], probe_list, labels, ta["mean"]), ""]
+        for what, target in (("transfer", "≤ 0.8"), ("recovery", "≤ 1")):
+            r = results["sparse_vs_paper"][what]
+            if r["ratio"] is None:
+                lines.append(f"- Mean {what} RMS sparse / paper: not available (no case where both have an RMS).")
+            else:
+                lines.append(f"- **Mean {what} RMS sparse / paper = {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.2f}** over {r['cases']} cases "
+                             f"({'both scenes, every probe, ' if what == 'recovery' else 'both directions, every probe, '}truth {'Mitsuba' if variant else 'FALLBACK'}): "
+                             f"target {target} (issue #8) {'holds' if r['holds'] else 'does NOT hold'}.")
+        return "\n".join(lines)
+
+    def peer_text():
+        info = results["peer"]
+        pr = info["params"]
+        head = (f"What a user would pick today: Mitsuba 3 ({variant or 'unavailable'}) differentiating its own path tracer, Adam on a {pr['envmap']} environment map "
+                f"(non-negative as {pr['parametrisation']}, the upper hemisphere only, the zenith row tied to the ring below; start: the uniform sky whose render has the image's mean), "
+                f"loss = squared error over the geometry pixels of the gray render, decorrelated (two independent renders of {pr['spp_per_iteration'] // 2} spp per iteration, fresh seeds), "
+                f"learning rate {pr['learning_rate']} on u (a relative step), prb integrator, direct light. The same parameters for every scene and probe "
+                f"(`sparselight.experiments.peer`). One trajectory per scene and probe: **budget** = the map when {pr['budget_s']:g} s of wall clock had passed "
+                f"(set-up and kernel compilation included); **converged** = the same run continued until the mean loss over {pr['window']} iterations improved by less than "
+                f"{100 * pr['rtol']:g}% on the {pr['window']} before, or {pr['max_iter']} iterations. Each map is rendered back with Mitsuba on both scenes "
+                f"({pr['eval_spp']} spp {pr['eval_sampler']}, one render, a seed the truth does not use), never through our Lighting, and compared with the same truth "
+                f"as every method (RMS, 255 scale). Its rows in the in-model tables are \"—\": its forward model is Mitsuba, not our transport, so an in-model truth would "
+                f"only add the transport's own gap to its error; its Mitsuba rows are its in-model rows (up to the truth's noise).")
+        if info["status"] == "unavailable":
+            return head + f"\n\nUNAVAILABLE here: {info['reason']}."
+        rows = []
+        for name in SCENES:
+            other = next(n for n in SCENES if n != name)
+            for p in probe_list:
+                key = p["spec"].key
+                row = [name, key]
+                for label in PEER_LABELS:
+                    c = t["table1" if name == "teacup" else "table2"]["renderer"][key][label]
+                    tr = t["transfer_all_probes"]["renderer"][key][f"{name}->{other}"][label]
+                    row += ([f"{c['iterations']}", f"{c['fit_s']:.1f}", c["stop"], f"{c['rms255']:.2f}", f"{tr['rms255']:.2f}"] if "rms255" in c
+                            else [_fmt_cell(c)] + ["—"] * 4)
+                rows.append(row)
+        header = ["fitted on", "probe"] + [f"{lab.split('(')[1][:-1]}: {h}" for lab in PEER_LABELS for h in ("iterations", "wall (s)", "stopped", "recovery RMS", "transfer RMS")]
+        return head + "\n\n" + markdown_table(header, rows)
 
     f2 = results["fig2"]
     f1 = results["fig1"]
@@ -1104,6 +1296,8 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
         ("Table 2, in-model", _recovery_table(t["table2"]["in_model"], probe_list, labels, PAPER_TABLE2), []),
         (f"Table 3: transfer under {TRANSFER_PROBE} (the kitchen stand-in) — truth from the renderer", _transfer_table(t["table3"]["renderer"], labels), []),
         ("Table 3, in-model", _transfer_table(t["table3"]["in_model"], labels), []),
+        ("Transfer under every probe — truth from the renderer", transfer_all_text(), []),
+        ("The modern peer: Mitsuba AD fitting an environment map", peer_text(), []),
         ("Gap, floor and renderer noise", "Gap: the fitting transport's own image under the probe (the in-model truth) against the renderer's truth — what discretising the light into N cells and our pixel sampling cost before any method runs. "
          "Floor: the least-squares image over any real lighting on the N grid directions, a lower bound for every method here (all of them render in span(T)); methods can beat the gap (they adjust the lighting), never the floor. "
          "Noise: RMS of the renderer's noise in each truth image (mean of two seeds; from their difference).\n\n" + floor_table(), pick("gap_")),
