@@ -290,7 +290,7 @@ def _pivots(S, qbb, k):
     factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
     """
     b = len(qbb)
-    U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: the whole block at once, usually
+    U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: np.linalg.cholesky's wrapping costs more at b ≤ 64
     if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
         return np.ones(b, dtype=bool), U
     ok = np.zeros(b, dtype=bool)
