@@ -260,3 +260,13 @@ def test_peer_fits_a_nonnegative_upper_hemisphere_map():
         assert state.rgb.shape == m.shape + (3,)
     assert res.initial_level > 0
     assert np.mean(res.losses[-10:]) < 0.5 * np.mean(res.losses[:10])  # the fit improves
+
+
+def test_peer_refuses_a_mismatched_image():
+    from sparselight.scene import builtin_scene
+
+    scene = builtin_scene("teacup", 16, 16)
+    with pytest.raises(ValueError, match="one finite value per geometry pixel"):
+        peer.fit_envmap(scene, np.arange(10), np.ones(9), budget_s=1.0, max_iter=5)
+    with pytest.raises(ValueError, match="max_iter"):
+        peer.fit_envmap(scene, np.arange(10), np.ones(10), budget_s=1.0, max_iter=0)

@@ -156,8 +156,15 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
     ------
     RuntimeError
         When no automatic-differentiation variant of Mitsuba is in use (`peer_status`).
+    ValueError
+        When ``image`` does not match ``pixel_index`` or ``max_iter`` is not a positive integer.
     """
     t0 = time.perf_counter()
+    b = np.asarray(image, dtype=np.float64)
+    if b.shape != (len(pixel_index),) or not np.all(np.isfinite(b)):
+        raise ValueError(f"image must hold one finite value per geometry pixel, shape ({len(pixel_index)},); got {b.shape}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}")
     variant, why_not = peer_status()
     if variant is None:
         raise RuntimeError(f"the differentiable-rendering peer is unavailable: {why_not}")
@@ -166,7 +173,6 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
 
     from ..reference import mitsuba_scene_dict
 
-    b = np.asarray(image, dtype=np.float64).reshape(-1)
     n_texels = ENVMAP_ROWS * ENVMAP_WIDTH
     upper = np.zeros((ENVMAP_ROWS, ENVMAP_WIDTH), dtype=np.float32)
     upper[: ENVMAP_ROWS // 2 + 1] = 1.0  # rows 0..16: θ ≤ π/2
