@@ -5,10 +5,13 @@ import warnings
 import numpy as np
 import pytest
 
-from conftest import RHO, box_scene, pole_scene
+from conftest import RHO, box_scene, plane_mesh, pole_scene
+from sparselight import transport as transport_module
 from sparselight.envmap import envmap_to_weights
 from sparselight.errors import InputError
-from sparselight.transport import build_transport
+from sparselight.scene import Scene, SceneObject
+from sparselight.sphere import fibonacci_hemisphere
+from sparselight.transport import _direction_blocks, _primary_samples, _trace_sources, build_transport
 
 
 def _far_from_pole(transport, k, margin=0.5):
@@ -91,6 +94,61 @@ def test_source_images_match_transport_columns(box_transport):
     again = box_transport.source_images(box_transport.omega[k])
     assert np.array_equal(again, box_transport.T[:, k])
     assert np.all(box_transport.source_images(np.array([[0.0, 0.6, -0.8]])) == 0)  # below the horizon
+
+
+def _trace_one_column_at_a_time(tracer, samples, omega, n_pixels, spp):
+    """Eq. 2 traced plainly: per direction, gather the samples facing the light, trace them, scatter."""
+    origin, normal, weight = samples["origin"], samples["normal"], samples["weight"]
+    T = np.zeros((n_pixels, len(omega)), np.float32)
+    for k, w in enumerate(omega.astype(np.float32)):
+        if w[2] <= 0:
+            continue
+        cos = normal @ w
+        lit = np.flatnonzero(cos > 0)
+        hit = lit[tracer.unoccluded(origin[lit], np.broadcast_to(w, (len(lit), 3)))]
+        contrib = np.zeros(len(origin), np.float32)
+        contrib[hit] = weight[hit] * cos[hit]
+        T[:, k] = contrib.reshape(n_pixels, spp) @ np.full(spp, 1 / spp, np.float32)
+    return T
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+@pytest.mark.parametrize("block", [1, 3, 64])
+@pytest.mark.parametrize("exact_mask", [True, False])
+def test_blocked_tracer_matches_plain_tracing_bit_for_bit(spp, block, exact_mask, monkeypatch):
+    # a small ground plane, so that sub-pixel samples at its edge miss (zero normal, zero weight)
+    box = box_scene(20, 20)
+    scene = Scene([SceneObject("ground", plane_mesh(3.0), np.full(3, RHO)), box.objects[1]], box.camera, "box")
+    tracer, pixel_index, _, samples = _primary_samples(scene, spp)
+    assert spp == 1 or np.any(samples["weight"] == 0)
+    assert tracer.mask_is_exact  # embreex 4: −1 free, 0 occluded or skipped
+    tracer.__dict__["mask_is_exact"] = exact_mask  # False: the path for an embreex that differs
+    omega, _ = fibonacci_hemisphere(37)
+    omega = np.insert(omega, 5, [0.0, 0.6, -0.8], axis=0)  # below the horizon: a zero column
+    monkeypatch.setattr(transport_module, "_BLOCK_BYTES", block * 4 * len(pixel_index))
+    T = _trace_sources(tracer, samples, omega, len(pixel_index), spp, False, scene.name)
+    expected = _trace_one_column_at_a_time(tracer, samples, omega, len(pixel_index), spp)
+    assert np.array_equal(T.view(np.int32), expected.view(np.int32))  # same bits, no −0
+    assert np.all(T[:, 5] == 0) and np.all(T >= 0)
+
+
+def test_occlusion_mask_of_free_occluded_and_skipped_rays(pole_transport):
+    tracer = pole_transport._tracer
+    up = np.array([[0.0, 0.0, 1.0]], np.float32)
+    origins = np.array([[3.0, 3.0, 0.01], [0.0, 0.0, -1.0], [3.0, 3.0, 0.01]], np.float32)  # free, under the plane, free
+    tfar = np.array([1e37, 1e37, -1.0], np.float32)  # the last one skipped
+    mask = tracer.occlusion_mask(origins, up, tfar)
+    assert mask.dtype == np.int32 and mask.tolist() == [-1, 0, 0]
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 977, 1000, 3001])
+@pytest.mark.parametrize("largest", [1, 16, 64])
+def test_direction_blocks_cover_all_directions_in_order(n, largest):
+    blocks = list(_direction_blocks(n, 2, largest))
+    assert blocks[0][0] == 0 and blocks[-1][1] == n
+    assert all(a[1] == b[0] for a, b in zip(blocks, blocks[1:]))
+    sizes = [stop - start for start, stop in blocks]
+    assert all(1 <= s <= largest for s in sizes) and sizes[-1] == 1  # the threads finish together
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3])
@@ -177,3 +235,12 @@ def test_subset_and_weights(box_transport, rng):
     assert np.allclose(sub.source_images(box_transport.omega[k]), sub.T[:, k], rtol=1e-5, atol=1e-7)
     with pytest.raises(InputError, match="no pixels"):
         box_transport.subset(np.zeros(box_transport.n_pixels, bool))
+
+
+@pytest.mark.parametrize("shape", [(3, 5), (2048, 1000)])  # below and above numpy's huge-page size
+def test_zeros_for_t_are_writable_zeros(shape):
+    a = transport_module._zeros(shape, np.float32)
+    assert a.shape == shape and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable
+    assert not a.any()
+    a[-1, -1] = 1.0
+    assert a.sum() == 1.0

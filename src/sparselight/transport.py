@@ -18,7 +18,9 @@ albedo colour (everywhere but boundaries between objects of different colour).
 
 import hashlib
 import json
+import mmap
 import os
+import sys
 import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -44,6 +46,17 @@ _CACHE_VERSION = "sparselight.transport/1"
 _EMBREE_DTYPE = np.float32
 _RAY_OFFSET = 1e-5
 _THREADS = 2  # this project's machines have two cores; run() releases the GIL
+
+# A pool task traces a block of consecutive directions and writes their columns of the row-major
+# (d, N) T at once: 64 columns are 256 contiguous bytes per pixel, where one column at a time costs a
+# cache miss per pixel (measured: 1.9 ms of 7.8 per direction at 65536 pixels and 1 sample each).
+# The block's rows of Tᵀ are buffered per thread, at most _BLOCK_BYTES of them.
+_BLOCK_DIRECTIONS = 64
+_BLOCK_BYTES = 64 << 20
+_TFAR = np.float32(1e37)  # shadow rays run to infinity (embreex's own default tfar)
+_TFAR_BITS = _TFAR.view(np.int32)
+_SIGN_BIT = np.int32(-(1 << 31))  # of a float32, as int32
+
 _BLOCK_ROWS = 4096  # rows of T converted to float64 at a time for exact Gram products
 
 
@@ -64,8 +77,9 @@ class _EmbreeTracer:
             from embreex import mesh_construction, rtcore_scene
         except ImportError as exc:  # pragma: no cover - embreex is a hard dependency
             raise ImportError("sparselight needs embreex for ray tracing: pip install embreex") from exc
+        self._triangles = np.ascontiguousarray(triangles, dtype=_EMBREE_DTYPE).reshape(-1, 3, 3)
         self._scene = rtcore_scene.EmbreeScene()
-        mesh_construction.TriangleMesh(self._scene, np.ascontiguousarray(triangles, dtype=_EMBREE_DTYPE))
+        mesh_construction.TriangleMesh(self._scene, self._triangles)
 
     def intersect(self, origins, directions):
         """First hit: (primitive id (n,) int, -1 on a miss; distance (n,) float32)."""
@@ -75,11 +89,42 @@ class _EmbreeTracer:
         return out["primID"].astype(np.int64), out["tfar"]
 
     def unoccluded(self, origins, directions):
-        """(n,) bool: True where the ray escapes the scene (embreex returns −1 for a free ray)."""
+        """(n,) bool: True where the ray escapes the scene (embreex returns −1 for a free ray).
+
+        ``directions`` is (n, 3), or (1, 3) for one direction shared by every ray.
+        """
         o = np.ascontiguousarray(origins, dtype=_EMBREE_DTYPE)
         d = np.ascontiguousarray(directions, dtype=_EMBREE_DTYPE)
         return self._scene.run(o, d, query="OCCLUDED") == -1
 
+    def occlusion_mask(self, origins, directions, tfar):
+        """(n,) int32 straight from embreex: −1 where the ray escapes, 0 where it hits geometry before ``tfar``.
+
+        A ray with tfar < tnear = 0 is skipped by Embree, at no measurable cost: a mask that needs
+        no gather. embreex 4 reports it as 0 too (see `mask_is_exact`). ``directions`` is (n, 3),
+        or (1, 3) for one direction shared by every ray; ``tfar`` is (n,) float32.
+        """
+        o = np.ascontiguousarray(origins, dtype=_EMBREE_DTYPE)
+        d = np.ascontiguousarray(directions, dtype=_EMBREE_DTYPE)
+        t = np.ascontiguousarray(tfar, dtype=_EMBREE_DTYPE)
+        return self._scene.run(o, d, dists=t, query="OCCLUDED")
+
+    @cached_property
+    def mask_is_exact(self):
+        """Whether `occlusion_mask` gives exactly −1 (all bits set) for a free ray and 0 for an
+        occluded or a skipped one, so that it can be ANDed with float32 bits; checked on three rays.
+        """
+        tri = self._triangles.astype(np.float64)
+        lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        big = int(np.argmax(np.linalg.norm(cross, axis=1)))
+        n = cross[big] / np.linalg.norm(cross[big])
+        step = 1e-3 * max(np.linalg.norm(hi - lo), 1e-30)
+        above = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + step]
+        origins = [above, tri[big].mean(axis=0) + step * n, above]  # free, occluded, skipped
+        directions = [[0.0, 0.0, 1.0], -n, [0.0, 0.0, 1.0]]
+        got = self.occlusion_mask(origins, directions, np.array([_TFAR, _TFAR, -1.0], dtype=_EMBREE_DTYPE))
+        return got.dtype == np.int32 and got.tolist() == [-1, 0, 0]
 
 def _check_directions(n):
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_DIRECTIONS:
@@ -279,6 +324,9 @@ def _readonly(a):
     return a
 
 
+# One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
+# step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def _primary_samples(scene, spp):
     """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry."""
     cam = scene.camera
@@ -315,54 +363,107 @@ def _primary_samples(scene, spp):
     return tracer, pixel_index, chroma, samples
 
 
-def _fill_rows(buf, row):
-    """buf[:] = row for a contiguous (n, 3) buffer, by doubling copies (numpy's broadcast fill is ~5× slower)."""
-    flat = buf.reshape(-1)
-    flat[:3] = row
-    filled = 3
-    while filled < len(flat):
-        n = min(filled, len(flat) - filled)
-        flat[filled : filled + n] = flat[:n]
-        filled += n
+def _zeros(shape, dtype=np.float32):
+    """np.zeros(shape, dtype); on Linux, a large array in 4 KiB pages, all mapped at once.
+
+    numpy asks Linux for transparent huge pages for arrays of 4 MiB and more, and their first touch
+    may wait for the kernel to compact memory: on this project's shared machines, faulting in T
+    (256², N = 1000, 262 MB) cost anything from 0.03 to 0.86 s that way, and the strided column
+    writes into it 0.6-0.9 s of thread time against 0.2 s into small pages. Anonymous 4 KiB pages
+    populated by mmap take 0.06 s (0.17 s faulted in one by one as the writes reach them), and
+    T @ x and row blocks of T run as fast on them.
+    """
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    if not sys.platform.startswith("linux") or nbytes < 1 << 22:
+        return np.zeros(shape, dtype)
+    buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | mmap.MAP_POPULATE)
+    return np.frombuffer(buf, dtype).reshape(shape)  # anonymous pages read as zero; unmapped with the array
+
+
+def _direction_blocks(n, threads, largest):
+    """(start, stop) of consecutive blocks of directions, one pool task each: ``largest`` long at
+    first, then shrinking (a quarter of what is left over the threads) so the threads finish together."""
+    start = 0
+    while start < n:
+        size = int(np.clip((n - start) // (4 * threads), 1, largest))
+        yield start, min(start + size, n)
+        start += size
 
 
 def _trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
-    """T for the given directions: one task per direction over a pool of `_THREADS` threads.
+    """T for the given directions: blocks of consecutive directions over a pool of `_THREADS` threads.
 
-    Per direction only the samples facing the light (n·ω > 0) are traced; camera misses have a
-    zero normal and drop out there too. Each thread keeps its own ray-direction buffer.
+    Per direction (Eq. 2), one Embree occlusion query runs over all the samples, with those facing
+    away from the light (n·ω < 0) masked out by tfar < tnear: Embree skips such a ray at no
+    measurable cost, and with the samples left in place there is no gather before the query nor
+    scatter after it. (Samples with n·ω = 0 exactly, such as camera misses with their zero normal,
+    are traced but contribute 0.) Each thread keeps its buffers (n·ω, tfar, its block's rows of
+    Tᵀ), so per direction nothing of the image's size is allocated but embreex's result, and a
+    block's columns of T are written together (`_BLOCK_DIRECTIONS`). T itself is allocated by the
+    first task, while the other thread starts tracing.
     """
     origin, normal, weight = samples["origin"], samples["normal"], samples["weight"]
-    out = np.zeros((n_pixels, len(omega)), dtype=np.float32)
+    n_samples = len(origin)
+    omega_f = np.ascontiguousarray(omega, dtype=_EMBREE_DTYPE)
     local = threading.local()
     box = np.full(spp, 1.0 / spp, dtype=np.float32)
+    largest = max(1, min(_BLOCK_DIRECTIONS, _BLOCK_BYTES // (4 * n_pixels), len(omega)))
+    exact_mask = tracer.mask_is_exact
 
-    def one(k):
+    def buffers():
+        bufs = getattr(local, "bufs", None)
+        if bufs is None:
+            bufs = local.bufs = {
+                "cos": np.empty(n_samples, dtype=np.float32),
+                "tfar": np.empty(n_samples, dtype=_EMBREE_DTYPE),
+                "contrib": np.empty(n_samples, dtype=np.float32) if spp > 1 else None,
+                "rows": np.empty((largest, n_pixels), dtype=np.float32),
+            }
+        return bufs
+
+    def one(k, row, bufs):
+        """Row k of Tᵀ into ``row`` (n_pixels,): box filter of ρ/π · max(0, n·ω_k) · V over the samples."""
         if omega[k, 2] <= 0:
+            row[:] = 0
             return
-        w = omega[k].astype(_EMBREE_DTYPE)
-        cos = normal @ w
-        lit = np.flatnonzero(cos > 0)
-        if len(lit) == 0:
-            return
-        buf = getattr(local, "dirs", None)
-        if buf is None:
-            buf = local.dirs = np.empty((len(origin), 3), dtype=_EMBREE_DTYPE)
-        d = buf[: len(lit)]
-        _fill_rows(d, w)
-        free = tracer.unoccluded(origin.take(lit, axis=0), d)
-        contrib = np.zeros(len(weight), dtype=np.float32)
-        hit = lit[free]
-        contrib[hit] = weight.take(hit) * cos.take(hit)
-        out[:, k] = contrib if spp == 1 else contrib.reshape(n_pixels, spp) @ box  # box filter, 1/spp each
+        w = omega_f[k : k + 1]  # (1, 3): one direction for every ray
+        cos = np.matmul(normal, w[0], out=bufs["cos"])
+        tfar = bufs["tfar"]
+        # tfar = copysign(_TFAR, n·ω) on the bits, 3× faster than np.copysign: n·ω < 0 gives
+        # tfar < tnear = 0, a ray Embree skips; n·ω = +0 exactly is traced and contributes 0
+        np.bitwise_and(cos.view(np.int32), _SIGN_BIT, out=tfar.view(np.int32))
+        np.bitwise_or(tfar.view(np.int32), _TFAR_BITS, out=tfar.view(np.int32))
+        free = tracer.occlusion_mask(origin, w, tfar)  # −1 free, 0 in shadow or skipped
+        contrib = row if spp == 1 else bufs["contrib"]
+        if exact_mask:
+            np.multiply(cos, weight, out=contrib)  # ρ/π · n·ω, Eq. 2
+            np.bitwise_and(contrib.view(np.int32), free, out=contrib.view(np.int32))  # · V, and +0 where skipped
+        else:  # another embreex: the mask as a bool
+            np.maximum(cos, 0, out=contrib)
+            np.multiply(contrib, weight, out=contrib)  # ρ/π · max(0, n·ω)
+            np.copyto(contrib, 0, where=free != -1)  # · V
+        if spp > 1:
+            np.matmul(contrib.reshape(n_pixels, spp), box, out=row)  # box filter, 1/spp each
+
+    def block(span):
+        start, stop = span
+        bufs = buffers()
+        rows = bufs["rows"][: stop - start]
+        for j, k in enumerate(range(start, stop)):
+            one(k, rows[j], bufs)
+        out.result()[:, start:stop] = rows.T
+        return stop - start
 
     from tqdm import tqdm
 
     with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(_THREADS) as pool:
-        jobs = pool.map(one, range(len(omega)))
-        for _ in tqdm(jobs, total=len(omega), desc=f"transport {name}", unit="dir", disable=not progress, leave=False):
-            pass
-    return out
+        out = pool.submit(_zeros, (n_pixels, len(omega)), np.float32)  # T, while the other thread traces
+        jobs = pool.map(block, _direction_blocks(len(omega), _THREADS, largest))
+        with tqdm(total=len(omega), desc=f"transport {name}", unit="dir", disable=not progress, leave=False) as bar:
+            for done in jobs:
+                bar.update(done)
+    return out.result()
 
 
 def _cache_key(scene, omega, spp):
