@@ -225,7 +225,7 @@ def main(argv=None):
             sel = [r for r in results if r["scene"] == scene_name and r["N"] == n]
             cells = " ".join(f"{np.mean([r['rms'] for r in sel if r['spp'] == s]):8.2f}" for s in spps)
             print(f"{scene_name:<14} {n:>5} {cells} {np.mean([r['mitsuba_noise'] for r in sel]):9.2f}")
-    print(f"\nMitsuba noise: one render's RMS, RMS(seed0 − seed1)/√2; the two-seed reference carries 1/√2 of it.")
+    print("\nMitsuba noise: one render's RMS, RMS(seed0 − seed1)/√2; the two-seed reference carries 1/√2 of it.")
     print(f"total {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -102,7 +102,7 @@ def _markers() -> np.ndarray:
     """Eight registration corners (Sec. 6.3.2): four seat-top corners, four backrest-top corners."""
     sx, sy = 0.5 * SEAT_WIDTH, 0.5 * SEAT_DEPTH
     seat = [[-sx, -sy, SEAT_TOP], [sx, -sy, SEAT_TOP], [sx, sy, SEAT_TOP], [-sx, sy, SEAT_TOP]]
-    (xl, yb), (xr, _) = _leg_xy()[2], _leg_xy()[3]
+    yb, xr = _leg_xy()[2][1], _leg_xy()[3][0]
     rx, ry0, ry1 = xr + 0.5 * LEG, yb - 0.5 * RAIL_DEPTH, yb + 0.5 * RAIL_DEPTH
     top = [[-rx, ry0, BACK_TOP], [rx, ry0, BACK_TOP], [rx, ry1, BACK_TOP], [-rx, ry1, BACK_TOP]]
     return np.array(seat + top, dtype=np.float64)
