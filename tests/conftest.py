@@ -11,6 +11,20 @@ from sparselight.transport import build_transport
 RHO = 0.8
 
 
+def json_numbers(node, path="results"):
+    """Every number (int or float, not bool) in a parsed JSON document, with where it sits."""
+    if isinstance(node, bool):
+        return
+    if isinstance(node, (int, float)):
+        yield path, node
+    elif isinstance(node, dict):
+        for k, v in node.items():
+            yield from json_numbers(v, f"{path}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from json_numbers(v, f"{path}[{i}]")
+
+
 def plane_mesh(size=20.0):
     h = size / 2
     return trimesh.Trimesh(vertices=[[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], faces=[[0, 1, 2], [0, 2, 3]])

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import json_numbers
 from sparselight.experiments import paper, peer
 from sparselight.experiments.paper import PEER_LABELS, run_paper_experiments
 from sparselight.methods import COMPARISON
@@ -29,27 +30,13 @@ def _reject_constant(name):
     raise ValueError(f"results.json holds the non-finite number {name}")
 
 
-def _numbers(obj, path="results"):
-    """Every number (int or float, not bool) in a parsed JSON document, with where it sits."""
-    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
-        return
-    if isinstance(obj, (int, float)):
-        yield path, obj
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _numbers(v, f"{path}.{k}")
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _numbers(v, f"{path}[{i}]")
-
-
 def _check_report(out, results):
     for name in ("report.md", "report.html", "results.json", *FIGURES):
         assert (out / name).is_file(), f"{name} missing"
     for name in results["figures"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{name} is not a PNG"
     doc = json.loads((out / "results.json").read_text(), parse_constant=_reject_constant)
-    numbers = list(_numbers(doc))
+    numbers = list(json_numbers(doc))
     assert len(numbers) > 200
     bad = [(p, v) for p, v in numbers if not math.isfinite(v)]
     assert not bad, bad[:5]
@@ -270,3 +257,25 @@ def test_peer_refuses_a_mismatched_image():
         peer.fit_envmap(scene, np.arange(10), np.ones(9), budget_s=1.0, max_iter=5)
     with pytest.raises(ValueError, match="max_iter"):
         peer.fit_envmap(scene, np.arange(10), np.ones(10), budget_s=1.0, max_iter=0)
+
+
+def test_cached_render_reuses_good_entries_and_rerenders_bad_ones(tmp_path):
+    from sparselight.experiments import cached_render
+
+    calls = []
+
+    def render():
+        calls.append(1)
+        return np.full((2, 3, 3), 0.5)
+
+    path = tmp_path / "r.npy"
+    img, cached = cached_render(path, (2, 3, 3), render, "test")
+    assert not cached and path.is_file() and img.dtype == np.float32
+    img, cached = cached_render(path, (2, 3, 3), render, "test")
+    assert cached and len(calls) == 1 and np.all(img == 0.5)
+    np.save(path, np.full((2, 3, 3), np.nan))
+    with pytest.warns(RuntimeWarning, match="test cache entry r.npy is unusable"):
+        img, cached = cached_render(path, (2, 3, 3), render, "test")
+    assert not cached and len(calls) == 2 and np.all(img == 0.5)
+    with pytest.warns(RuntimeWarning, match="unusable"):
+        assert not cached_render(path, (3, 3, 3), render, "test")[1]  # wrong shape

@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
+from conftest import json_numbers  # noqa: E402
 from sparselight.camera import Camera  # noqa: E402
 from sparselight.experiments.photos import OBJECTS, REGISTRATION_TOL, run_photo_experiments  # noqa: E402
 from sparselight.io import read_image  # noqa: E402
@@ -30,20 +31,6 @@ def quick_run(tmp_path_factory):
     t0 = time.perf_counter()
     results = run_photo_experiments(out, quick=True, cache=cache, progress=False, log=lines.append)
     return out, cache, results, time.perf_counter() - t0, lines
-
-
-def _numbers(node, path="results"):
-    """Every number in a JSON tree, with where it sits."""
-    if isinstance(node, bool):
-        return
-    if isinstance(node, (int, float)):
-        yield path, node
-    elif isinstance(node, dict):
-        for k, v in node.items():
-            yield from _numbers(v, f"{path}.{k}")
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            yield from _numbers(v, f"{path}[{i}]")
 
 
 def test_quick_run_is_quick_and_logs(quick_run):
@@ -76,7 +63,7 @@ def test_results_json_is_complete_and_finite(quick_run):
     text = (out / "results.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     doc = json.loads(text)
-    bad = [(p, v) for p, v in _numbers(doc) if not math.isfinite(v)]
+    bad = [(p, v) for p, v in json_numbers(doc) if not math.isfinite(v)]
     assert not bad, bad[:5]
     assert doc["table4"] and doc["table5"] and doc["fig13"]["status"] == "ok"
     ok = [r for r in doc["table4"] if all(r[o].get("status") == "ok" for o in OBJECTS)]

@@ -1,6 +1,9 @@
 """The paper's experiments, reproducible from one command (``sparselight experiment paper``)."""
 
 import time
+import warnings
+
+import numpy as np
 
 
 def available_methods(log, tag):
@@ -36,3 +39,29 @@ class StepTimer:
         now = time.perf_counter()
         self.steps[name] = self.steps.get(name, 0.0) + now - self._tick
         self._tick = now
+
+
+def cached_render(path, shape, render, what):
+    """(image, cached): the (H, W, 3) float32 image at ``path`` (.npy) when it is usable, else ``render()``.
+
+    A cache entry of the wrong shape or with non-finite values is re-rendered with a warning; a new
+    render is stored atomically. ``path`` None: no cache. ``what`` names the entry in the warning.
+    """
+    from ..io import atomic_write
+
+    if path is not None and path.is_file():
+        try:
+            img = np.load(path, allow_pickle=False)
+            if img.shape == shape and np.all(np.isfinite(img)):
+                return img.astype(np.float32), True
+            raise ValueError(f"shape {img.shape} or non-finite values")
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"{what} cache entry {path.name} is unusable ({exc}); re-rendering", RuntimeWarning, stacklevel=3)
+    img = np.asarray(render(), dtype=np.float32)
+    if path is not None:
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.save(f, img)
+
+        atomic_write(path, write)
+    return img, False

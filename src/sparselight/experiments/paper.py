@@ -55,7 +55,7 @@ from ..report import markdown_table, pyplot, save_figure, save_panels, tonemap, 
 from ..scene import builtin_scene
 from ..solvers import l1ls_nonneg
 from ..transport import build_transport, default_cache_dir
-from . import StepTimer, available_methods
+from . import StepTimer, available_methods, cached_render
 from . import peer
 
 __all__ = ["run_paper_experiments", "PAPER_TABLE1", "PAPER_TABLE2", "PAPER_TABLE3", "PROBES"]
@@ -237,23 +237,9 @@ def _mitsuba_render_cached(scene, env, probe_sha, spp, seed, folder):
 
     path = folder / f"mitsuba-{_truth_key(scene, probe_sha, spp, seed)}.npy" if folder is not None else None
     shape = (scene.camera.height, scene.camera.width, 3)
-    if path is not None and path.is_file():
-        try:
-            img = np.load(path, allow_pickle=False)
-            if img.shape == shape and np.all(np.isfinite(img)):
-                return img.astype(np.float32), True
-            raise ValueError(f"shape {img.shape} or non-finite values")
-        except (OSError, ValueError) as exc:
-            warnings.warn(f"Mitsuba truth cache entry {path.name} is unusable ({exc}); re-rendering", RuntimeWarning, stacklevel=2)
-    img = render_mitsuba(scene, envmap=env, spp=spp, bounces=_BOUNCES, seed=seed, sampler=_MITSUBA_SAMPLER, envmap_supersample=_MITSUBA_SUPERSAMPLE)
-    img = np.asarray(img, dtype=np.float32)
-    if path is not None:
-        def write(tmp):
-            with open(tmp, "wb") as f:
-                np.save(f, img)
-
-        atomic_write(path, write)
-    return img, False
+    return cached_render(path, shape, lambda: render_mitsuba(
+        scene, envmap=env, spp=spp, bounces=_BOUNCES, seed=seed, sampler=_MITSUBA_SAMPLER,
+        envmap_supersample=_MITSUBA_SUPERSAMPLE), "Mitsuba truth")
 
 
 def _gray_weights(env, omega):

@@ -65,7 +65,7 @@ from ..report import markdown_table, pyplot, save_figure, save_panels, write_htm
 from ..scene import builtin_scene
 from ..sphere import real_sh
 from ..transport import build_transport, default_cache_dir
-from . import StepTimer, available_methods
+from . import StepTimer, available_methods, cached_render
 
 __all__ = [
     "run_photo_experiments",
@@ -254,22 +254,8 @@ def _render_cached(scene, env, probe_sha, folder, *, glossy, bounces, spp):
     if folder is not None:
         path = folder / f"photo-{_render_key(scene, probe_sha, bsdf, bounces, spp, mitsuba_variant())}.npy"
     shape = (scene.camera.height, scene.camera.width, 3)
-    if path is not None and path.is_file():
-        try:
-            img = np.load(path, allow_pickle=False)
-            if img.shape == shape and np.all(np.isfinite(img)):
-                return img.astype(np.float32), True
-            raise ValueError(f"shape {img.shape} or non-finite values")
-        except (OSError, ValueError) as exc:
-            warnings.warn(f"Mitsuba render cache entry {path.name} is unusable ({exc}); re-rendering", RuntimeWarning, stacklevel=2)
-    img = np.asarray(_render(scene, env, glossy=glossy, bounces=bounces, spp=spp), dtype=np.float32)
-    if path is not None:
-        def write(tmp):
-            with open(tmp, "wb") as f:
-                np.save(f, img)
-
-        atomic_write(path, write)
-    return img, False
+    return cached_render(path, shape, lambda: _render(scene, env, glossy=glossy, bounces=bounces, spp=spp),
+                         "Mitsuba render")
 
 
 # -- the camera: exposure, noise, 8 bits, JPEG -----------------------------------------------------------------
