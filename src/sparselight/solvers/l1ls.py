@@ -189,7 +189,8 @@ def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
 
 
 def _newton_cholesky(A, gram, d1, rhs):
-    """Solve (2AᵀA + diag(d1)) Δx = rhs exactly; A (m, n), gram AᵀA (n, n) or None, d1 > 0 (n,).
+    """Solve (2AᵀA + diag(d1)) Δx = rhs exactly; A (m, n), gram AᵀA (n, n; used, and needed, only
+    for m ≥ n), d1 > 0 (n,).
 
     For m < n by the Woodbury identity: with u = rhs / d1,
     Δx = u − D⁻¹Aᵀ (½ I + A D⁻¹ Aᵀ)⁻¹ A u, D = diag(d1), one m × m Cholesky
@@ -205,7 +206,7 @@ def _newton_cholesky(A, gram, d1, rhs):
         factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
         w = scipy.linalg.cho_solve(factor, A @ u, check_finite=False)
         return u - inv_d * (2.0 * (A.T @ w))
-    H = 2.0 * (A.T @ A if gram is None else gram)
+    H = 2.0 * gram
     H[np.diag_indices(n)] += d1
     factor = scipy.linalg.cho_factor(H, lower=True, overwrite_a=True, check_finite=False)
     return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
@@ -364,8 +365,11 @@ def l1ls_nonneg(
         return L1LSResult(x=np.zeros(n), status="solved", n_newton=0, n_pcg=0, gap=0.0,
                           history=hist, newton_solver=newton_solver)
 
-    # Jacobi preconditioner: true diagonal of the Hessian 2AᵀA (unit columns would give 2).
-    diag_ata2 = 2.0 * (np.einsum("ij,ij->j", A, A) if gram is None else np.diag(gram).copy())
+    if newton_solver == "pcg":
+        # Jacobi preconditioner: true diagonal of the Hessian 2AᵀA (unit columns would give 2).
+        diag_ata2 = 2.0 * (np.einsum("ij,ij->j", A, A) if gram is None else np.diag(gram).copy())
+    elif gram is None and m >= n:
+        gram = At @ A  # the Cholesky path factorises 2AᵀA + diag(d1): form AᵀA once, not per step
 
     t = min(max(1.0, 1.0 / lam) if lam > 0 else math.inf, n / 1e-3)
     dual_best = -math.inf
