@@ -105,7 +105,8 @@ def _trace_one_column_at_a_time(tracer, samples, omega, n_pixels, spp):
             continue
         cos = normal @ w
         lit = np.flatnonzero(cos > 0)
-        hit = lit[tracer.unoccluded(origin[lit], np.broadcast_to(w, (len(lit), 3)))]
+        dirs = np.ascontiguousarray(np.broadcast_to(w, (len(lit), 3)))
+        hit = lit[tracer._scene.run(np.ascontiguousarray(origin[lit]), dirs, query="OCCLUDED") == -1]  # embreex itself
         contrib = np.zeros(len(origin), np.float32)
         contrib[hit] = weight[hit] * cos[hit]
         T[:, k] = contrib.reshape(n_pixels, spp) @ np.full(spp, 1 / spp, np.float32)

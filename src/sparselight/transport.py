@@ -88,15 +88,6 @@ class _EmbreeTracer:
         out = self._scene.run(o, d, output=1)
         return out["primID"].astype(np.int64), out["tfar"]
 
-    def unoccluded(self, origins, directions):
-        """(n,) bool: True where the ray escapes the scene (embreex returns −1 for a free ray).
-
-        ``directions`` is (n, 3), or (1, 3) for one direction shared by every ray.
-        """
-        o = np.ascontiguousarray(origins, dtype=_EMBREE_DTYPE)
-        d = np.ascontiguousarray(directions, dtype=_EMBREE_DTYPE)
-        return self._scene.run(o, d, query="OCCLUDED") == -1
-
     def occlusion_mask(self, origins, directions, tfar):
         """(n,) int32 straight from embreex: −1 where the ray escapes, 0 where it hits geometry before ``tfar``.
 
