@@ -188,7 +188,7 @@ def test_newton_cholesky_solves_the_newton_system_exactly(shape):
     d1 = 10.0 ** rng.uniform(-6, 6, shape[1])  # barrier terms span many decades near the end
     rhs = rng.standard_normal(shape[1])
     H = 2.0 * A.T @ A + np.diag(d1)
-    dx = l1ls_module._newton_cholesky(A, A.T @ A, d1, rhs)
+    dx, _ = l1ls_module._NewtonSystem(A, A.T @ A).solve(d1, rhs)
     np.testing.assert_allclose(H @ dx, rhs, rtol=0, atol=1e-8 * np.abs(rhs).max() * np.linalg.cond(H) ** 0.5)
     np.testing.assert_allclose(dx, np.linalg.solve(H, rhs), rtol=1e-6, atol=1e-12)
 

@@ -13,7 +13,9 @@ Newton system's solve tolerance:
   reduced problem (m = 488, n = 977) is not. There PCG needs 100–250 iterations per Newton step
   (AᵀA is ill-conditioned: neighbouring directions' shadow images are nearly parallel), each a
   memory-bound pass over A, while one Cholesky of the m × m Woodbury form costs about as much as
-  20 of them (measured: l1_ls 0.9 s with PCG, 0.13 s with Cholesky, same Newton steps and
+  20 of them. The factor is computed in float32 and its solutions refined to float64 accuracy
+  by a few CG steps (`_NewtonSystem`), which halves the cost again (measured, one core: l1_ls
+  0.9 s with PCG, 0.18 s with a float64 factor, 0.10 s mixed precision; same Newton steps and
   result). ``newton_solver="pcg"`` runs the original truncated-Newton path.
 """
 
@@ -41,6 +43,11 @@ _STEP_FOR_T_UPDATE = 0.5  # t is raised only after a step of at least this lengt
 # doubles (128 MB here) and one factorisation costs ~min(m, n)² max(m, n) flops, about 20–40 PCG
 # iterations' worth for the reduced problems of the paper method (m ≤ n/2, n ≤ 3000).
 _DIRECT_MAX = 4000
+# Mixed-precision Newton solves (`_NewtonSystem`): CG on the float64 system, preconditioned by the
+# float32 factor, stops at this relative residual — near the ~1e-13 a float64 Cholesky solve
+# reaches at the paper's sizes — and falls back to a float64 factor after this many iterations.
+_REFINE_RTOL = 1e-12
+_REFINE_MAX_ITER = 30
 _NEWTON_SOLVERS = ("auto", "cholesky", "pcg")
 
 
@@ -68,9 +75,15 @@ class L1LSResult:
         ``"gap"`` (absolute), ``"rel_gap"``, ``"t"`` (barrier parameter used for the following
         Newton step), ``"step"`` (accepted line-search step length, ``nan`` if no step followed),
         ``"pcg_iter"`` and ``"pcg_flag"`` (0 converged, 1 hit ``max_pcg``, 4 breakdown; -1 if no
-        step followed or the step was solved by Cholesky).
+        step followed or the step was solved by Cholesky); with ``newton_solver="cholesky"`` also
+        ``"refine_iter"`` (CG iterations on the float32 factor, −1 where the float64 factor was
+        used instead).
     newton_solver : {"cholesky", "pcg"}
         How the Newton systems were solved.
+    n_refine : int
+        "cholesky": total CG iterations that refined the float32 factor's solutions.
+    n_float64 : int
+        "cholesky": Newton steps whose system was factorised in float64 instead (the fallback).
     """
 
     x: np.ndarray
@@ -80,6 +93,8 @@ class L1LSResult:
     gap: float
     history: list = field(default_factory=list, repr=False)
     newton_solver: str = "pcg"
+    n_refine: int = 0
+    n_float64: int = 0
 
     @property
     def solved(self) -> bool:
@@ -188,28 +203,123 @@ def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
     return x, max_iter, 1
 
 
-def _newton_cholesky(A, gram, d1, rhs):
-    """Solve (2AᵀA + diag(d1)) Δx = rhs exactly; A (m, n), gram AᵀA (n, n; used, and needed, only
-    for m ≥ n), d1 > 0 (n,).
+class _NewtonSystem:
+    """Exact solves of the Newton system (2AᵀA + diag(d1)) Δx = rhs, d1 > 0 (n,), for a fixed A (m, n).
 
-    For m < n by the Woodbury identity: with u = rhs / d1,
-    Δx = u − D⁻¹Aᵀ (½ I + A D⁻¹ Aᵀ)⁻¹ A u, D = diag(d1), one m × m Cholesky
-    (min(m, n)² max(m, n) flops, BLAS syrk). Otherwise one n × n Cholesky of the Hessian itself.
+    For m < n by the Woodbury identity: with u = rhs / d1 and B = A D^-½ (D = diag(d1)),
+    Δx = u − 2 D⁻¹Aᵀ w with (I + 2 B Bᵀ) w = A u, an m × m system. Otherwise the n × n
+    Hessian 2AᵀA + D itself, from AᵀA (``gram``) formed once.
+
+    Mixed precision (as in LAPACK's dsposv, but with conjugate gradients instead of plain
+    iterative refinement): the system matrix, Jacobi-scaled to a unit diagonal, is formed and
+    factorised in float32 (BLAS ssyrk and spotrf, about half the time of float64), and its factor
+    preconditions CG on the exact float64 operator down to a relative residual of
+    _REFINE_RTOL. Near the end of the barrier path the matrix's condition number reaches ~10⁸,
+    where plain refinement from a float32 factor stalls but CG still converges in a few steps
+    (measured, paper problem m = 488, n = 977: 1–5 iterations per Newton step, solutions equal
+    to the float64 factor's within 1e-10). When the float32 factor fails (not positive
+    definite) or CG does not converge in _REFINE_MAX_ITER steps, the system is factorised in
+    float64 instead.
     """
-    m, n = A.shape
-    if m < n:
+
+    def __init__(self, A, gram):
+        self.A = A
+        m, n = A.shape
+        self.woodbury = m < n
+        if self.woodbury:
+            self.A32 = A.astype(np.float32)
+            self.A32_sq = self.A32 * self.A32
+            self.buf = np.empty_like(self.A32)
+        else:
+            self.gram = gram
+            self.gram32 = gram.astype(np.float32)
+            self.diag_gram = np.diag(gram).copy()
+
+    def solve(self, d1, rhs):
+        """(Δx (n,), CG iterations; −1 when the float64 factor was used)."""
+        if not self.woodbury:
+            H = self.gram  # 2 gram v + d1 v
+
+            def op(v):
+                return 2.0 * (H @ v) + d1 * v
+
+            s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
+            s32 = s.astype(np.float32)
+            M32 = 2.0 * self.gram32
+            M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
+            M32 *= s32[:, None]
+            M32 *= s32[None, :]
+            x, n_iter = _refined_solve(M32, s, op, rhs, lambda: self._float64_hessian(d1))
+            return x, n_iter
+        A = self.A
         inv_d = 1.0 / d1
         u = inv_d * rhs
-        # 2·(A D^-1/2)(A D^-1/2)ᵀ + I = 2 (½ I + A D⁻¹ Aᵀ); lower triangle only.
-        M = scipy.linalg.blas.dsyrk(2.0, A * np.sqrt(inv_d), lower=1)
-        M[np.diag_indices(m)] += 1.0
-        factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
-        w = scipy.linalg.cho_solve(factor, A @ u, check_finite=False)
-        return u - inv_d * (2.0 * (A.T @ w))
-    H = 2.0 * gram
-    H[np.diag_indices(n)] += d1
-    factor = scipy.linalg.cho_factor(H, lower=True, overwrite_a=True, check_finite=False)
-    return scipy.linalg.cho_solve(factor, rhs, check_finite=False)
+
+        def op(v):
+            return v + 2.0 * (A @ (inv_d * (A.T @ v)))
+
+        inv_d32 = inv_d.astype(np.float32)
+        s = 1.0 / np.sqrt(1.0 + 2.0 * (self.A32_sq @ inv_d32).astype(np.float64))
+        # Rows of S B in float32, then S M S = S² + 2 (S B)(S B)ᵀ, lower triangle by syrk on the
+        # Fortran view (no copy).
+        np.multiply(self.A32, np.sqrt(inv_d32)[None, :], out=self.buf)
+        self.buf *= s.astype(np.float32)[:, None]
+        M32 = scipy.linalg.blas.ssyrk(2.0, self.buf.T, lower=1, trans=1)
+        M32[np.diag_indices_from(M32)] += (s * s).astype(np.float32)
+        w, n_iter = _refined_solve(M32, s, op, A @ u, lambda: self._float64_woodbury(inv_d))
+        return u - inv_d * (2.0 * (A.T @ w)), n_iter
+
+    def _float64_woodbury(self, inv_d):
+        M = scipy.linalg.blas.dsyrk(2.0, (self.A * np.sqrt(inv_d)).T, lower=1, trans=1)
+        M[np.diag_indices_from(M)] += 1.0
+        return M
+
+    def _float64_hessian(self, d1):
+        H = 2.0 * self.gram
+        H[np.diag_indices_from(H)] += d1
+        return H
+
+
+def _refined_solve(M32, s, op, b, float64_matrix):
+    """Solve op(x) = b (op: the exact SPD operator, float64) given the lower triangle of
+    S M S in float32 (S = diag(s)): CG preconditioned by its float32 Cholesky factor.
+
+    Returns (x, CG iterations), or (the float64 Cholesky solution of ``float64_matrix()``, −1)
+    when the float32 factor fails or CG does not reach _REFINE_RTOL in _REFINE_MAX_ITER steps.
+    """
+    factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
+    b_norm = float(np.linalg.norm(b))
+    if info == 0 and b_norm > 0.0:
+
+        def precondition(r):
+            z, _ = scipy.linalg.lapack.spotrs(factor, (s * r).astype(np.float32), lower=1)
+            return s * z
+
+        x = precondition(b)
+        r = b - op(x)
+        z = precondition(r)
+        p = z.copy()
+        rz = float(r @ z)
+        for it in range(_REFINE_MAX_ITER + 1):
+            if float(np.linalg.norm(r)) <= _REFINE_RTOL * b_norm:
+                return x, it
+            q = op(p)
+            pq = float(p @ q)
+            if not pq > 0.0:
+                break
+            step = rz / pq
+            x += step * p
+            r -= step * q
+            z = precondition(r)
+            rz_new = float(r @ z)
+            p *= rz_new / rz
+            p += z
+            rz = rz_new
+    elif info == 0:
+        return np.zeros_like(b), 0
+    M = float64_matrix()
+    factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
+    return scipy.linalg.cho_solve(factor, b, check_finite=False), -1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -263,7 +373,8 @@ def l1ls_nonneg(
     newton_solver : {"auto", "cholesky", "pcg"}, default="auto"
         How each Newton system is solved: "pcg", the original's truncated Newton (Jacobi PCG to
         the tolerance below, ``max_pcg``, ``eta``); "cholesky", exactly, by one Cholesky
-        factorisation per Newton step (of the m × m Woodbury form when m < n); "auto",
+        factorisation per Newton step (of the m × m Woodbury form when m < n; in float32,
+        refined to float64 accuracy by CG, `_NewtonSystem`); "auto",
         "cholesky" when min(m, n) ≤ 4000, else "pcg". Both take the same Newton steps up to the
         PCG tolerance and stop by the same duality-gap rule.
 
@@ -368,8 +479,10 @@ def l1ls_nonneg(
     if newton_solver == "pcg":
         # Jacobi preconditioner: true diagonal of the Hessian 2AᵀA (unit columns would give 2).
         diag_ata2 = 2.0 * (np.einsum("ij,ij->j", A, A) if gram is None else np.diag(gram).copy())
-    elif gram is None and m >= n:
-        gram = At @ A  # the Cholesky path factorises 2AᵀA + diag(d1): form AᵀA once, not per step
+    else:
+        if gram is None and m >= n:
+            gram = At @ A  # the Cholesky path factorises 2AᵀA + diag(d1): form AᵀA once, not per step
+        newton_system = _NewtonSystem(A, gram)
 
     t = min(max(1.0, 1.0 / lam) if lam > 0 else math.inf, n / 1e-3)
     dual_best = -math.inf
@@ -378,6 +491,9 @@ def l1ls_nonneg(
     dx = np.zeros(n)
     history: list[dict] = []
     n_pcg_total = 0
+    n_refine_total = 0
+    n_float64 = 0
+    refine_iter = -1
     n_newton = 0
     status = "max_iter"
     rel_gap = math.inf
@@ -419,7 +535,10 @@ def l1ls_nonneg(
         d1 = inv_x * inv_x / t
         grad = 2.0 * Atz + lam - inv_x / t
         if newton_solver == "cholesky":
-            dx, pcg_iter, pcg_flag = _newton_cholesky(A, gram, d1, -grad), 0, -1
+            dx, refine_iter = newton_system.solve(d1, -grad)
+            pcg_iter, pcg_flag = 0, -1
+            n_refine_total += max(refine_iter, 0)
+            n_float64 += refine_iter < 0
         else:
             inv_precond = 1.0 / (diag_ata2 + d1)
             norm_g = float(np.linalg.norm(grad))
@@ -452,6 +571,8 @@ def l1ls_nonneg(
                     break
             s *= _LS_BETA
         entry.update(t=t, pcg_iter=pcg_iter, pcg_flag=pcg_flag, step=s if accepted else 0.0)
+        if newton_solver == "cholesky":
+            entry["refine_iter"] = refine_iter
         if not accepted:
             status = "failed"
             break
@@ -460,7 +581,8 @@ def l1ls_nonneg(
         x = new_x
 
     return L1LSResult(x=x, status=status, n_newton=n_newton, n_pcg=n_pcg_total, gap=rel_gap,
-                      history=history, newton_solver=newton_solver)
+                      history=history, newton_solver=newton_solver, n_refine=n_refine_total,
+                      n_float64=n_float64)
 
 
 def kkt_violation(A, y, lam, x) -> float:
