@@ -45,7 +45,7 @@ class PaperMethod(Method):
     newton_solver : {"auto", "cholesky", "pcg"}, default="auto"
         How l1_ls solves its Newton systems (`sparselight.solvers.l1ls_nonneg`): "pcg" is the
         original's truncated Newton; "auto" factorises them exactly at the paper's sizes, which
-        is 7× faster with the same Newton steps and result.
+        is 7–9× faster with the same Newton steps and result.
     random_state : int, default=0
         Seed of the random projection.
 
