@@ -9,7 +9,7 @@ from conftest import RHO, plane_mesh, pole_scene
 
 from sparselight.camera import Camera
 from sparselight.lighting import Lighting
-from sparselight.methods.sparse import SparseMethod, _ActiveSet, _adjoint, _Factor, observability, plot_observability, solve_nonneg_lasso_gram
+from sparselight.methods.sparse import SparseMethod, _ActiveSet, _Factor, observability, plot_observability, solve_nonneg_lasso_gram
 from sparselight.metrics import rms255
 from sparselight.scene import Scene, SceneObject
 from sparselight.solvers import nnls_gram
@@ -173,13 +173,6 @@ def test_factor_append_drop_and_held_positions(rng):
     x = np.zeros(fac.N)
     x[P] = z
     assert np.allclose(nu, q[P[R]] - Q[P[R]] @ x, rtol=1e-8, atol=1e-10)  # the held positions' dual values
-
-
-def test_adjoint_is_the_float64_product(box_transport, rng):
-    V = rng.standard_normal((box_transport.n_pixels, 3))
-    exact = box_transport.T.astype(np.float64).T @ V
-    assert np.allclose(_adjoint(box_transport, V), exact, rtol=1e-13, atol=1e-13 * np.abs(exact).max())
-    assert np.allclose(_adjoint(box_transport, V[:, 0]), exact[:, 0], rtol=1e-13, atol=1e-13 * np.abs(exact).max())
 
 
 @pytest.fixture(scope="module")

@@ -85,8 +85,12 @@ def test_harmonic_images_of_constant_radiance_match_uniform_lighting(box_transpo
 def test_gram_and_adjoint_are_exact(box_transport, rng):
     T = box_transport.T.astype(np.float64)
     assert np.allclose(box_transport.gram, T.T @ T)
-    v = rng.random((box_transport.n_pixels, 3))
-    assert np.allclose(box_transport.adjoint(v), T.T @ v)
+    assert box_transport.n_pixels % 64 and box_transport.n_pixels > 64  # several row blocks, one partial
+    v = rng.standard_normal((box_transport.n_pixels, 3))
+    exact = T.T @ v
+    tol = dict(rtol=1e-13, atol=1e-13 * np.abs(exact).max())
+    assert np.allclose(box_transport.adjoint(v), exact, **tol)
+    assert np.allclose(box_transport.adjoint(v[:, 0]), exact[:, 0], **tol)
 
 
 def test_source_images_match_transport_columns(box_transport):

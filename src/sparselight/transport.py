@@ -58,6 +58,11 @@ _TFAR_BITS = _TFAR.view(np.int32)
 _SIGN_BIT = np.int32(-(1 << 31))  # of a float32, as int32
 
 _BLOCK_ROWS = 4096  # rows of T converted to float64 at a time for exact Gram products
+# Rows of T converted to float64 at a time by `Transport.adjoint`: a 64 × N block stays in cache,
+# which makes the exact float64 product 1.2× the cost of a float32 one (128², N = 1000; 4096-row
+# blocks made it 2–3× slower). A float32 product is not enough for the sparse method: its
+# cross-validation errors are differences of terms up to 10⁸ times larger on noise-free images.
+_ADJOINT_ROWS = 64
 
 
 def default_cache_dir():
@@ -288,12 +293,20 @@ class Transport:
         return _readonly(G)
 
     def adjoint(self, values):
-        """Tᵀ v for pixel values v (d,) or (d, C), in float64: (N,) or (N, C)."""
+        """Tᵀ v for pixel values v (d,) or (d, C), in float64: (N,) or (N, C).
+
+        Exact products of the float32 T: it is converted to float64 `_ADJOINT_ROWS` rows at a
+        time into one buffer that stays in cache.
+        """
         v = np.asarray(values, dtype=np.float64)
-        out = np.zeros((self.n_directions,) + v.shape[1:])
-        for start, block in zip(range(0, self.n_pixels, _BLOCK_ROWS), self._row_blocks()):
-            out += block.T @ v[start : start + _BLOCK_ROWS]
-        return out
+        v2 = v.reshape(len(v), -1)
+        out = np.zeros((self.n_directions, v2.shape[1]))
+        buf = np.empty((_ADJOINT_ROWS, self.n_directions))
+        for start in range(0, self.n_pixels, _ADJOINT_ROWS):
+            block = buf[: min(_ADJOINT_ROWS, self.n_pixels - start)]
+            np.copyto(block, self.T[start : start + _ADJOINT_ROWS])
+            out += block.T @ v2[start : start + _ADJOINT_ROWS]
+        return out.reshape((self.n_directions,) + v.shape[1:])
 
     def _row_blocks(self):
         for start in range(0, self.n_pixels, _BLOCK_ROWS):

@@ -69,12 +69,6 @@ _LAMBDA_MIN_RATIO = 1e-4
 _PER_DECADE = 4
 _PATIENCE = 3
 
-# Rows of T converted to float64 at a time by `_adjoint` (Tᵀb): a 64 × N block stays in cache,
-# which made the exact float64 product 1.2× the cost of a float32 one (128², N = 1000; a float32
-# product is not enough: the held-out errors of the cross-validation are differences of terms
-# up to 10⁸ times larger on noise-free images).
-_ADJOINT_ROWS = 64
-
 # The refinement's pattern search stops when its step is below this fraction of a grid spacing;
 # the step shrinks by _SEARCH_SHRINK after each round that does not move to the ring.
 _SEARCH_STOP = 1.0 / 32.0
@@ -550,24 +544,6 @@ def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
     return x[:, 0], kkt
 
 
-def _adjoint(transport, V):
-    """Tᵀ V for pixel values V (d,) or (d, m): (N,) or (N, m) float64, exact products of the float32 T.
-
-    T is converted to float64 `_ADJOINT_ROWS` rows at a time into one buffer that stays in cache,
-    so the conversion costs little beyond the product itself.
-    """
-    V = np.asarray(V, dtype=np.float64)
-    V2 = V.reshape(len(V), -1)
-    T = transport.T
-    out = np.zeros((T.shape[1], V2.shape[1]))
-    buf = np.empty((_ADJOINT_ROWS, T.shape[1]))
-    for start in range(0, len(V2), _ADJOINT_ROWS):
-        block = buf[: min(_ADJOINT_ROWS, len(V2) - start)]
-        np.copyto(block, T[start : start + _ADJOINT_ROWS])
-        out += block.T @ V2[start : start + _ADJOINT_ROWS]
-    return out.reshape((T.shape[1],) + V.shape[1:])
-
-
 # ----------------------------------------------------------------------------------------------
 # Image-independent Gram data of a transport (cached per transport)
 # ----------------------------------------------------------------------------------------------
@@ -813,7 +789,7 @@ class SparseMethod(Method):
             y = b.mean(axis=1)  # luminance of the albedo-corrected channels
             # One pass over T: Tᵀb per channel and Tᵀ(y on fold f) per fold.
             V = np.concatenate([b] + ([y[:, None] * (fold[:, None] == np.arange(K))] if K else []), axis=1)
-            U = _adjoint(transport, V)
+            U = transport.adjoint(V)
             Utb, u_ho = U[:, :C], U[:, C:]
             u_y = Utb.mean(axis=1)
             q_y = full.project(u_y)
@@ -1057,7 +1033,7 @@ class _Columns:
         k = len(self.grid)
         self.grid = np.append(self.grid, -1)
         self.directions = np.vstack([self.directions, omega])
-        self.traced[k] = (image, _adjoint(self.transport, image))
+        self.traced[k] = (image, self.transport.adjoint(image))
         return k
 
     def render_all(self, E):
