@@ -9,7 +9,7 @@ from sparselight.io import read_image, srgb_to_linear
 from sparselight.lighting import Lighting
 from sparselight.methods import get_method
 from sparselight.metrics import rms255
-from sparselight.photo import RobustMethod, load_mask, pixel_albedo, prepare_photo
+from sparselight.photo import RobustMethod, load_mask, prepare_photo
 from sparselight.scene import Scene, SceneObject, builtin_scene
 from sparselight.transport import build_transport
 
@@ -139,9 +139,9 @@ def test_load_mask_rejects_bad_input(tmp_path):
 # -- known albedo (paper footnote 1) ----------------------------------------------------------------------
 
 
-def test_pixel_albedo_is_the_scene_albedo(transports):
+def test_transport_albedo_is_the_scene_albedo(transports):
     for a, T in transports.items():
-        assert np.allclose(pixel_albedo(T), a, rtol=1e-6)
+        assert np.allclose(T.albedo, a, rtol=1e-6)
 
 
 def test_albedo_image_divides_out_like_a_transport_with_the_true_albedo(transports, sky):
@@ -200,7 +200,7 @@ def test_rgb_photo_with_rgb_albedo(T, T_colour, sky):
     assert prep.pixels.shape == (T.n_pixels, 3)
     assert np.allclose(prep.fit(get_method("sh")).sh, rgb.sh, atol=1e-5)
     # A coloured scene: ρ_p,c = (0.6, 0.4, 0.2), so b = I · ρ_c / A_c.
-    assert np.allclose(pixel_albedo(T_colour), [0.6, 0.4, 0.2], rtol=1e-5)
+    assert np.allclose(T_colour.albedo, [0.6, 0.4, 0.2], rtol=1e-5)
     photo = T_colour.to_image(rgb.render(T_colour) * T_colour.from_image(A) / np.array([0.6, 0.4, 0.2]))
     assert np.allclose(prepare_photo(T_colour, photo, albedo_image=A).fit(get_method("sh")).sh, rgb.sh, atol=1e-5)
     # A gray photo with a colour map uses the map's gray albedo.

@@ -13,7 +13,7 @@ A photo breaks the synthetic model in three ways that this module handles:
    corresponding albedos"), written so that no second transport is needed. Equivalently one fits
    the shading I/A against the transport of the same scene with albedo 1; both give the same
    lighting (tests/test_photo.py). ρ_p,c is the mean RGB albedo of the scene surfaces seen by
-   pixel p's sub-pixel samples (`pixel_albedo`).
+   pixel p's sub-pixel samples (`Transport.albedo`).
 2. **Pixels to ignore.** A user mask (nonzero = ignore) and, for 8-bit photos, clipped pixels:
    saturated (any channel ≥ 254 in 8-bit code values) and near-black (every channel ≤ 2) pixels
    carry no linear information. They are left out of the fit (`Transport.subset`).
@@ -33,7 +33,7 @@ from .io import linear_to_srgb, read_image, srgb_to_linear
 from .lighting import Lighting
 from .methods.base import Interval, Method, Options
 
-__all__ = ["PreparedPhoto", "prepare_photo", "pixel_albedo", "load_mask", "RobustMethod", "SATURATED_CODE", "DARK_CODE"]
+__all__ = ["PreparedPhoto", "prepare_photo", "load_mask", "RobustMethod", "SATURATED_CODE", "DARK_CODE"]
 
 #: 8-bit code value from which a channel counts as clipped at white (any channel ≥ 254 of 255).
 SATURATED_CODE = 254
@@ -45,30 +45,6 @@ REASONS = ("mask", "saturated", "dark", "albedo")
 
 
 # -- albedo ----------------------------------------------------------------------------------------------
-
-
-def pixel_albedo(transport):
-    """The scene albedo the transport assumes at each geometry pixel.
-
-    Parameters
-    ----------
-    transport : Transport
-        As built by `build_transport` (or an unweighted ``subset`` of it: a weighted subset has
-        its sample weights scaled by √w, which this would read as albedo).
-
-    Returns
-    -------
-    albedo : (d, 3) float64
-        Mean RGB albedo over the pixel's sub-pixel samples that hit geometry; 0 where none does.
-        The gray albedo is its mean over channels. T[p, k] = ρ̄_p · coverage_p · (shading), so a
-        pixel of a surface with albedo A shows A/ρ_p times what the transport predicts.
-    """
-    samples = transport._samples  # per-sample ρ/π and normals, pixel-major (Transport internals)
-    weight = samples["weight"].astype(np.float64).reshape(-1, transport.spp)
-    hit = np.any(samples["normal"] != 0, axis=1).reshape(-1, transport.spp)
-    n_hit = hit.sum(axis=1)
-    gray = np.divide(np.pi * weight.sum(axis=1), n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
-    return gray[:, None] * transport.chroma.astype(np.float64)
 
 
 def _load_albedo_image(albedo_image, shape):
@@ -287,7 +263,7 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
     b = values.copy()
     if albedo_image is not None:
         A = _load_albedo_image(albedo_image, shape).reshape(shape[0] * shape[1], -1)[transport.pixel_index]
-        rho = pixel_albedo(transport)
+        rho = transport.albedo
         if channels == 1:
             A, rho = A.mean(axis=1, keepdims=True), rho.mean(axis=1, keepdims=True)
         valid = np.all(A > 0, axis=1) & np.all(rho > 0, axis=1)

@@ -183,6 +183,20 @@ class Transport:
         """(height, width) of the full image."""
         return self.scene.camera.height, self.scene.camera.width
 
+    @cached_property
+    def albedo(self):
+        """(d, 3) float64 scene albedo at each geometry pixel, read-only.
+
+        The mean RGB albedo over the pixel's sub-pixel samples that hit geometry, 0 where none
+        does; its mean over channels is the gray albedo ρ̄_p of T[p, k] = ρ̄_p · coverage_p ·
+        (shading). A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
+        """
+        weight = self._samples["weight"].astype(np.float64).reshape(-1, self.spp)  # ρ/π per sample
+        hit = np.any(self._samples["normal"] != 0, axis=1).reshape(-1, self.spp)
+        n_hit = hit.sum(axis=1)
+        gray = np.divide(np.pi * weight.sum(axis=1), n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
+        return _readonly(gray[:, None] * self.chroma.astype(np.float64))
+
     @property
     def mask(self):
         """(H, W) bool geometry mask: pixels whose camera rays hit geometry."""
