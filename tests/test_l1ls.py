@@ -193,6 +193,32 @@ def test_newton_cholesky_solves_the_newton_system_exactly(shape):
     np.testing.assert_allclose(dx, np.linalg.solve(H, rhs), rtol=1e-6, atol=1e-12)
 
 
+@pytest.mark.parametrize("shape", [(60, 200), (200, 60)])
+def test_mixed_precision_newton_solves_match_the_float64_factor(shape, monkeypatch):
+    # Newton systems from the float32 factor refined by CG, until that factor first fails (at this
+    # tight tolerance, for m < n, where a few sources dominate the Woodbury matrix); from then
+    # on every system is factorised in float64.
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal(shape)
+    y = A @ np.where(rng.random(shape[1]) < 0.05, 1.0, 0.0) + 0.01 * rng.standard_normal(shape[0])
+    mixed = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
+    refine = [h["refine_iter"] for h in mixed.history[:-1]]
+    first = refine.index(-1) if -1 in refine else len(refine)
+    assert mixed.solved and first > 10 and mixed.n_refine == sum(refine[:first])
+    assert refine[first:] == [-1] * (len(refine) - first) and mixed.n_float64 == len(refine) - first
+    assert (mixed.n_float64 > 0) == (shape[0] < shape[1])
+    # CG allowed no iteration and an unreachable tolerance: every system falls back to float64.
+    monkeypatch.setattr(l1ls_module, "_REFINE_MAX_ITER", 0)
+    monkeypatch.setattr(l1ls_module, "_REFINE_RTOL", 0.0)
+    exact = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
+    assert exact.solved and exact.n_float64 == exact.n_newton and exact.n_refine == 0
+    assert all(h["refine_iter"] == -1 for h in exact.history[:-1])
+    # The same path up to round-off; at this tolerance that can move the end by a step.
+    assert abs(exact.n_newton - mixed.n_newton) <= 2
+    assert objective(A, y, 0.01, mixed.x) == pytest.approx(objective(A, y, 0.01, exact.x), rel=1e-8)
+    np.testing.assert_allclose(mixed.x, exact.x, rtol=0, atol=1e-5 * exact.x.max())
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_cholesky_and_pcg_take_the_same_path(seed):
     A, y, _ = sparse_problem(seed)

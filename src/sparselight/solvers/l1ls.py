@@ -44,10 +44,11 @@ _STEP_FOR_T_UPDATE = 0.5  # t is raised only after a step of at least this lengt
 # iterations' worth for the reduced problems of the paper method (m ≤ n/2, n ≤ 3000).
 _DIRECT_MAX = 4000
 # Mixed-precision Newton solves (`_NewtonSystem`): CG on the float64 system, preconditioned by the
-# float32 factor, stops at this relative residual — near the ~1e-13 a float64 Cholesky solve
-# reaches at the paper's sizes — and falls back to a float64 factor after this many iterations.
+# float32 factor, stops at this relative residual (a float64 Cholesky solve's own residual at the
+# condition numbers ~10⁸ of the barrier path's end is up to eps·10⁸ ≈ 1e-8), and gives way to a
+# float64 factor after this many iterations, which cost more than the float32 factor saves.
 _REFINE_RTOL = 1e-12
-_REFINE_MAX_ITER = 30
+_REFINE_MAX_ITER = 10
 _NEWTON_SOLVERS = ("auto", "cholesky", "pcg")
 
 
@@ -210,22 +211,24 @@ class _NewtonSystem:
     Δx = u − 2 D⁻¹Aᵀ w with (I + 2 B Bᵀ) w = A u, an m × m system. Otherwise the n × n
     Hessian 2AᵀA + D itself, from AᵀA (``gram``) formed once.
 
-    Mixed precision (as in LAPACK's dsposv, but with conjugate gradients instead of plain
-    iterative refinement): the system matrix, Jacobi-scaled to a unit diagonal, is formed and
-    factorised in float32 (BLAS ssyrk and spotrf, about half the time of float64), and its factor
-    preconditions CG on the exact float64 operator down to a relative residual of
-    _REFINE_RTOL. Near the end of the barrier path the matrix's condition number reaches ~10⁸,
-    where plain refinement from a float32 factor stalls but CG still converges in a few steps
-    (measured, paper problem m = 488, n = 977: 1–5 iterations per Newton step, solutions equal
-    to the float64 factor's within 1e-10). When the float32 factor fails (not positive
-    definite) or CG does not converge in _REFINE_MAX_ITER steps, the system is factorised in
-    float64 instead.
+    Mixed precision (as LAPACK's dsposv, but with conjugate gradients instead of plain iterative
+    refinement): the system matrix, Jacobi-scaled to a unit diagonal, is formed and factorised in
+    float32 (BLAS ssyrk and spotrf, about half the time of float64), and its factor
+    preconditions CG on the exact float64 operator down to a relative residual of _REFINE_RTOL.
+    Near the end of the barrier path the matrix's condition number reaches ~10⁸, where plain
+    refinement from a float32 factor stalls but CG still converges in a few steps (measured,
+    paper problem m = 488, n = 977, l1_ls's tolerance 1e-3: 1–5 iterations per Newton step,
+    solutions equal to the float64 factor's within 1e-10). At tighter tolerances the few
+    sources left carry most of B Bᵀ and the float32 factor breaks down (spotrf finds a
+    non-positive pivot) or CG needs more than _REFINE_MAX_ITER steps; that system and, since the
+    barrier path only grows more ill-conditioned, every later one are factorised in float64.
     """
 
     def __init__(self, A, gram):
         self.A = A
         m, n = A.shape
         self.woodbury = m < n
+        self.float64 = False  # set once the float32 factor has failed
         if self.woodbury:
             self.A32 = A.astype(np.float32)
             self.A32_sq = self.A32 * self.A32
@@ -236,90 +239,96 @@ class _NewtonSystem:
             self.diag_gram = np.diag(gram).copy()
 
     def solve(self, d1, rhs):
-        """(Δx (n,), CG iterations; −1 when the float64 factor was used)."""
+        """(Δx (n,), CG iterations; −1 when the system was factorised in float64)."""
         if not self.woodbury:
-            H = self.gram  # 2 gram v + d1 v
-
             def op(v):
-                return 2.0 * (H @ v) + d1 * v
+                return 2.0 * (self.gram @ v) + d1 * v
 
-            s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
-            s32 = s.astype(np.float32)
-            M32 = 2.0 * self.gram32
-            M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
-            M32 *= s32[:, None]
-            M32 *= s32[None, :]
-            x, n_iter = _refined_solve(M32, s, op, rhs, lambda: self._float64_hessian(d1))
+            x, n_iter = None, -1
+            if not self.float64:
+                s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
+                s32 = s.astype(np.float32)
+                M32 = 2.0 * self.gram32
+                M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
+                M32 *= s32[:, None]
+                M32 *= s32[None, :]
+                x, n_iter = self._refined(M32, s, op, rhs)
+            if x is None:
+                H = 2.0 * self.gram
+                H[np.diag_indices_from(H)] += d1
+                x = _cholesky_solve(H, rhs)
             return x, n_iter
         A = self.A
         inv_d = 1.0 / d1
         u = inv_d * rhs
+        b = A @ u
 
         def op(v):
             return v + 2.0 * (A @ (inv_d * (A.T @ v)))
 
-        inv_d32 = inv_d.astype(np.float32)
-        s = 1.0 / np.sqrt(1.0 + 2.0 * (self.A32_sq @ inv_d32).astype(np.float64))
-        # Rows of S B in float32, then S M S = S² + 2 (S B)(S B)ᵀ, lower triangle by syrk on the
-        # Fortran view (no copy).
-        np.multiply(self.A32, np.sqrt(inv_d32)[None, :], out=self.buf)
-        self.buf *= s.astype(np.float32)[:, None]
-        M32 = scipy.linalg.blas.ssyrk(2.0, self.buf.T, lower=1, trans=1)
-        M32[np.diag_indices_from(M32)] += (s * s).astype(np.float32)
-        w, n_iter = _refined_solve(M32, s, op, A @ u, lambda: self._float64_woodbury(inv_d))
+        w, n_iter = None, -1
+        if not self.float64:
+            inv_d32 = inv_d.astype(np.float32)
+            s = 1.0 / np.sqrt(1.0 + 2.0 * (self.A32_sq @ inv_d32).astype(np.float64))
+            # Rows of S B in float32, then S M S = S² + 2 (S B)(S B)ᵀ, lower triangle by syrk
+            # on the Fortran view (no copy).
+            np.multiply(self.A32, np.sqrt(inv_d32)[None, :], out=self.buf)
+            self.buf *= s.astype(np.float32)[:, None]
+            M32 = scipy.linalg.blas.ssyrk(2.0, self.buf.T, lower=1, trans=1)
+            M32[np.diag_indices_from(M32)] += (s * s).astype(np.float32)
+            w, n_iter = self._refined(M32, s, op, b)
+        if w is None:
+            M = scipy.linalg.blas.dsyrk(2.0, (A * np.sqrt(inv_d)).T, lower=1, trans=1)
+            M[np.diag_indices_from(M)] += 1.0
+            w = _cholesky_solve(M, b)
         return u - inv_d * (2.0 * (A.T @ w)), n_iter
 
-    def _float64_woodbury(self, inv_d):
-        M = scipy.linalg.blas.dsyrk(2.0, (self.A * np.sqrt(inv_d)).T, lower=1, trans=1)
-        M[np.diag_indices_from(M)] += 1.0
-        return M
+    def _refined(self, M32, s, op, b):
+        """Solve op(x) = b (the exact SPD operator, float64) by CG preconditioned with the float32
+        Cholesky factor of M32, the lower triangle of S M S (S = diag(s)).
 
-    def _float64_hessian(self, d1):
-        H = 2.0 * self.gram
-        H[np.diag_indices_from(H)] += d1
-        return H
+        Returns (x, CG iterations), or (None, −1) after setting ``float64`` when the factor
+        fails or CG does not reach _REFINE_RTOL in _REFINE_MAX_ITER iterations.
+        """
+        factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
+        b_norm = float(np.linalg.norm(b))
+        if info == 0 and b_norm == 0.0:
+            return np.zeros_like(b), 0
+        if info == 0:
+            def precondition(r):
+                z, _ = scipy.linalg.lapack.spotrs(factor, (s * r).astype(np.float32), lower=1)
+                return s * z
 
-
-def _refined_solve(M32, s, op, b, float64_matrix):
-    """Solve op(x) = b (op: the exact SPD operator, float64) given the lower triangle of
-    S M S in float32 (S = diag(s)): CG preconditioned by its float32 Cholesky factor.
-
-    Returns (x, CG iterations), or (the float64 Cholesky solution of ``float64_matrix()``, −1)
-    when the float32 factor fails or CG does not reach _REFINE_RTOL in _REFINE_MAX_ITER steps.
-    """
-    factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
-    b_norm = float(np.linalg.norm(b))
-    if info == 0 and b_norm > 0.0:
-
-        def precondition(r):
-            z, _ = scipy.linalg.lapack.spotrs(factor, (s * r).astype(np.float32), lower=1)
-            return s * z
-
-        x = precondition(b)
-        r = b - op(x)
-        z = precondition(r)
-        p = z.copy()
-        rz = float(r @ z)
-        for it in range(_REFINE_MAX_ITER + 1):
-            if float(np.linalg.norm(r)) <= _REFINE_RTOL * b_norm:
-                return x, it
-            q = op(p)
-            pq = float(p @ q)
-            if not pq > 0.0:
-                break
-            step = rz / pq
-            x += step * p
-            r -= step * q
+            x = precondition(b)
+            r = b - op(x)
             z = precondition(r)
-            rz_new = float(r @ z)
-            p *= rz_new / rz
-            p += z
-            rz = rz_new
-    elif info == 0:
-        return np.zeros_like(b), 0
-    M = float64_matrix()
+            p = z.copy()
+            rz = float(r @ z)
+            for it in range(_REFINE_MAX_ITER + 1):
+                if float(np.linalg.norm(r)) <= _REFINE_RTOL * b_norm:
+                    return x, it
+                if it == _REFINE_MAX_ITER:
+                    break
+                q = op(p)
+                pq = float(p @ q)
+                if not pq > 0.0:
+                    break
+                step = rz / pq
+                x += step * p
+                r -= step * q
+                z = precondition(r)
+                rz_new = float(r @ z)
+                p *= rz_new / rz
+                p += z
+                rz = rz_new
+        self.float64 = True
+        return None, -1
+
+
+def _cholesky_solve(M, b):
+    """M⁻¹ b for M symmetric positive definite (its lower triangle is read), in float64."""
     factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
-    return scipy.linalg.cho_solve(factor, b, check_finite=False), -1
+    return scipy.linalg.cho_solve(factor, b, check_finite=False)
 
 
 # ---------------------------------------------------------------------------------------------
