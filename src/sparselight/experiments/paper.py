@@ -32,6 +32,9 @@ Images are gray like the paper's (mean of RGB). Methods run with one parameter s
 scene and probe: ``sparselight.methods.COMPARISON``. Probes (shared/probes/README.md) stand in for
 the paper's: interior → kitchen, royal_esplanade → building, pedestrian_overpass → campus; grace
 is Debevec's own; quarry_01 is an extra column.
+
+`run_paper_experiments` runs these as a sequence of stages (one function each, below it); the
+figures and the report are written by `sparselight.experiments.paper_report`.
 """
 
 import hashlib
@@ -45,18 +48,19 @@ import numpy as np
 
 from ..envmap import bundled_probe, bundled_probe_names, envmap_to_weights, read_envmap
 from ..errors import InputError
-from ..io import atomic_write, file_sha256, linear_to_srgb, srgb_to_linear
+from ..io import file_sha256, linear_to_srgb, srgb_to_linear
 from ..lighting import Lighting
 from ..methods import method_class
 from ..methods.base import top_k
 from ..methods.paper import PaperBasis
 from ..metrics import image_errors, rms255
-from ..report import markdown_table, pyplot, save_figure, save_panels, tonemap, write_html, write_json
+from ..report import write_json
 from ..scene import builtin_scene
 from ..solvers import l1ls_nonneg
 from ..transport import build_transport, default_cache_dir
 from . import StepTimer, available_methods, cached_render
 from . import peer
+from .paper_report import TRANSFER_KEYS, write_figures, write_report
 
 __all__ = ["run_paper_experiments", "PAPER_TABLE1", "PAPER_TABLE2", "PAPER_TABLE3", "PROBES"]
 
@@ -89,7 +93,6 @@ PAPER_TABLE3 = {  # transfer under kitchen: (teacup → table-chair, table-chair
 }
 PEER_LABELS = ("Mitsuba AD (budget)", "Mitsuba AD (converged)")  # the modern peer's rows (issue #5)
 PAPER_FIG12_TEACUP_RMS = 4.86  # Sec. 6.3.4: random projection instead of PCA, teacup
-PAPER_FIG13_PLATEAU = 50  # Sec. 6.4: "after ≈ 50 directional sources the error remains constant" (grace)
 
 
 @dataclass(frozen=True)
@@ -116,8 +119,8 @@ QUICK_PROBES = ("interior", "pedestrian_overpass")
 TRANSFER_PROBE = "interior"  # Table 3: "rendered with ... kitchen"
 FIG2_PROBE = "interior"  # Fig. 2: "the light probe in Figure 3 (a)" = kitchen
 FIG13_PROBES = ("grace", "interior")  # Fig. 13 uses grace; the kitchen stand-in when grace is missing
-SCENES = ("teacup", "table-chairs")
-_TRANSFER_KEYS = ("teacup->table-chairs", "table-chairs->teacup")
+SCENES = ("teacup", "table-chairs")  # Table 3's two directions between them: paper_report.TRANSFER_KEYS
+_VARIANTS = ("renderer", "in_model")  # every table twice: against the renderer's truth, and in-model (the fitting transport's own image)
 
 _BOUNCES = 1  # direct light only: the paper's model (Eq. 1) has no interreflections
 _MITSUBA_SAMPLER = "ldsampler"
@@ -315,201 +318,6 @@ class _PaperBasis(PaperBasis):
         return self.lighting(b, s_k, method="paper")
 
 
-# -- figures ----------------------------------------------------------------------------------------
-
-
-def _off(ax):
-    ax.set_xticks([])
-    ax.set_yticks([])
-
-
-def _fig1(path, images, spectra, title):
-    """Flagpole under 1…32 sources (shared tone map) and PCA spectra of source images."""
-    plt = pyplot()
-    fig = plt.figure(figsize=(14, 6.6))
-    gs = fig.add_gridspec(2, len(images), height_ratios=[2.5, 3.0], hspace=0.28, left=0.05, right=0.98, top=0.9, bottom=0.08, wspace=0.08)
-    # one exposure for all six: the lit ground (the median pixel, the same under every set of
-    # sources since the total irradiance is fixed) at 70% of white, so shadows read as darker gray
-    white = float(np.median(np.concatenate([img.ravel() for _, img in images]))) / 0.7
-    for i, (label, img) in enumerate(images):
-        ax = fig.add_subplot(gs[0, i])
-        ax.imshow(tonemap(img, white), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-        ax.set_title(f"({'abcdef'[i] if i < 6 else i}) {label}", fontsize=9)
-        _off(ax)
-    bottom = gs[1, :].subgridspec(1, 2, wspace=0.22)
-    ax1 = fig.add_subplot(bottom[0, 0])
-    ax2 = fig.add_subplot(bottom[0, 1])
-    for label, ev, style in spectra:
-        n = min(len(ev), 300)
-        ax1.semilogy(np.arange(1, n + 1), ev[:n] / ev[0], style, label=label, linewidth=1.2)
-        ax2.plot(np.arange(1, len(ev) + 1), np.cumsum(ev) / ev.sum(), style, label=label, linewidth=1.2)
-    ax1.set_xlabel("principal component i")
-    ax1.set_ylabel("λ_i / λ_1 (normalised eigenvalue)")
-    ax1.set_title("PCA of mean-subtracted directional source images", fontsize=9)
-    ax1.set_ylim(1e-4, 1.5)
-    ax2.set_xscale("log")
-    ax2.set_xlabel("number of principal components")
-    ax2.set_ylabel("fraction of variance explained")
-    ax2.axhline(0.9, color="0.6", linewidth=0.7, linestyle=":")
-    ax2.set_title("cumulative: cast shadows need many components", fontsize=9)
-    ax2.legend(fontsize=7, loc="lower right")
-    fig.suptitle(title, fontsize=10)
-    return save_figure(fig, path)
-
-
-def _fig2(path, coeffs, title):
-    """ℓ1 vs ℓ2 coefficients (paper Fig. 2)."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(coeffs), figsize=(5.2 * len(coeffs), 3.2), squeeze=False)
-    for ax, (label, x, note) in zip(axes[0], coeffs):
-        ax.vlines(np.arange(len(x)), 0, x, linewidth=0.8)
-        ax.set_xlim(-5, len(x) + 5)
-        ax.set_ylim(0, max(float(x.max()), 1e-12) * 1.08)
-        ax.set_xlabel("directional source k")
-        ax.set_ylabel("coefficient x_k")
-        ax.set_title(f"{label}\n{note}", fontsize=9)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-def _fig4(path, rows, title):
-    """The nine harmonic images per scene, each scaled to its own range (paper Fig. 4)."""
-    plt = pyplot()
-    names = ["Y₀₀", "Y₁,₋₁", "Y₁₀", "Y₁₁", "Y₂,₋₂", "Y₂,₋₁", "Y₂₀", "Y₂₁", "Y₂₂"]
-    fig, axes = plt.subplots(len(rows), 9, figsize=(15, 1.9 * len(rows) + 0.5), squeeze=False)
-    for r, (label, images, mask) in enumerate(rows):
-        for j in range(9):
-            ax = axes[r, j]
-            img = images[..., j]
-            v = img[mask]
-            lo, hi = float(v.min()), float(v.max())
-            shown = np.where(mask, (img - lo) / max(hi - lo, 1e-30), np.nan)
-            ax.imshow(shown, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-            ax.set_title(f"{names[j]}  [{lo:.2g}, {hi:.2g}]", fontsize=7)
-            _off(ax)
-        axes[r, 0].set_ylabel(label, fontsize=9)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-def _overview(path, rows, title):
-    """Paper-style grid (Figs. 5, 6): one row per probe, truth then every method; one tone map per row.
-
-    rows : list of (row label, truth (H, W), [(label, image, rms)]).
-    """
-    plt = pyplot()
-    n_cols = 1 + max(len(est) for _, _, est in rows)
-    fig, axes = plt.subplots(len(rows), n_cols, figsize=(1.75 * n_cols, 1.95 * len(rows) + 0.4), squeeze=False)
-    for r, (row_label, truth, estimates) in enumerate(rows):
-        v = np.asarray(truth)[np.asarray(truth) > 0]
-        white = float(np.percentile(v, 99.5)) if v.size else 1.0
-        for c in range(n_cols):
-            ax = axes[r, c]
-            _off(ax)
-            if c == 0:
-                ax.imshow(tonemap(truth, white), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-                ax.set_title("truth", fontsize=8)
-                ax.set_ylabel(row_label, fontsize=8)
-            elif c - 1 < len(estimates):
-                label, img, rms = estimates[c - 1]
-                ax.imshow(tonemap(img, white), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-                ax.set_title(f"{label}\nRMS {rms:.2f}", fontsize=8)
-            else:
-                ax.axis("off")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-def _fig13(path, panels, title):
-    """RMS vs number of directional sources kept (paper Fig. 13): list of (panel title, [(label, ks, rms, style)])."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 3.6), squeeze=False)
-    for ax, (ptitle, curves) in zip(axes[0], panels):
-        for label, ks, rms, style in curves:
-            ax.plot(ks, rms, style, label=label, linewidth=1.2, markersize=4)
-        ax.set_xlabel("number of directional sources kept")
-        ax.set_ylabel("RMS (255 scale)")
-        ax.set_ylim(bottom=0)
-        ax.set_title(ptitle, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-# -- tables -----------------------------------------------------------------------------------------
-def _fmt_cell(c):
-    if c is None or "rms255" not in c:
-        status = (c or {}).get("status", "n/a")
-        for word, shown in (("unavailable", "unavailable"), ("skipped", "skipped"), ("failed", "failed"), ("not applicable", "—")):
-            if status.startswith(word):
-                return shown
-        return "n/a"
-    return f"{c['rms255']:.2f} ({c['rel_l2']:.3f})"
-
-
-def _mean_time(cells, key):
-    v = [c[key] for c in cells if c and key in c]
-    return float(np.mean(v)) if v else None
-
-
-def _recovery_table(cells, probes, labels, paper):
-    """Markdown: per method, RMS (rel. L2) per probe beside the paper's RMS, mean fit/solve time."""
-    header = ["method"]
-    for p in probes:
-        header.append(f"{p['spec'].column}: ours")
-        if p["spec"].paper:
-            header.append("paper")
-    header += ["fit (s)", "solve (s)", "paper (s)"]
-    rows = []
-    for label in labels:
-        row = [label]
-        for p in probes:
-            c = cells.get(p["spec"].key, {}).get(label)
-            row.append(_fmt_cell(c))
-            if p["spec"].paper:
-                pv = paper.get(label, ({}, None))[0].get(p["spec"].paper)
-                row.append(f"{pv:.2f}" if pv is not None else "—")
-        all_cells = [cells.get(p["spec"].key, {}).get(label) for p in probes]
-        ft, st = _mean_time(all_cells, "fit_s"), _mean_time(all_cells, "solve_s")
-        pt = paper.get(label, ({}, None))[1]
-        row += [f"{ft:.2f}" if ft is not None else "—", f"{st:.2f}" if st is not None else "—", f"{pt:g}" if pt is not None else "—"]
-        rows.append(row)
-    return markdown_table(header, rows)
-
-
-def _transfer_table(cells, labels):
-    header = ["method", "teacup → table-chairs: ours", "paper", "table-chairs → teacup: ours", "paper"]
-    rows = []
-    for label in labels:
-        pv = PAPER_TABLE3.get(label)
-        row = [label]
-        for i, key in enumerate(("teacup->table-chairs", "table-chairs->teacup")):
-            row.append(_fmt_cell(cells.get(key, {}).get(label)))
-            row.append(f"{pv[i]:.2f}" if pv else "—")
-        rows.append(row)
-    return markdown_table(header, rows)
-
-
-def _transfer_all_table(transfer_all, probes, labels, means):
-    """Markdown: per method, transfer RMS teacup → table-chairs / back under each probe, and the mean."""
-    header = ["method"] + [p["spec"].key for p in probes] + ["mean (cases)"]
-    rows = []
-    for label in labels:
-        row = [label]
-        for p in probes:
-            pair = [transfer_all[p["spec"].key][k].get(label) for k in _TRANSFER_KEYS]
-            row.append(" / ".join(f"{c['rms255']:.2f}" if c and "rms255" in c else _fmt_cell(c) for c in pair))
-        m = means.get(label)
-        row.append(f"{m['mean_rms255']:.2f} ({m['cases']})" if m and m["cases"] else "—")
-        rows.append(row)
-    return markdown_table(header, rows)
-
-
 def _mean_rms(cells):
     """{"mean_rms255", "cases"} over the cells that hold an RMS."""
     v = [c["rms255"] for c in cells if c and "rms255" in c]
@@ -615,39 +423,143 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
 
     log(f"[paper] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp} -> {out}")
 
-    # --- probes ---
-    wanted = QUICK_PROBES if cfg.quick else tuple(p.key for p in PROBES)
-    probe_list, probe_notes, probe_folder, probe_how = _load_probes(probes, wanted, log)
-    if not probe_list:
-        raise InputError("no probes available")
+    probe_list, probe_notes, probe_folder, probe_how = _select_probes(cfg, probes, log)
     pkeys = [p["spec"].key for p in probe_list]
-    penv = {p["spec"].key: p["env"] for p in probe_list}
-    psha = {p["spec"].key: p["sha256"] for p in probe_list}
-    if cfg.quick:
-        probe_notes.append("quick run: only the probes interior and pedestrian_overpass")
     step("probes")
 
-    # --- methods ---
+    # the compared methods (sparselight.methods.COMPARISON), one time budget each
     from ..demo import comparison
 
     methods, method_info = available_methods(log, "paper")
     labels = [label for label, _, _ in comparison()]
     runner = _Runner(cfg.method_budget_s, log)
 
-    # --- transports ---
+    scenes, fit = _transports(cfg, cache, progress, log)
+    step("transports")
+
+    truth, truth_info = _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log)
+    variant, renderer_label = truth_info["mitsuba_variant"], truth_info["renderer"]
+    step("ground truth")
+
+    # Tables 1 and 2, against the renderer's truth and in-model; recs: the renderer variant's recoveries (Figs. 5, 6)
+    tables, lightings, images = {}, {}, {}
+    for v in _VARIANTS:
+        tables[v], lightings[v], images[v] = _recovery_tables(v, truth[v], fit, pkeys, labels, methods, method_info, runner, log)
+        step(f"tables 1-2 ({v})")
+    recs = images["renderer"]
+
+    peer_info, peer_images = _peer_rows(cfg, scenes, fit, truth, pkeys, variant, tables, recs, log)
+    step("Mitsuba AD peer")
+
+    all_labels = labels + list(PEER_LABELS)
+    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log)
+    transfer_means, sparse_vs_paper = _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log)
+    step("transfer")
+
+    fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log)
+    step("fig 12")
+
+    basis = _PaperBasis(fit["teacup"])  # the teacup's reduced problem (Eq. 7), shared by Figs. 13 and 2
+    fig13 = _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log)
+    step("fig 13")
+
+    fig2 = _fig2_data(basis, truth, pkeys, lightings, log)
+    step("fig 2")
+
+    fig1, fig1_images, spectra = _fig1_data(cfg, fit, cache, progress)
+    step("fig 1")
+
+    figs = write_figures(out, cfg, fit=fit, truth=truth, floors=truth_info["floor"], recs=recs, pkeys=pkeys, variant=variant,
+                         transfer_imgs=transfer_imgs, tkey=tkey, fig1=fig1, fig1_images=fig1_images, spectra=spectra, fig2=fig2,
+                         fig12_imgs=fig12_imgs, f12key=f12key, fig13=fig13)
+    step("figures")
+
+    # --- report ---
+    results = {
+        "experiment": "paper",
+        "quick": cfg.quick,
+        "config": {"size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
+                   "mitsuba_seeds": list(cfg.mitsuba_seeds), "bounces": _BOUNCES, "fallback_factor": cfg.fallback_factor,
+                   "method_budget_s": cfg.method_budget_s, "gray": True},
+        "probes": [{"key": p["spec"].key, "paper": p["spec"].paper, "source": p["source"], "path": p["path"], "sha256": p["sha256"],
+                    "shape": list(p["env"].shape)} for p in probe_list],
+        "probe_folder": probe_folder,
+        "probe_folder_choice": probe_how,
+        "probe_notes": probe_notes,
+        "truth": truth_info,
+        "methods": method_info,
+        "tables": {"table1": {v: tables[v]["teacup"] for v in _VARIANTS}, "table2": {v: tables[v]["table-chairs"] for v in _VARIANTS},
+                   "table3": transfer, "transfer_all_probes": {"renderer": transfer_all, "mean": transfer_means}},
+        "sparse_vs_paper": sparse_vs_paper,
+        "peer": peer_info,
+        "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2, "table3": PAPER_TABLE3, "fig12_teacup_rms": PAPER_FIG12_TEACUP_RMS},
+        "fig1": fig1,
+        "fig2": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fig2.items()},
+        "fig12": fig12,
+        "fig13": fig13,
+        "skipped": runner.skipped,
+        "failures": runner.failures,
+        "method_time_s": runner.used,
+        "figures": [p.name for p in figs],
+        "timings_s": step.steps,
+        "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": _cpu_count()},
+    }
+    results["wall_s"] = time.perf_counter() - t_start
+    write_report(out, results, probe_list, all_labels, variant, renderer_label, cfg, scenes=SCENES, transfer_probe=TRANSFER_PROBE)
+    write_json(out / "results.json", results)
+    log(f"[paper] report: {out / 'report.html'} ({results['wall_s']:.0f} s)")
+    return results
+
+
+# -- the run's stages, in the order run_paper_experiments calls them ---------------------------------
+def _select_probes(cfg, probes, log):
+    """The probes of this run (the quick run: two): (probe_list, notes, folder, how), as `_load_probes`.
+
+    Raises `InputError` when none is available.
+    """
+    wanted = QUICK_PROBES if cfg.quick else tuple(p.key for p in PROBES)
+    probe_list, probe_notes, probe_folder, probe_how = _load_probes(probes, wanted, log)
+    if not probe_list:
+        raise InputError("no probes available")
+    if cfg.quick:
+        probe_notes.append("quick run: only the probes interior and pedestrian_overpass")
+    return probe_list, probe_notes, probe_folder, probe_how
+
+
+def _transports(cfg, cache, progress, log):
+    """The builtin scenes and their fitting transports (N = ``cfg.n_directions``): ({name: Scene}, {name: Transport}).
+
+    Each transport's Gram matrix is computed here, once, and shared by every method.
+    """
     scenes = {name: builtin_scene(name, cfg.size, cfg.size) for name in SCENES}
     fit = {}
     for name, scene in scenes.items():
         log(f"[paper] transport {name}: N={cfg.n_directions}, spp {cfg.spp}")
         fit[name] = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
         _ = fit[name].gram  # computed once, shared by every method
-    step("transports")
+    return scenes, fit
 
-    # --- ground truth ---
+
+def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
+    """The truth images of every scene under every probe, and what is known about them.
+
+    Returns
+    -------
+    truth : dict
+        truth["renderer"][scene][probe key]: (d,) gray truth over the transport's geometry pixels,
+        the mean of Mitsuba renders with seeds ``cfg.mitsuba_seeds`` (cached on disk), or without
+        Mitsuba the fallback: a transport with ``cfg.fallback_factor``× the directions.
+        truth["in_model"][scene][probe key]: (d,) the fitting transport's own image under the probe.
+    info : dict
+        ``results["truth"]``: the renderer's description, Mitsuba's variant (or why it is
+        unavailable), the renderer's noise RMS per image (None for the fallback), the gap and the
+        floor (`_ls_in_span`) per image, and whether every Mitsuba render came from the cache.
+    """
     variant, why_not = _mitsuba_status()
     folder = _cache_folder(cache)
+    penv = {p["spec"].key: p["env"] for p in probe_list}
+    psha = {p["spec"].key: p["sha256"] for p in probe_list}
     truth = {"renderer": {}, "in_model": {}}
-    truth_rgb = {}
     noise, floors, truth_cached = {}, {}, []
     if variant is not None:
         renderer_label = (f"Mitsuba 3 ({variant}, path tracer, direct light only: bounces=1, {_MITSUBA_SAMPLER}, "
@@ -663,8 +575,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         if variant is None:
             fine[name] = build_transport(scene, cfg.fallback_factor * cfg.n_directions, cfg.spp, cache=cache, progress=progress)
             assert np.array_equal(fine[name].pixel_index, tr.pixel_index)
-        for key in pkeys:
-            env = penv[key]
+        for key, env in penv.items():
             truth["in_model"].setdefault(name, {})[key] = tr.render_weights(_gray_weights(env, tr.omega))
             if variant is not None:
                 renders = []
@@ -673,13 +584,11 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                     img, was_cached = _mitsuba_render_cached(scene, env, psha[key], cfg.mitsuba_spp, seed, folder)
                     truth_cached.append(was_cached)
                     renders.append(img)
-                rgb = np.mean(renders, axis=0)
                 gray = [tr.from_image(r.mean(axis=2)) for r in renders]
                 img = np.mean(gray, axis=0)
                 # noise of the mean of two independent renders: rms(a − b) / 2 (each has σ = rms(a − b)/√2)
                 n = rms255(img, img + (gray[0] - gray[1]) / 2) if len(gray) == 2 else None
                 noise.setdefault(name, {})[key] = n
-                truth_rgb[(name, key)] = rgb
                 log(f"[paper] truth {name} / {key}: Mitsuba {'(cached)' if all(truth_cached[-len(renders):]) else ''} "
                     f"{time.perf_counter() - t0:.1f} s, noise RMS {n:.2f}")
             else:
@@ -689,35 +598,60 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
             gap = image_errors(img, truth["in_model"][name][key])
             ls = image_errors(img, _ls_in_span(tr, img))
             floors.setdefault(name, {})[key] = {**gap, "ls_rms255": ls["rms255"], "ls_rel_l2": ls["rel_l2"]}
-    step("ground truth")
+    info = {"renderer": renderer_label, "mitsuba_variant": variant, "mitsuba_unavailable_reason": why_not,
+            "noise_rms255": noise, "floor": floors, "all_cached": bool(truth_cached) and all(truth_cached)}
+    return truth, info
 
-    # --- Tables 1 and 2 (+ in-model variants) ---
-    variants = ("renderer", "in_model")
-    tables = {v: {name: {} for name in SCENES} for v in variants}
-    lightings = {v: {name: {} for name in SCENES} for v in variants}
-    recs = {name: {} for name in SCENES}
-    for v in variants:
-        for name in SCENES:
-            tr = fit[name]
-            for key in pkeys:
-                b = truth[v][name][key]
-                cells = tables[v][name].setdefault(key, {})
-                for label in labels:
-                    if method_info[label]["status"] == "unavailable":
-                        cells[label] = {"status": "unavailable"}
-                for label, mname, params in methods:
-                    lighting, status = runner.fit(label, mname, params, tr, b)
-                    rec = lighting.render(tr) if lighting is not None else None
-                    cells[label] = _cell(b, rec, lighting, status)
-                    if lighting is not None:
-                        lightings[v][name].setdefault(key, {})[label] = lighting
-                        if v == "renderer":
-                            recs[name].setdefault(key, []).append((label, tr.to_image(rec), cells[label]["rms255"]))
-                msg = ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c)
-                log(f"[paper] {'table 1' if name == 'teacup' else 'table 2'} ({v}) {name} / {key}: {msg}")
-        step(f"tables 1-2 ({v})")
 
-    # --- the modern peer: Mitsuba AD fitting an envmap to the renderer's truth (issue #5) ---
+def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner, log):
+    """Tables 1 (teacup) and 2 (table-chairs) against one truth: every method fitted to every scene and probe.
+
+    Parameters
+    ----------
+    v : {"renderer", "in_model"}
+        Which truth ``truth`` is (truth[scene][probe key]: (d,) image); named in the log.
+
+    Returns
+    -------
+    cells : dict
+        cells[scene][probe key][label]: `_cell` (RMS, rel. L2, times, or the status of a method
+        unavailable, skipped or failed).
+    lightings : dict
+        lightings[scene][probe key][label]: the fitted `Lighting`, for the methods that fitted.
+    images : dict
+        images[scene][probe key]: [(label, (H, W) recovery, RMS)] for Figs. 5 and 6; filled for
+        the renderer's truth only (for the in-model one, images[scene] is empty).
+    """
+    cells_v = {name: {} for name in SCENES}
+    lightings_v = {name: {} for name in SCENES}
+    images = {name: {} for name in SCENES}
+    for name in SCENES:
+        tr = fit[name]
+        for key in pkeys:
+            b = truth[name][key]
+            cells = cells_v[name].setdefault(key, {})
+            for label in labels:
+                if method_info[label]["status"] == "unavailable":
+                    cells[label] = {"status": "unavailable"}
+            for label, mname, params in methods:
+                lighting, status = runner.fit(label, mname, params, tr, b)
+                rec = lighting.render(tr) if lighting is not None else None
+                cells[label] = _cell(b, rec, lighting, status)
+                if lighting is not None:
+                    lightings_v[name].setdefault(key, {})[label] = lighting
+                    if v == "renderer":
+                        images[name].setdefault(key, []).append((label, tr.to_image(rec), cells[label]["rms255"]))
+            msg = ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c)
+            log(f"[paper] {'table 1' if name == 'teacup' else 'table 2'} ({v}) {name} / {key}: {msg}")
+    return cells_v, lightings_v, images
+
+
+def _peer_rows(cfg, scenes, fit, truth, pkeys, variant, tables, recs, log):
+    """The modern peer (issue #5): Mitsuba AD fitting an envmap to the renderer's truth, as rows of Tables 1 and 2.
+
+    Runs `_run_peer` and adds its rows (`PEER_LABELS`) to ``tables`` (in-model: not applicable)
+    and its recoveries to ``recs``, in place. Returns (info, images) of `_run_peer`.
+    """
     peer_info, peer_cells, peer_images = _run_peer(cfg, scenes, fit, truth, pkeys, variant, log)
     for name in SCENES:
         for key in pkeys:
@@ -727,11 +661,27 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                 tables["in_model"][name][key][label] = {"status": _NOT_IN_MODEL}
                 if "rms255" in cell:
                     recs[name].setdefault(key, []).append((label, fit[name].to_image(peer_images[(name, name, key, label)]), cell["rms255"]))
-    step("Mitsuba AD peer")
+    return peer_info, peer_images
 
-    # --- transfer under every probe (renderer truth); Table 3 is its kitchen stand-in column ---
-    all_labels = labels + list(PEER_LABELS)
-    pairs = [k.split("->") for k in _TRANSFER_KEYS]
+
+def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log):
+    """Transfer under every probe (renderer truth); Table 3 is its kitchen stand-in column, plus its in-model variant.
+
+    The lighting each method recovered from one scene is rendered on the other and compared with
+    that scene's truth under the same probe (the peer's maps: their Mitsuba renders).
+
+    Returns
+    -------
+    transfer_all : dict
+        transfer_all[probe key]["src->dst"][label]: {"status", "rms255", "rel_l2"} (or the status of the recovery).
+    transfer : dict
+        Table 3: {"renderer": transfer_all[tkey], "in_model": {"src->dst": {label: cell}}}.
+    transfer_imgs : dict
+        transfer_imgs["src->dst"]: [(label, (H, W) image on dst, RMS)] under ``tkey`` (Fig. 7).
+    tkey : str
+        Table 3's probe: `TRANSFER_PROBE` when present, else the first.
+    """
+    pairs = [k.split("->") for k in TRANSFER_KEYS]
     tkey = TRANSFER_PROBE if TRANSFER_PROBE in pkeys else pkeys[0]
     transfer_all, transfer_imgs = {}, {}
     for key in pkeys:
@@ -764,7 +714,16 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                 continue
             cells[label] = {"status": "ok", **image_errors(b, lighting.render(fit[dst]))}
         log(f"[paper] table 3 (in_model) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
-    transfer_cells = {label: [transfer_all[key][k].get(label) for key in pkeys for k in _TRANSFER_KEYS] for label in all_labels}
+    return transfer_all, transfer, transfer_imgs, tkey
+
+
+def _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log):
+    """Each method's mean transfer RMS over every probe and direction, and the ratios sparse / paper (issue #8).
+
+    Returns ({label: `_mean_rms`}, {"transfer": `_ratio`, "recovery": `_ratio`}); recovery is over
+    both scenes and every probe, against the renderer's truth.
+    """
+    transfer_cells = {label: [transfer_all[key][k].get(label) for key in pkeys for k in TRANSFER_KEYS] for label in all_labels}
     recovery_cells = {label: [tables["renderer"][name][key].get(label) for name in SCENES for key in pkeys] for label in all_labels}
     transfer_means = {label: _mean_rms(c) for label, c in transfer_cells.items()}
     sparse_vs_paper = {
@@ -775,13 +734,26 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         if r["ratio"] is not None:
             log(f"[paper] sparse / paper, mean {what} RMS: {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.3f} over {r['cases']} cases "
                 f"(target <= {r['target']}: {'holds' if r['holds'] else 'FAILS'})")
-    step("transfer")
+    return transfer_means, sparse_vs_paper
 
-    # --- Fig. 12: random projection instead of PCA (teacup) ---
-    fig12 = {v: {} for v in variants}
+
+def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
+    """Fig. 12: the paper's method with a random projection instead of PCA, teacup, every probe, both truths.
+
+    Returns
+    -------
+    fig12 : dict
+        fig12[v][probe key]: {"random": `_cell`, "pca": the Table-1 cell of the paper's method}.
+    fig12_imgs : tuple or None
+        ((H, W) truth, [(label, (H, W) recovery, RMS)]): PCA and random projection under ``f12key``
+        against the renderer's truth; None when the random-projection fit did not run.
+    f12key : str
+        The probe of the figure: `FIG2_PROBE` when present, else the first.
+    """
+    fig12 = {v: {} for v in _VARIANTS}
     fig12_imgs = None
     f12key = FIG2_PROBE if FIG2_PROBE in pkeys else pkeys[0]
-    for v in variants:
+    for v in _VARIANTS:
         for key in pkeys:
             b = truth[v]["teacup"][key]
             lighting, status = runner.fit("paper (random projection)", "paper", {"projection": "random"}, fit["teacup"], b)
@@ -793,12 +765,25 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
                 fig12_imgs = (fit["teacup"].to_image(b), [("PCA (Alg. 1)", pca_rec, pca.get("rms255", float("nan")))] if pca_rec is not None else [])
                 fig12_imgs[1].append(("random projection", fit["teacup"].to_image(rec), fig12[v][key]["random"]["rms255"]))
         log(f"[paper] fig 12 ({v}): " + ", ".join(f"{k} {c['random'].get('rms255', float('nan')):.2f} (PCA {c['pca'].get('rms255', float('nan')):.2f})" for k, c in fig12[v].items()))
-    step("fig 12")
+    return fig12, fig12_imgs, f12key
 
-    # --- Fig. 13: RMS vs number of directional sources kept (teacup, grace) ---
+
+def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
+    """Fig. 13: RMS vs number of directional sources kept (teacup, grace or the kitchen stand-in).
+
+    One ℓ1 solve with all N sources on each of the in-model image, the renderer's truth and a
+    photo-like version of it (`_photo_like`), then the k largest x_k kept for each k of
+    ``cfg.fig13_ks`` (`_PaperBasis.truncate` on ``basis``, the teacup's).
+
+    Returns
+    -------
+    dict
+        ``results["fig13"]``: "probe", "ks", per image kind its status, RMS per k and nonzero
+        count (the photo-like one also against the clean truth), the check that k = 100
+        reproduces Table 1's fit, and "photo" (how the photo-like image was made).
+    """
     f13key = next((k for k in FIG13_PROBES if k in pkeys), pkeys[0])
-    tr = fit["teacup"]
-    basis = _PaperBasis(tr)
+    tr = basis.transport
     ks = [k for k in cfg.fig13_ks if k <= tr.n_directions]
     fig13 = {"probe": f13key, "ks": ks}
     photo_info = {}
@@ -829,21 +814,42 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
             rec100 = basis.truncate(fig13_inputs[v], all_fits[v], 100).render(tr)
             fig13[v]["check_k100_vs_table_rms255"] = rms255(ref.render(tr), rec100)
     fig13["photo"] = photo_info
-    step("fig 13")
+    return fig13
 
-    # --- Fig. 2: ℓ1 vs ℓ2 on the PCA-reduced problem (teacup, kitchen stand-in, in-model image) ---
+
+def _fig2_data(basis, truth, pkeys, lightings, log):
+    """Fig. 2: ℓ1 vs ℓ2 on the PCA-reduced problem (teacup, kitchen stand-in, in-model image).
+
+    `_l1_vs_l2` on ``basis`` (the teacup's), plus "probe" and, when Table 1 has the paper
+    method's in-model fit, "check_vs_paper_method_rms255": the ℓ1 solution truncated to 100
+    sources against that fit. Returns that dict (coefficients as (N,) arrays).
+    """
+    tr = basis.transport
     f2key = FIG2_PROBE if FIG2_PROBE in pkeys else pkeys[0]
     b2 = truth["in_model"]["teacup"][f2key]
-    fig2 = _fig2_data(basis, b2, log)
+    fig2 = _l1_vs_l2(basis, b2, log)
     ref = lightings["in_model"]["teacup"].get(f2key, {}).get("paper")
     if ref is not None:
         s1 = fig2["x_l1"] / basis.norms / fig2["scale"]
         own = basis.truncate(b2, Lighting(np.zeros((1, 0)), tr.omega[s1 > 0], s1[s1 > 0][:, None]), 100)
         fig2["check_vs_paper_method_rms255"] = rms255(ref.render(tr), own.render(tr))
     fig2["probe"] = f2key
-    step("fig 2")
+    return fig2
 
-    # --- Fig. 1: flagpole, and PCA spectra (Sec. 3) ---
+
+def _fig1_data(cfg, fit, cache, progress):
+    """Fig. 1 (Sec. 3): the flagpole under n equal directional sources, and PCA spectra of source images.
+
+    Returns
+    -------
+    fig1 : dict
+        ``results["fig1"]``: counts n, elevation, deepest shadow and relative RMS contrast per n,
+        and per spectrum its first 50 normalised eigenvalues and the components for 90% / 99%.
+    images : list of (label, (H, W) image)
+        The flagpole under each n.
+    spectra : list of (label, (n,) PCA variances, descending, line style)
+        Flagpole and teacup, a ring of ``cfg.ring`` sources at 45° and the N grid directions.
+    """
     flag = builtin_scene("flagpole", cfg.size, cfg.size)
     flag_tr = build_transport(flag, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
     el = np.radians(_FIG1_ELEVATION_DEG)
@@ -887,94 +893,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
             "components_for_90pct": int(np.searchsorted(np.cumsum(ev) / ev.sum(), 0.9) + 1),
             "components_for_99pct": int(np.searchsorted(np.cumsum(ev) / ev.sum(), 0.99) + 1),
         }
-    step("fig 1")
-
-    # --- figures ---
-    figs = []
-    figs.append(_fig1(out / "fig1_flagpole.png", fig1_images, spectra,
-                      f"Fig. 1: flagpole under n equal directional sources at {_FIG1_ELEVATION_DEG:.0f}° elevation (total irradiance fixed; shared tone map). "
-                      "Bottom: PCA spectra of mean-subtracted source images"))
-    sup = lambda key: f"{fig2[key][0]} above 1% of max, {fig2[key][1]} hold 99% of Σx"  # noqa: E731
-    coeffs = [(f"(a) ℓ1-regularised LS, λ = {_L1_LAMBDA} (Alg. 1), RMS {fig2['rms_l1']:.2f}", fig2["x_l1"], sup("support_l1"))]
-    if fig2["matched"] == "l2":
-        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (bisected to equal RMS), RMS {fig2['rms_l2']:.2f}", fig2["x_l2"], sup("support_l2")))
-    else:
-        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (its least RMS), RMS {fig2['rms_l2']:.2f}", fig2["x_l2"], sup("support_l2")))
-        coeffs.append((f"(c) ℓ1, λ = {fig2['lambda_l1_matched']:.3g} (raised to equal (b)'s RMS), RMS {fig2['rms_l1_matched']:.2f}", fig2["x_l1_matched"], sup("support_l1_matched")))
-    figs.append(_fig2(out / "fig2_l1_vs_l2.png", coeffs,
-                      f"Fig. 2: coefficients x of the PCA-reduced problem (Eq. 7, m={fig2['n_components']}), teacup under {f2key}, N={tr.n_directions}, in-model image; non-negative fits"))
-    figs.append(_fig4(out / "fig4_harmonic_images.png",
-                      [(name, fit[name].to_image(fit[name].harmonic_images(2)), fit[name].mask) for name in SCENES],
-                      f"Fig. 4: the nine harmonic images (cast shadows included) from N={cfg.n_directions} source images, each scaled to its own range [min, max]"))
-    for name, fig_no in (("teacup", 5), ("table-chairs", 6)):
-        rows = [(key, fit[name].to_image(truth["renderer"][name][key]), recs[name][key]) for key in pkeys if recs[name].get(key)]
-        if rows:
-            figs.append(_overview(out / f"fig{fig_no}_{name}.png", rows,
-                                  f"Fig. {fig_no}: {name}, truth ({'Mitsuba' if variant else 'fallback'}) and each method's recovery, one probe per row (tone map shared along a row)"))
-        for key in pkeys:
-            if recs[name].get(key):
-                figs.append(save_panels(out / f"fig{fig_no}_{name}_{key}.png", fit[name].to_image(truth["renderer"][name][key]), recs[name][key],
-                                        title=f"Fig. {fig_no}: {name} under {key} — truth ({'Mitsuba' if variant else 'fallback'}) vs recovery", mask=fit[name].mask))
-    for k, imgs in transfer_imgs.items():
-        dst = k.split("->")[1]
-        figs.append(save_panels(out / f"fig7_transfer_{k.replace('->', '_to_')}.png", fit[dst].to_image(truth["renderer"][dst][tkey]), imgs,
-                                title=f"Fig. 7: lighting recovered from {k.split('->')[0]} under {tkey}, rendered on {dst}", mask=fit[dst].mask))
-    if fig12_imgs is not None and fig12_imgs[1]:
-        figs.append(save_panels(out / "fig12_random_projection.png", fig12_imgs[0], fig12_imgs[1],
-                                title=f"Fig. 12: teacup / {f12key}, PCA vs random (paper: 4.86)", mask=fit["teacup"].mask))
-    panels13 = []
-    c13 = []
-    for v, style, lab in (("in_model", "C0o-", "in-model image"), ("renderer", "C1s-", "Mitsuba image" if variant else "fallback-truth image")):
-        if fig13.get(v, {}).get("status") == "ok":
-            c13.append((lab, ks, fig13[v]["rms255"], style))
-    panels13.append((f"teacup under {f13key} (synthetic)", c13))
-    if fig13.get("photo_like", {}).get("status") == "ok":
-        panels13.append((f"photo-like image: noise + 8-bit sRGB ({photo_info['rms255_vs_clean']:.2f} RMS from the clean render)",
-                         [("vs the photo-like input (what a photo allows)", ks, fig13["photo_like"]["rms255"], "C2o-"),
-                          ("vs the clean render", ks, fig13["photo_like"]["rms255_vs_clean_truth"], "C1s--")]))
-    figs.append(_fig13(out / "fig13_sparsity.png", panels13, "Fig. 13: RMS vs number of directional sources kept (paper method, one ℓ1 solve, largest x_k kept)"))
-    for name in SCENES:
-        figs.append(save_panels(out / f"gap_{name}_{tkey}.png", fit[name].to_image(truth["renderer"][name][tkey]),
-                                [(f"transport image, N={cfg.n_directions}", fit[name].to_image(truth["in_model"][name][tkey]), floors[name][tkey]["rms255"])],
-                                title=f"Gap, {name} / {tkey}: truth vs the transport's own image", mask=fit[name].mask))
-    step("figures")
-
-    # --- report ---
-    results = {
-        "experiment": "paper",
-        "quick": cfg.quick,
-        "config": {"size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
-                   "mitsuba_seeds": list(cfg.mitsuba_seeds), "bounces": _BOUNCES, "fallback_factor": cfg.fallback_factor,
-                   "method_budget_s": cfg.method_budget_s, "gray": True},
-        "probes": [{"key": p["spec"].key, "paper": p["spec"].paper, "source": p["source"], "path": p["path"], "sha256": p["sha256"],
-                    "shape": list(p["env"].shape)} for p in probe_list],
-        "probe_folder": probe_folder,
-        "probe_folder_choice": probe_how,
-        "probe_notes": probe_notes,
-        "truth": {"renderer": renderer_label, "mitsuba_variant": variant, "mitsuba_unavailable_reason": why_not,
-                  "noise_rms255": noise, "floor": floors, "all_cached": bool(truth_cached) and all(truth_cached)},
-        "methods": method_info,
-        "tables": {"table1": {v: tables[v]["teacup"] for v in variants}, "table2": {v: tables[v]["table-chairs"] for v in variants},
-                   "table3": transfer, "transfer_all_probes": {"renderer": transfer_all, "mean": transfer_means}},
-        "sparse_vs_paper": sparse_vs_paper,
-        "peer": peer_info,
-        "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2, "table3": PAPER_TABLE3, "fig12_teacup_rms": PAPER_FIG12_TEACUP_RMS},
-        "fig1": fig1,
-        "fig2": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fig2.items()},
-        "fig12": fig12,
-        "fig13": fig13,
-        "skipped": runner.skipped,
-        "failures": runner.failures,
-        "method_time_s": runner.used,
-        "figures": [p.name for p in figs],
-        "timings_s": step.steps,
-        "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": _cpu_count()},
-    }
-    results["wall_s"] = time.perf_counter() - t_start
-    _write_report(out, results, probe_list, all_labels, variant, renderer_label, cfg)
-    write_json(out / "results.json", results)
-    log(f"[paper] report: {out / 'report.html'} ({results['wall_s']:.0f} s)")
-    return results
+    return fig1, fig1_images, spectra
 
 
 def _cpu_count():
@@ -1093,7 +1012,7 @@ def _nonneg_ridge(A, y, lam, *, max_iter=200, kkt_tol=1e-9):
     raise RuntimeError(f"non-negative ridge: KKT violation {kkt:.3g} after {max_iter} Newton steps (λ = {lam:g})")
 
 
-def _fig2_data(basis, b, log):
+def _l1_vs_l2(basis, b, log):
     """ℓ1 (λ = 0.01, l1_ls) vs non-negative ridge on the reduced problem (Eq. 7), at matched RMS.
 
     The paper (Sec. 5) tunes "the parameter λ's ... such that the two recoveries have similar
@@ -1141,164 +1060,3 @@ def _fig2_data(basis, b, log):
                                            if out["matched"] == "l1" else ""))
     return out
 
-
-def _write_report(out, results, probe_list, labels, variant, renderer_label, cfg):
-    """report.md and report.html from the results."""
-    t = results["tables"]
-    floors, noise = results["truth"]["floor"], results["truth"]["noise_rms255"]
-    pkeys = [p["spec"].key for p in probe_list]
-    probe_lines = "\n".join(f"- {p['spec'].key} ({'stands in for the paper' + chr(39) + 's ' + p['spec'].paper if p['spec'].paper and p['spec'].paper != p['spec'].key else 'the paper' + chr(39) + 's own' if p['spec'].paper else 'extra, no counterpart in the paper'}): "
-                            f"{p['source']}, {p['env'].shape[1]}×{p['env'].shape[0]}" for p in probe_list)
-    notes = "\n".join(f"- {n}" for n in results["probe_notes"]) or "- all five probes found"
-    params = "\n".join(f"- {lab}: `{info['name']}` {info['params'] or '(defaults)'}" + (f" — UNAVAILABLE: {info['reason']}" if info["status"] == "unavailable" else "")
-                       for lab, info in results["methods"].items())
-    skipped = "".join(f"\n- {lab}: {n} fit(s) skipped, time budget of {cfg.method_budget_s:.0f} s per method used up" for lab, n in results["skipped"].items())
-    failures = "".join(f"\n- {lab}: {len(v)} fit(s) failed, first: {v[0]}" for lab, v in results["failures"].items())
-    setup = f"""Scenes: builtin teacup (Tables 1, Fig. 5) and table-chairs (Table 2, Fig. 6), {cfg.size}×{cfg.size} pixels, gray images (mean of RGB), albedo 0.8.
-Methods fit a transport of N = {cfg.n_directions} directions (Fibonacci spiral on the upper hemisphere, Ω = 2π/N), {cfg.spp} sub-pixel samples per pixel.
-Ground truth: {renderer_label}. Direct light only: the paper's model (Eq. 1) has no interreflections, so the truth has none either.
-In-model variant: the truth is the fitting transport's own image under the probe (probe integrated into the N cells); it shows the error of the method alone. The renderer variant adds what discretising the light into N cells and our pixel sampling cost (section "Gap, floor and renderer noise").
-RMS is the paper's metric on the scale where the truth's maximum over geometry pixels is 255; in parentheses the relative L2 error ||I − I'|| / ||I||.
-Times: fit (s) = all of a method's own timings (basis projections + solve), solve (s) = the optimisation alone, averaged over the probes; ray tracing of the transport is excluded, as in the paper. The paper's times are MATLAB 7.4 on a 1.73 GHz Core Duo laptop. This machine's {results['machine']['cpus']} cores are shared with other developers' jobs, so wall times may be inflated.
-Probes:
-{probe_lines}
-Notes on probes:
-{notes}
-One parameter set for every scene and probe (no per-table tuning): sparselight.methods.COMPARISON, plus `sparse` when registered:
-{params}{skipped}{failures}
-- {' and '.join(PEER_LABELS)}: the modern peer, differentiable rendering (section "The modern peer")""" + (
-        f" — UNAVAILABLE: {results['peer']['reason']}" if results["peer"]["status"] == "unavailable" else "")
-
-    def floor_table():
-        header = ["scene"] + [f"{p['spec'].column}" for p in probe_list]
-        rend = "Mitsuba" if variant else "fallback truth"
-        rows = [[f"{name}: gap, transport image vs {rend}"] +
-                [f"{floors[name][k]['rms255']:.2f} ({floors[name][k]['rel_l2']:.3f})" for k in pkeys] for name in SCENES]
-        rows += [[f"{name}: floor, best image in span(T) vs {rend}"] +
-                 [f"{floors[name][k]['ls_rms255']:.2f} ({floors[name][k]['ls_rel_l2']:.3f})" for k in pkeys] for name in SCENES]
-        if variant:
-            rows += [[f"{name}: Mitsuba noise RMS of the truth (from 2 seeds)"] + [f"{noise[name][k]:.2f}" for k in pkeys] for name in SCENES]
-        return markdown_table(header, rows)
-
-    def fig12_table():
-        header = ["truth", "probe", "PCA (Alg. 1)", "random projection"]
-        rows = []
-        for v in ("renderer", "in_model"):
-            for k in pkeys:
-                c = results["fig12"][v][k]
-                rows.append([("Mitsuba" if variant else "fallback") if v == "renderer" else "in-model", k, _fmt_cell(c["pca"]), _fmt_cell(c["random"])])
-        return markdown_table(header, rows) + f"\n\nThe paper reports RMS {PAPER_FIG12_TEACUP_RMS} for the teacup with a random projection (probe not stated)."
-
-    f13 = results["fig13"]
-
-    def fig13_table():
-        header = ["kept sources"] + [str(k) for k in f13["ks"]]
-        rows = []
-        for v, lab in (("in_model", "in-model image"), ("renderer", "truth image"), ("photo_like", "photo-like vs itself")):
-            if f13.get(v, {}).get("status") == "ok":
-                rows.append([lab] + [f"{r:.2f}" for r in f13[v]["rms255"]])
-        if f13.get("photo_like", {}).get("status") == "ok":
-            rows.append(["photo-like fit vs clean truth"] + [f"{r:.2f}" for r in f13["photo_like"]["rms255_vs_clean_truth"]])
-        return markdown_table(header, rows)
-
-    def transfer_all_text():
-        ta = t["transfer_all_probes"]
-        lines = [f"Lighting recovered from one scene under each probe, rendered on the other, against that scene's truth ({'Mitsuba' if variant else 'fallback truth'}) "
-                 "under the same probe; each cell reads teacup → table-chairs / table-chairs → teacup, RMS on the 255 scale. "
-                 "The kitchen column repeats Table 3.", "", _transfer_all_table(ta["renderer"], probe_list, labels, ta["mean"]), ""]
-        for what, target in (("transfer", "≤ 0.8"), ("recovery", "≤ 1")):
-            r = results["sparse_vs_paper"][what]
-            if r["ratio"] is None:
-                lines.append(f"- Mean {what} RMS sparse / paper: not available (no case where both have an RMS).")
-            else:
-                lines.append(f"- **Mean {what} RMS sparse / paper = {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.2f}** over {r['cases']} cases "
-                             f"({'both scenes, every probe, ' if what == 'recovery' else 'both directions, every probe, '}truth {'Mitsuba' if variant else 'FALLBACK'}): "
-                             f"target {target} (issue #8) {'holds' if r['holds'] else 'does NOT hold'}.")
-        return "\n".join(lines)
-
-    def peer_text():
-        info = results["peer"]
-        pr = info["params"]
-        head = (f"What a user would pick today: Mitsuba 3 ({variant or 'unavailable'}) differentiating its own path tracer, Adam on a {pr['envmap']} environment map "
-                f"(non-negative as {pr['parametrisation']}, the upper hemisphere only, the zenith row tied to the ring below; start: the uniform sky whose render has the image's mean), "
-                f"loss = squared error over the geometry pixels of the gray render, decorrelated (two independent renders of {pr['spp_per_iteration'] // 2} spp per iteration, fresh seeds), "
-                f"learning rate {pr['learning_rate']} on u (a relative step), prb integrator, direct light. The same parameters for every scene and probe "
-                f"(`sparselight.experiments.peer`). One trajectory per scene and probe: **budget** = the map when {pr['budget_s']:g} s of wall clock had passed "
-                f"(set-up and kernel compilation included); **converged** = the same run continued until the mean loss over {pr['window']} iterations improved by less than "
-                f"{100 * pr['rtol']:g}% on the {pr['window']} before, or {pr['max_iter']} iterations. Each map is rendered back with Mitsuba on both scenes "
-                f"({pr['eval_spp']} spp {pr['eval_sampler']}, one render, a seed the truth does not use), never through our Lighting, and compared with the same truth "
-                f"as every method (RMS, 255 scale). Its rows in the in-model tables are \"—\": its forward model is Mitsuba, not our transport, so an in-model truth would "
-                f"only add the transport's own gap to its error; its Mitsuba rows are its in-model rows (up to the truth's noise).")
-        if info["status"] == "unavailable":
-            return head + f"\n\nUNAVAILABLE here: {info['reason']}."
-        rows = []
-        for name in SCENES:
-            other = next(n for n in SCENES if n != name)
-            for p in probe_list:
-                key = p["spec"].key
-                row = [name, key]
-                for label in PEER_LABELS:
-                    c = t["table1" if name == "teacup" else "table2"]["renderer"][key][label]
-                    tr = t["transfer_all_probes"]["renderer"][key][f"{name}->{other}"][label]
-                    row += ([f"{c['iterations']}", f"{c['fit_s']:.1f}", c["stop"], f"{c['rms255']:.2f}", f"{tr['rms255']:.2f}"] if "rms255" in c
-                            else [_fmt_cell(c)] + ["—"] * 4)
-                rows.append(row)
-        header = ["fitted on", "probe"] + [f"{lab.split('(')[1][:-1]}: {h}" for lab in PEER_LABELS for h in ("iterations", "wall (s)", "stopped", "recovery RMS", "transfer RMS")]
-        return head + "\n\n" + markdown_table(header, rows)
-
-    f2 = results["fig2"]
-    f1 = results["fig1"]
-    fig1_text = ("Deepest shadow, 1 − darkest pixel / lit ground (off the pole's own pixels), against its bound 1/n: " +
-                 ", ".join(f"{n} DS {d:.3f} (1/n = {1 / n:.3f})" for n, d in zip(f1["counts"], f1["shadow_depth"])) +
-                 " — the pole's shadow is about a pixel wide, so one source's shadow covers only part of any pixel and is not black. "
-                 "RMS contrast of the ground relative to one source, against 1/√n for disjoint shadows: " +
-                 ", ".join(f"{n} DS {c:.2f} ({n ** -0.5:.2f})" for n, c in zip(f1["counts"], f1["contrast_relative"])) +
-                 ". Components needed for 90% / 99% of the variance: " +
-                 "; ".join(f"{lab}: {s['components_for_90pct']} / {s['components_for_99pct']}" for lab, s in f1["spectra"].items()) + ".")
-    sup = lambda key: f"{f2[key][0]} coefficients above 1% of the largest, {f2[key][1]} holding 99% of Σx"  # noqa: E731
-    fig2_text = (f"Teacup under {f2['probe']}, in-model image, PCA dimension m = {f2['n_components']} of N. Coefficients are the paper's x (image scaled to max 1, unit-norm residual images); "
-                 f"RMS of the rendered recovery (all coefficients kept). (a) ℓ1, λ = {f2['lambda_l1']}: RMS {f2['rms_l1']:.2f}, {sup('support_l1')}. "
-                 f"(b) non-negative ridge min ||A*x − b*||² + λ₂||x||² (semi-smooth Newton on its dual, KKT-checked), λ₂ = {f2['lambda_l2']:.3g}: RMS {f2['rms_l2']:.2f}, {sup('support_l2')}. "
-                 + ("λ₂ was bisected on log λ₂ so that the two RMS match." if f2["matched"] == "l2" else
-                    f"No λ₂ reaches the ℓ1 fit's RMS (ridge RMS over log10 λ₂ = {f2['l2_grid_log10_lambda'][0]:.0f}…{f2['l2_grid_log10_lambda'][-1]:.0f}: "
-                    + ", ".join(f"{r:.2f}" for r in f2["l2_grid_rms255"]) + f"), so (b) is the ridge at its least RMS and (c) is ℓ1 with λ raised by bisection to "
-                    f"{f2['lambda_l1_matched']:.3g}, matching (b): RMS {f2['rms_l1_matched']:.2f}, {sup('support_l1_matched')}. The paper tuned both λ's to similar errors.")
-                 + (f" Check: the ℓ1 solution truncated to 100 sources reproduces the paper method's Table-1 in-model fit to RMS {f2['check_vs_paper_method_rms255']:.2g}." if "check_vs_paper_method_rms255" in f2 else ""))
-    photo = f13.get("photo", {})
-    fig13_text = (f"Teacup under {f13['probe']}" + (" (grace is missing: the kitchen stand-in is used)" if f13["probe"] != "grace" else "") +
-                  f". One ℓ1 solve with all N sources; for each k the k largest x_k are kept and the SH part refitted (exactly what max_sources=k does). "
-                  f"The photo-like image is the truth with exposure, shot + read noise and 8-bit sRGB quantisation (RMS {photo.get('rms255_vs_clean', float('nan')):.2f} from the clean render, "
-                  f"{100 * photo.get('clipped_fraction', 0):.2f}% pixels clipped), since we have no photographs. The paper: the error stops improving after ≈ {PAPER_FIG13_PLATEAU} sources for grace, ≈ 180 for its real image.\n\n" + fig13_table())
-    figs = results["figures"]
-
-    def pick(prefix):
-        return [f for f in figs if f.startswith(prefix)]
-
-    sections = [
-        ("Setup", setup, []),
-        ("Table 1: teacup, recovery RMS (rel. L2) — truth from the renderer", _recovery_table(t["table1"]["renderer"], probe_list, labels, PAPER_TABLE1), []),
-        ("Table 1, in-model: truth from the fitting transport", _recovery_table(t["table1"]["in_model"], probe_list, labels, PAPER_TABLE1), []),
-        ("Table 2: table-chairs, recovery RMS (rel. L2) — truth from the renderer", _recovery_table(t["table2"]["renderer"], probe_list, labels, PAPER_TABLE2), []),
-        ("Table 2, in-model", _recovery_table(t["table2"]["in_model"], probe_list, labels, PAPER_TABLE2), []),
-        (f"Table 3: transfer under {TRANSFER_PROBE} (the kitchen stand-in) — truth from the renderer", _transfer_table(t["table3"]["renderer"], labels), []),
-        ("Table 3, in-model", _transfer_table(t["table3"]["in_model"], labels), []),
-        ("Transfer under every probe — truth from the renderer", transfer_all_text(), []),
-        ("The modern peer: Mitsuba AD fitting an environment map", peer_text(), []),
-        ("Gap, floor and renderer noise", "Gap: the fitting transport's own image under the probe (the in-model truth) against the renderer's truth — what discretising the light into N cells and our pixel sampling cost before any method runs. "
-         "Floor: the least-squares image over any real lighting on the N grid directions, a lower bound for every method here (all of them render in span(T)); methods can beat the gap (they adjust the lighting), never the floor. "
-         "Noise: RMS of the renderer's noise in each truth image (mean of two seeds; from their difference).\n\n" + floor_table(), pick("gap_")),
-        ("Fig. 1: flagpole and the dimension of cast shadows (Sec. 3)", fig1_text, pick("fig1_")),
-        ("Fig. 2: ℓ1 vs ℓ2 regularisation", fig2_text, pick("fig2_")),
-        ("Fig. 4: harmonic images", "Each image scaled to its own range, as in the paper.", pick("fig4_")),
-        ("Fig. 5: teacup recoveries", "Overview as in the paper (one probe per row), then per probe: truth and every method (top, shared tone map) with |error| (bottom, shared scale).", pick("fig5_")),
-        ("Fig. 6: table-chairs recoveries", "As Fig. 5.", pick("fig6_")),
-        ("Fig. 7: transfer", f"Lighting recovered from one scene under {TRANSFER_PROBE}, rendered on the other.", pick("fig7_")),
-        ("Fig. 12: random projection vs PCA", fig12_table(), pick("fig12_")),
-        ("Fig. 13: sparsity", fig13_text, pick("fig13_")),
-        ("Run", f"Wall time {results['wall_s']:.0f} s. Steps (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings_s"].items()) +
-         ". Fit time per method (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["method_time_s"].items()) + ".", []),
-    ]
-    title = "sparselight: the experiments of Mei, Ling & Jacobs (TIP 2011)" + (" — quick run" if cfg.quick else "")
-    write_html(out / "report.html", title, sections)
-    md = "\n\n".join(f"## {h}\n\n{txt}\n\n" + "\n".join(f"![{h}]({i})" for i in imgs) for h, txt, imgs in sections)
-    atomic_write(out / "report.md", lambda tmp: tmp.write_text(f"# {title}\n\n{md}\n"))
