@@ -189,7 +189,8 @@ class Transport:
 
         The mean RGB albedo over the pixel's sub-pixel samples that hit geometry, 0 where none
         does; its mean over channels is the gray albedo ρ̄_p of T[p, k] = ρ̄_p · coverage_p ·
-        (shading). A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
+        (shading), so a pixel of a surface with albedo A shows A/ρ_p times what the transport
+        predicts. A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
         """
         weight = self._samples["weight"].astype(np.float64).reshape(-1, self.spp)  # ρ/π per sample
         hit = np.any(self._samples["normal"] != 0, axis=1).reshape(-1, self.spp)

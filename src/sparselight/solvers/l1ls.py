@@ -15,7 +15,7 @@ Newton system's solve tolerance:
   memory-bound pass over A, while one Cholesky of the m × m Woodbury form costs about as much as
   20 of them. The factor is computed in float32 and its solutions refined to float64 accuracy
   by a few CG steps (`_NewtonSystem`), which halves the cost again (measured, one core: l1_ls
-  0.9 s with PCG, 0.18 s with a float64 factor, 0.10 s mixed precision; same Newton steps and
+  0.9 s with PCG, 0.14–0.18 s with a float64 factor, 0.11 s mixed precision; same Newton steps and
   result). ``newton_solver="pcg"`` runs the original truncated-Newton path.
 """
 
