@@ -45,10 +45,14 @@ _STEP_FOR_T_UPDATE = 0.5  # t is raised only after a step of at least this lengt
 _DIRECT_MAX = 4000
 # Mixed-precision Newton solves (`_NewtonSystem`): CG on the float64 system, preconditioned by the
 # float32 factor, stops at this relative residual (a float64 Cholesky solve's own residual at the
-# condition numbers ~10⁸ of the barrier path's end is up to eps·10⁸ ≈ 1e-8), and gives way to a
-# float64 factor after this many iterations, which cost more than the float32 factor saves.
+# condition numbers ~10⁸ of the barrier path's end is up to eps·10⁸ ≈ 1e-8) and gives way to a
+# float64 factor after _REFINE_MAX_ITER iterations. A solve that needed more than
+# _REFINE_SWITCH_ITER makes the later Newton steps use float64 directly: at the paper's size
+# (m = 488, n = 977) a CG step costs 0.43 ms and the float32 factor saves ~2.3 ms, so beyond
+# ~5 steps it no longer pays, and the steps only get harder along the barrier path.
 _REFINE_RTOL = 1e-12
 _REFINE_MAX_ITER = 10
+_REFINE_SWITCH_ITER = 5
 _NEWTON_SOLVERS = ("auto", "cholesky", "pcg")
 
 
@@ -220,15 +224,16 @@ class _NewtonSystem:
     paper problem m = 488, n = 977, l1_ls's tolerance 1e-3: 1–5 iterations per Newton step,
     solutions equal to the float64 factor's within 1e-10). At tighter tolerances the few
     sources left carry most of B Bᵀ and the float32 factor breaks down (spotrf finds a
-    non-positive pivot) or CG needs more than _REFINE_MAX_ITER steps; that system and, since the
-    barrier path only grows more ill-conditioned, every later one are factorised in float64.
+    non-positive pivot) or CG needs more steps than the float32 factor saves (a sun's source
+    does this on some images at the default tolerance); from then on, since the barrier path
+    only grows more ill-conditioned, the systems are factorised in float64.
     """
 
     def __init__(self, A, gram):
         self.A = A
         m, n = A.shape
         self.woodbury = m < n
-        self.float64 = False  # set once the float32 factor has failed
+        self.float64 = False  # set once the float32 factor stops paying (`_refined`)
         if self.woodbury:
             self.A32 = A.astype(np.float32)
             self.A32_sq = self.A32 * self.A32
@@ -287,8 +292,9 @@ class _NewtonSystem:
         """Solve op(x) = b (the exact SPD operator, float64) by CG preconditioned with the float32
         Cholesky factor of M32, the lower triangle of S M S (S = diag(s)).
 
-        Returns (x, CG iterations), or (None, −1) after setting ``float64`` when the factor
-        fails or CG does not reach _REFINE_RTOL in _REFINE_MAX_ITER iterations.
+        Returns (x, CG iterations), or (None, −1) when the factor fails or CG does not reach
+        _REFINE_RTOL in _REFINE_MAX_ITER iterations. Sets ``float64`` (later systems are
+        factorised in float64) then, and when CG needed more than _REFINE_SWITCH_ITER.
         """
         factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
         b_norm = float(np.linalg.norm(b))
@@ -306,6 +312,7 @@ class _NewtonSystem:
             rz = float(r @ z)
             for it in range(_REFINE_MAX_ITER + 1):
                 if float(np.linalg.norm(r)) <= _REFINE_RTOL * b_norm:
+                    self.float64 = it > _REFINE_SWITCH_ITER
                     return x, it
                 if it == _REFINE_MAX_ITER:
                     break
