@@ -44,6 +44,32 @@ def test_synth_recover_render_envmap_round_trip(tmp_path, capsys):
     assert read_image(env).shape == (32, 64, 3)
 
 
+def test_insert_a_ball_into_the_recovered_scene(tmp_path, capsys):
+    img, light = tmp_path / "teacup.exr", tmp_path / "light.json"
+    assert _run(capsys, "synth", "teacup", "--envmap", "pedestrian_overpass", "--out", img, "--quiet", *SMALL)[0] == 0
+    assert _run(capsys, "recover", "teacup", img, "--method", "paper", "--out", light, "--quiet", *SMALL)[0] == 0
+    objects = tmp_path / "ball.json"
+    objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}]}))
+    comp, alpha = tmp_path / "comp.exr", tmp_path / "alpha.npy"
+    code, out, _ = _run(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp, "--alpha", alpha, "--json", *SMALL)
+    assert code == 0 and json.loads(out)["covered_pixels"] > 0
+    photo, composite, a = read_image(img), read_image(comp), np.load(alpha)
+    assert composite.shape == photo.shape and a.shape == (32, 32)
+    covered = a > 0
+    assert np.any(composite[covered] != photo[covered])
+    # The ball's own pixels are red, as its albedo; nothing else turns red.
+    ball = a == 1
+    assert np.all(composite[ball][:, 0] > composite[ball][:, 2])
+    # Errors: one line, status 2, no output file.
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"objects": []}))
+    comp2 = tmp_path / "comp2.exr"
+    assert "non-empty list" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", bad, "--out", comp2, *SMALL)
+    assert "not found" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", tmp_path / "none.json", "--out", comp2, *SMALL)
+    assert "as .exr or .npy" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp2, "--alpha", tmp_path / "a.png", *SMALL)
+    assert not comp2.exists()
+
+
 def test_negative_sh_radiance_is_written_as_zero_with_a_note(tmp_path, capsys):
     # An SH lighting that rings below zero: ambient 1 minus a strong linear term along +y.
     from sparselight.lighting import Lighting
@@ -133,9 +159,9 @@ def test_corrupt_cache_entry_warns_and_rebuilds(tmp_path, capsys, cache_dir):
 
 def test_console_script_help_lists_every_command():
     res = subprocess.run([sys.executable, "-m", "sparselight.cli", "--help"], capture_output=True, text=True, check=True)
-    for cmd in ("demo", "recover", "render", "synth", "scene", "envmap", "cache", "experiment", "register"):
+    for cmd in ("demo", "recover", "render", "insert", "synth", "scene", "envmap", "cache", "experiment", "register"):
         assert cmd in res.stdout
-    for cmd in ("demo", "recover", "render", "synth"):
+    for cmd in ("demo", "recover", "render", "insert", "synth"):
         sub = subprocess.run([sys.executable, "-m", "sparselight.cli", cmd, "--help"], capture_output=True, text=True, check=True)
         assert "example" in sub.stdout
 

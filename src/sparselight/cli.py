@@ -33,6 +33,11 @@ _EPILOG = {
     "cache": "examples:\n  sparselight cache info\n  sparselight cache clear",
     "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out",
     "register": "example:\n  sparselight register chair1 points.json --out camera.json",
+    "insert": (
+        "example:\n  sparselight recover teacup teacup.exr --out light.json\n"
+        "  sparselight insert teacup teacup.exr --lighting light.json --objects ball.json --out teacup_ball.exr\n"
+        'with ball.json: {"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}]}'
+    ),
 }
 
 
@@ -90,6 +95,17 @@ def _parser():
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("--lighting", type=Path, required=True, help="a lighting file written by 'recover'")
     p.add_argument("--out", type=Path, required=True, help="output image (.exr, .png or .npy)")
+    _add_transport_args(p)
+
+    p = add("insert", "insert virtual objects into IMAGE of SCENE, lit and shadowed by a recovered lighting (AR)")
+    p.add_argument("scene", metavar="SCENE")
+    p.add_argument("image", metavar="IMAGE", help="the photo the lighting was recovered from (as for 'recover')")
+    p.add_argument("--lighting", type=Path, required=True, help="a lighting file written by 'recover' from IMAGE")
+    p.add_argument("--objects", type=Path, required=True, metavar="OBJECTS.json", help='{"objects": [...]}, entries as in a scene file')
+    p.add_argument("--out", type=Path, required=True, help="the composite image (.exr, .png or .npy)")
+    p.add_argument("--alpha", type=Path, help="also write the objects' coverage of each pixel, linear (.exr or .npy)")
+    p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
+    p.add_argument("--camera", type=Path, metavar="CAMERA.json", help="use this camera instead of the scene's (as for 'recover')")
     _add_transport_args(p)
 
     p = add("synth", "render an image of SCENE under an environment map")
@@ -268,6 +284,36 @@ def cmd_render(ctx):
     ctx.summary.update(out=str(a.out), scene=scene.name)
 
 
+def cmd_insert(ctx):
+    from .insertion import insert_objects
+    from .io import read_image, write_image
+    from .lighting import Lighting
+    from .scene import load_objects
+
+    a = ctx.args
+    scene = ctx.scene(a.scene)
+    if a.camera:
+        scene = scene.with_camera(_camera_file(a.camera))
+    if a.alpha and a.alpha.suffix.lower() not in (".exr", ".npy"):
+        raise InputError(f"{a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy")
+    lighting = Lighting.load(a.lighting)
+    objects = load_objects(a.objects)
+    image = read_image(a.image, srgb=not a.linear)
+    h, w = scene.camera.height, scene.camera.width
+    if image.shape[:2] != (h, w):
+        raise InputError(f"{a.image}: image is {image.shape[1]}x{image.shape[0]} but the camera of {scene.name!r} is {w}x{h}")
+    if image.ndim == 3 and image.shape[2] == 3 and lighting.channels == 1:
+        image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
+    tr = ctx.transport(scene)
+    out = insert_objects(image, tr, lighting, objects, cache=ctx.cache, progress=not ctx.quiet, name=str(a.image))
+    write_image(a.out, out.composite)
+    if a.alpha:
+        write_image(a.alpha, out.alpha.astype("float32"))
+    ctx.say(f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} "
+            f"({int((out.alpha > 0).sum())} pixels covered) -> {a.out}")
+    ctx.summary.update(out=str(a.out), objects=[o.name for o in objects], covered_pixels=int((out.alpha > 0).sum()))
+
+
 def cmd_synth(ctx):
     from .envmap import envmap_to_weights
     from .io import write_image
@@ -381,6 +427,7 @@ COMMANDS = {
     "demo": cmd_demo,
     "recover": cmd_recover,
     "render": cmd_render,
+    "insert": cmd_insert,
     "synth": cmd_synth,
     "scene": cmd_scene,
     "envmap": cmd_envmap,

@@ -24,7 +24,7 @@ import trimesh
 from .camera import Camera
 from .errors import InputError
 
-__all__ = ["SceneObject", "Scene", "load_scene", "builtin_scene", "builtin_scene_names"]
+__all__ = ["SceneObject", "Scene", "load_scene", "load_objects", "builtin_scene", "builtin_scene_names"]
 
 _OBJECT_KEYS = {"mesh", "builtin", "albedo", "translate", "rotate_deg", "scale", "size", "name"}
 _SCENE_KEYS = {"camera", "objects", "name"}
@@ -288,6 +288,32 @@ def scene_from_dict(doc, base=Path("."), source="scene"):
     return Scene(objects, camera, str(doc.get("name", Path(source).stem)))
 
 
+def _read_json(path, what):
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: cannot read {what}: {exc}") from None
+
+
+def load_objects(path):
+    """Objects from a JSON file ``{"objects": [...]}`` whose entries are a scene file's (README).
+
+    Relative mesh paths are resolved from the file's folder. Returns a list of SceneObject, e.g.
+    the virtual objects of `sparselight.insertion.insert_objects`.
+    """
+    path = Path(path)
+    doc = _read_json(path, "objects file")
+    if not isinstance(doc, dict) or set(doc) != {"objects"} or not isinstance(doc["objects"], list) or not doc["objects"]:
+        raise InputError(f"{path}: an objects file must hold {{\"objects\": [...]}}, a non-empty list of scene-file objects")
+    objects = []
+    for i, entry in enumerate(doc["objects"]):
+        objects.extend(_objects_from_entry(entry, i, path.parent, str(path)))
+    return objects
+
+
 def load_scene(spec, width=None, height=None):
     """Load a scene from a scene-file path or a builtin scene name.
 
@@ -303,15 +329,9 @@ def load_scene(spec, width=None, height=None):
     if isinstance(spec, str) and spec in BUILTIN_SCENES:
         return builtin_scene(spec, width, height)
     path = Path(spec)
-    if not path.is_file():
-        if path.suffix.lower() != ".json":
-            raise InputError(f"{spec}: neither a scene file nor a builtin scene ({', '.join(sorted(BUILTIN_SCENES))})")
-        raise InputError(f"{spec}: scene file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: cannot read scene file: {exc}") from None
-    scene = scene_from_dict(doc, path.parent, str(path))
+    if not path.is_file() and path.suffix.lower() != ".json":
+        raise InputError(f"{spec}: neither a scene file nor a builtin scene ({', '.join(sorted(BUILTIN_SCENES))})")
+    scene = scene_from_dict(_read_json(path, "scene file"), path.parent, str(path))
     if width or height:
         scene = scene.resized(width or scene.camera.width, height or scene.camera.height)
     return scene

@@ -34,7 +34,7 @@ from .errors import InputError
 from .io import atomic_write, file_sha256
 from .sphere import fibonacci_hemisphere, real_sh
 
-__all__ = ["Transport", "build_transport", "default_cache_dir", "MAX_DIRECTIONS", "MAX_SPP"]
+__all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "MAX_DIRECTIONS", "MAX_SPP"]
 
 MAX_DIRECTIONS = 20000
 MAX_SPP = 64
@@ -380,6 +380,34 @@ def _primary_samples(scene, spp):
         "weight": (albedo / np.pi).astype(np.float32),  # ρ/π of the Lambertian BRDF
     }
     return tracer, pixel_index, chroma, samples
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def object_coverage(scene, spp=4):
+    """Each object's share of each pixel: alpha mattes of the scene's objects as the camera sees them.
+
+    Parameters
+    ----------
+    scene : Scene
+    spp : int, default=4
+        Stratified sub-pixel camera rays per pixel, a square number (as `build_transport`).
+
+    Returns
+    -------
+    coverage : (H, W, n_objects) float64 in [0, 1]
+        The fraction of the pixel's sub-pixel rays whose first hit is on each object, in the order
+        of ``scene.objects``; over the objects it sums to the pixel's geometry coverage (≤ 1).
+    """
+    _check_spp(spp)
+    cam = scene.camera
+    eye, dirs = cam.rays(cam.pixel_samples(spp))
+    prim, _ = _EmbreeTracer(scene.triangles).intersect(np.broadcast_to(eye, dirs.shape), dirs)
+    first_face = np.cumsum([0] + [len(o.mesh.faces) for o in scene.objects])
+    hit = prim >= 0
+    owner = np.searchsorted(first_face, prim[hit], side="right") - 1  # object of each hit triangle
+    counts = np.zeros((cam.height * cam.width, len(scene.objects)))
+    np.add.at(counts, (np.flatnonzero(hit) // spp, owner), 1.0)
+    return (counts / spp).reshape(cam.height, cam.width, len(scene.objects))
 
 
 def _zeros(shape, dtype=np.float32):
