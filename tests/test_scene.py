@@ -8,7 +8,8 @@ import trimesh
 
 from sparselight.camera import Camera
 from sparselight.errors import InputError
-from sparselight.scene import builtin_scene, load_scene
+from conftest import plane_mesh
+from sparselight.scene import Scene, SceneObject, builtin_scene, load_scene
 
 CAMERA = {"eye": [6, -6, 5], "target": [0, 0, 0.5], "up": [0, 0, 1], "fov_y": 40, "width": 32, "height": 24}
 
@@ -131,3 +132,11 @@ def test_camera_projection_inverts_rays():
     assert np.allclose(centre[0], (np.array([0, 0, 0.5]) - [3, -4, 2]) / np.linalg.norm(np.array([0, 0, 0.5]) - [3, -4, 2]))
     uv_top, _ = cam.project([[0, 0, 1.5]])
     assert uv_top[0, 1] < 15.0
+
+
+def test_scene_objects_albedo_is_checked_and_normalised():
+    cam = Camera.look_at([0, 0, 5], [0, 0, 0], up=[0, 1, 0], width=8, height=8)
+    gray = Scene([SceneObject("ground", plane_mesh(), 0.5)], cam)
+    assert gray.objects[0].albedo.tolist() == [0.5, 0.5, 0.5] and gray.face_albedo.shape == (2, 3)
+    with pytest.raises(InputError, match="object 'ground': albedo must be"):
+        Scene([SceneObject("ground", plane_mesh(), [0.5, 1.5, 0.5])], cam)

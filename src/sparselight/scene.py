@@ -44,7 +44,8 @@ def _albedo(value, where):
 
 @dataclass(frozen=True, eq=False)
 class SceneObject:
-    """One Lambertian object: a triangle mesh in world coordinates and its albedo ρ, (3,) in [0, 1]."""
+    """One Lambertian object: a triangle mesh in world coordinates and its albedo ρ, (3,) in [0, 1]
+    (a number means gray; `Scene` checks and normalises it)."""
 
     name: str
     mesh: trimesh.Trimesh
@@ -80,6 +81,8 @@ class Scene:
             raise InputError(f"scene {name!r} has no objects")
         for obj in objects:
             _check_mesh(obj.mesh, f"scene {name!r}, object {obj.name!r}")
+        # A number or 3 numbers in [0, 1], as in a scene file; stored as (3,) float64.
+        objects = tuple(SceneObject(o.name, o.mesh, _albedo(o.albedo, f"scene {name!r}, object {o.name!r}")) for o in objects)
         self.objects = objects
         self.camera = camera
         self.name = name
