@@ -130,3 +130,34 @@ def test_bad_input_is_a_clear_error(ground):
         insert_objects(np.full_like(photo, np.nan), transport, lighting, [ball()])
     with pytest.raises(InputError, match="channel"):
         insert_objects(np.repeat(photo[..., None], 3, axis=2), transport, lighting, [ball()])
+
+
+@pytest.mark.mitsuba
+def test_insertion_agrees_with_mitsuba_rendering_the_scene_with_the_ball():
+    # The photo and the truth (the scene with the ball) are Mitsuba renders with the same seed, so
+    # pixels the ball does not change carry the same noise; the lighting is recovered from the photo.
+    pytest.importorskip("mitsuba")
+    from sparselight.envmap import bundled_probe
+    from sparselight.methods import get_method
+    from sparselight.reference import render_mitsuba
+    from sparselight.scene import builtin_scene
+
+    scene = builtin_scene("teacup", 48, 48)
+    real_ball = SceneObject("ball", sphere([-0.07, -0.05, 0.035], 0.025, subdivisions=3), np.array([0.9, 0.3, 0.2]))
+    env = bundled_probe("pedestrian_overpass")
+    photo = render_mitsuba(scene, envmap=env, spp=64, seed=0)
+    truth = render_mitsuba(Scene(scene.objects + (real_ball,), scene.camera, "teacup+ball"), envmap=env, spp=64, seed=0)
+    transport = build_transport(scene, 300, 4, cache=False)
+    lighting = get_method("sparse").fit(transport, transport.from_image(photo))
+    out = insert_objects(photo, transport, lighting, [real_ball], cache=False)
+    peak = float(truth.max())
+    changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak  # the ball and its shadows
+    assert changed.sum() > 100
+
+    def rms(image):
+        return float(np.sqrt(np.mean((image[changed] - truth[changed]) ** 2))) * 255 / peak
+
+    a = out.alpha[..., None]
+    no_shadow = a * out.after + (1 - a) * photo
+    # Measured: 6.4 against 22.9 without the shadows and 45.9 without the ball (48², N = 300).
+    assert rms(out.composite) < 0.4 * rms(no_shadow) and rms(out.composite) < 9.0

@@ -1,0 +1,99 @@
+"""Virtual-object insertion (`sparselight.insertion`) against Mitsuba renders of the augmented scene.
+
+For each builtin scene and probe: the "photo" is Mitsuba 3's render of the scene (direct light,
+``ldsampler``), a ball is added (on the plate beside the teacup; on the table top), and the truth
+is Mitsuba's render of the scene with the ball, same probe, same sampler seed (so that pixels the
+ball does not change carry the same noise in both). The lighting is recovered from the photo by
+each method (N directions, 2×2 sub-pixels) and the ball inserted by differential rendering. Printed
+per method, as the paper's RMS (255 = the truth's maximum over geometry pixels, all channels):
+
+- **changed**: over the pixels the ball changes in the truth (its own and those of its shadows:
+  |truth − photo| above 1% of that maximum);
+- **all**: over every pixel.
+
+Two references bracket the methods: the photo left as it is (no insertion), and the ball pasted
+with the sparse method's shading but without its shadows (α R₁ + (1 − α) I).
+
+    python benchmarks/bench_insertion.py [--size 128] [--directions 977] [--mitsuba-spp 1024] [--probes DIR]
+"""
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+
+from sparselight.envmap import bundled_probe, bundled_probe_names, read_envmap
+from sparselight.insertion import insert_objects
+from sparselight.methods import get_method
+from sparselight.reference import render_mitsuba
+from sparselight.scene import Scene, SceneObject, builtin_scene
+from sparselight.scenes.primitives import sphere
+from sparselight.transport import build_transport
+
+# (centre, radius) of the virtual ball, resting on a surface of each scene; a reddish albedo.
+BALLS = {"teacup": ([-0.07, -0.05, 0.035], 0.025), "table-chairs": ([0.2, -0.15, 0.85], 0.1)}
+BALL_ALBEDO = np.array([0.9, 0.3, 0.2])
+METHODS = ("sh", "paper", "sparse")
+
+
+def rms255(a, b, mask, peak):
+    return float(np.sqrt(np.mean((a[mask] - b[mask]) ** 2))) * 255.0 / peak
+
+
+def probes(folder):
+    """(name, envmap) of the full-size probes in ``folder`` when it exists, else the bundled copies."""
+    if folder is not None and folder.is_dir():
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".exr", ".hdr"))
+        if files:
+            return [(p.stem, read_envmap(p)) for p in files], f"probes from {folder}"
+    return [(n, bundled_probe(n)) for n in bundled_probe_names()], "bundled 256×128 probes (no ../shared/probes)"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--directions", type=int, default=977)
+    ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
+    default_probes = Path(__file__).resolve().parents[1] / ".." / "shared" / "probes"
+    ap.add_argument("--probes", type=Path, default=default_probes)
+    ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
+    args = ap.parse_args()
+    probe_list, where = probes(args.probes)
+    print(f"# Insertion against Mitsuba: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {where}\n")
+    print(f"{'scene':<13} {'probe':<20} {'pixels':>6}  " + "  ".join(f"{m + ' changed/all':>20}" for m in ("no insertion", "no shadows") + METHODS))
+    totals = {}
+    for name, (centre, radius) in BALLS.items():
+        scene = builtin_scene(name, args.size, args.size)
+        ball = SceneObject("ball", sphere(centre, radius, subdivisions=4), BALL_ALBEDO)
+        augmented = Scene(scene.objects + (ball,), scene.camera, f"{name}+ball")
+        transport = build_transport(scene, args.directions, 4, cache=args.cache)
+        for probe, env in probe_list:
+            photo = render_mitsuba(scene, envmap=env, spp=args.mitsuba_spp, seed=0)
+            truth = render_mitsuba(augmented, envmap=env, spp=args.mitsuba_spp, seed=0)
+            geometry = np.zeros(photo.shape[:2], dtype=bool)
+            geometry.flat[transport.pixel_index] = True
+            peak = float(truth[geometry].max())
+            changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak
+            everywhere = np.ones_like(changed)
+            results = {}
+            for method in METHODS:
+                lighting = get_method(method).fit(transport, transport.from_image(photo))
+                out = insert_objects(photo, transport, lighting, [ball], cache=args.cache)
+                results[method] = out.composite
+                if method == "sparse":
+                    a = out.alpha[..., None]
+                    results["no shadows"] = a * out.after + (1.0 - a) * photo
+            results["no insertion"] = photo
+            row = []
+            for key in ("no insertion", "no shadows") + METHODS:
+                c, e = rms255(results[key], truth, changed, peak), rms255(results[key], truth, everywhere, peak)
+                totals.setdefault(key, []).append((c, e))
+                row.append(f"{c:9.2f} / {e:8.2f}")
+            print(f"{name:<13} {probe:<20} {int(changed.sum()):6d}  " + "  ".join(f"{r:>20}" for r in row))
+    print(f"\n{'mean':<34} {'':6s}  " + "  ".join(f"{np.mean([c for c, _ in v]):9.2f} / {np.mean([e for _, e in v]):8.2f}".rjust(20)
+                                                 for v in totals.values()))
+
+
+if __name__ == "__main__":
+    main()
