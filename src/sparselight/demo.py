@@ -9,7 +9,9 @@ source coefficients and a table of RMS and times.
 The truth is rendered by Mitsuba 3's path tracer (direct light, the paper's model) when the
 optional extra is installed — an independent renderer, so discretisation and anti-aliasing cost the
 methods what they would cost against reality — and otherwise from a transport with 4× the
-directions of the one the methods fit.
+directions of the one the methods fit. Last, a virtual ball is inserted into the teacup image under
+the recommended method's lighting (`sparselight.insertion`) and compared with the truth renderer's
+image of the scene with the ball.
 """
 
 import time
@@ -26,6 +28,8 @@ from .transport import build_transport
 
 DEMO_PROBE = "pedestrian_overpass"
 DEMO_SCENE, TRANSFER_SCENE = "teacup", "table-chairs"
+# The virtual object of the insertion panel: a ball on the teacup's plate (m), reddish.
+DEMO_BALL = {"center": [-0.07, -0.05, 0.035], "radius": 0.025, "albedo": [0.9, 0.3, 0.2]}
 
 
 def truth_renderer():
@@ -39,6 +43,36 @@ def comparison():
     """The methods the demo and the experiments compare: the paper's, plus `sparse` when registered."""
     extra = [("sparse", "sparse", {})] if "sparse" in METHODS else []
     return COMPARISON + extra
+
+
+def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_truth, mitsuba_spp, cache, progress):
+    """Insert `DEMO_BALL` into ``photo`` (H, W, 3) and score it against the truth renderer's image of the scene with the ball.
+
+    Returns a dict: the truth image and the panels for `save_panels` (popped by the caller), and
+    the numbers for the report (RMS on the 255 scale over the pixels the ball changes).
+    """
+    from .insertion import insert_objects
+    from .scene import Scene, SceneObject
+    from .scenes.primitives import sphere
+
+    ball = SceneObject("ball", sphere(DEMO_BALL["center"], DEMO_BALL["radius"]), np.asarray(DEMO_BALL["albedo"]))
+    augmented = Scene(scene.objects + (ball,), scene.camera, f"{scene.name}+ball")
+    if renderer == "mitsuba":
+        from .reference import render_mitsuba
+
+        truth = render_mitsuba(augmented, envmap=env, spp=mitsuba_spp, seed=0)  # the photo's seed: the same noise where the ball changes nothing
+    else:
+        fine = build_transport(augmented, n_truth, transport.spp, cache=cache, progress=progress)
+        truth = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
+    inserted = insert_objects(photo, transport, lighting, [ball], cache=cache, progress=progress)
+    peak = float(truth.max())
+    changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak
+
+    def rms(image):
+        return float(np.sqrt(np.mean((image[changed] - truth[changed]) ** 2))) * 255.0 / peak
+
+    return {"truth": truth, "panels": [("image without the ball", photo, rms(photo)), (f"ball inserted ({label})", inserted.composite, rms(inserted.composite))],
+            "method": label, "changed_pixels": int(changed.sum()), "rms255_changed": rms(inserted.composite), "rms255_changed_without": rms(photo)}
 
 
 def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
@@ -107,6 +141,12 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     sparse = next((g for l, g in lightings if l == "sparse"), None)
     if sparse is not None:
         figs["observability"] = save_observability(out / "observability.png", src, sparse)
+    label, lighting = next(((l, g) for l, g in lightings if l == "sparse"), next((l, g) for l, g in lightings if l == "paper"))
+    log(f"[demo] insertion: a ball on the plate under the {label} lighting")
+    insertion = _insert_ball(scenes[DEMO_SCENE], src, src.to_image(truth[DEMO_SCENE]), lighting, label, env, renderer,
+                             n_truth, mitsuba_spp, cache, progress)
+    figs["insertion"] = save_panels(out / "insertion.png", insertion.pop("truth"), insertion.pop("panels"),
+                                    title=f"Insertion, {label} lighting (RMS over the pixels the ball changes)")
 
     table = markdown_table(
         ["method", "recovery RMS", "recovery rel. L2", "transfer RMS", "transfer rel. L2", "sources", "fit (s)"],
@@ -128,11 +168,17 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     ]
     if "observability" in figs:
         sections.append(("What the image cannot tell", "How well light from each direction is observed in this image.", [figs["observability"].name]))
+    sections.append(("Insertion (augmented reality)",
+                     f"A virtual ball rendered into the teacup image under the recovered {insertion['method']} lighting, with its "
+                     "shadows, by differential rendering (`sparselight insert`), beside the truth renderer's image of the scene with "
+                     f"the ball. RMS over the {insertion['changed_pixels']} pixels the ball changes: "
+                     f"{insertion['rms255_changed']:.2f} inserted, {insertion['rms255_changed_without']:.2f} for the image without it.",
+                     [figs["insertion"].name]))
     write_html(out / "report.html", f"sparselight demo: {DEMO_SCENE} under {DEMO_PROBE}", sections)
     md = "\n\n".join(f"## {h}\n\n{t}\n\n" + "\n".join(f"![{h}]({i})" for i in imgs) for h, t, imgs in sections)
     (out / "report.md").write_text(f"# sparselight demo\n\n{md}\n")
     summary = {"report": str(out / "report.html"), "scene": DEMO_SCENE, "transfer_scene": TRANSFER_SCENE, "probe": DEMO_PROBE,
-               "size": size, "n_directions": n_dirs, "truth": renderer, "spp": spp, "methods": rows,
+               "size": size, "n_directions": n_dirs, "truth": renderer, "spp": spp, "methods": rows, "insertion": insertion,
                "wall_s": time.perf_counter() - t_start}
     write_json(out / "results.json", summary)
     log(f"[demo] report: {out / 'report.html'} ({summary['wall_s']:.0f} s)")
