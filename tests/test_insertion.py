@@ -130,6 +130,8 @@ def test_bad_input_is_a_clear_error(ground):
         insert_objects(np.full_like(photo, np.nan), transport, lighting, [ball()])
     with pytest.raises(InputError, match="channel"):
         insert_objects(np.repeat(photo[..., None], 3, axis=2), transport, lighting, [ball()])
+    with pytest.raises(InputError, match="subset"):
+        insert_objects(photo, transport.subset(np.arange(100)), lighting, [ball()])
 
 
 @pytest.mark.mitsuba

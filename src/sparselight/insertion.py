@@ -59,7 +59,8 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
         The photo, linear radiance, in the camera of ``transport.scene`` (the image the lighting
         was recovered from, or another one taken under the same light).
     transport : Transport
-        Light transport of the real scene (e.g. the one the lighting was recovered with).
+        Light transport of the real scene on every pixel that sees it (as `build_transport`
+        makes it; not a `Transport.subset`), e.g. the one the lighting was recovered with.
     lighting : Lighting
         The recovered lighting, with as many channels as ``image`` (1 for (H, W), 3 for RGB).
     objects : sequence of SceneObject
@@ -78,8 +79,8 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
     Raises
     ------
     InputError
-        When there are no objects, the image does not match the camera or has NaN, infinite or
-        negative values, or its channels differ from the lighting's.
+        When there are no objects, the transport is a subset, the image does not match the
+        camera or has NaN, infinite or negative values, or its channels differ from the lighting's.
     """
     objects = tuple(objects)
     if not objects:
@@ -94,6 +95,10 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
     if lighting.channels != channels:
         raise InputError(f"the lighting has {lighting.channels} channel(s) and {name} {channels}: recover the lighting from this image's channels")
     scene = transport.scene
+    seen = np.flatnonzero(object_coverage(scene, transport.spp).sum(axis=2).ravel() > 0)
+    if not np.array_equal(seen, transport.pixel_index):
+        raise InputError("the transport covers only some of the pixels that see the scene (a subset, e.g. of a masked photo): "
+                         "pass the transport of the whole image")
     augmented = Scene(scene.objects + objects, scene.camera, name="+".join([scene.name] + [o.name for o in objects]))
     with_objects = build_transport(augmented, omega=transport.omega, spp=transport.spp, cache=cache, progress=progress)
     before = transport.to_image(lighting.render(transport)).astype(np.float64)
