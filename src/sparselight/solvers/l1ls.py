@@ -171,8 +171,8 @@ def _validate_problem(A, y) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
-    """Jacobi-preconditioned CG for H x = b, warm-started at x0.
+def _pcg(hess_mv, b, x0, precondition, rtol, max_iter):
+    """Preconditioned CG for H x = b, warm-started at x0; ``precondition(r)`` applies M⁻¹ ≈ H⁻¹.
 
     Stops when ‖b − H x‖ ≤ rtol ‖b‖, the convention of MATLAB's ``pcg`` that l1_ls relies on.
     Returns ``(x, n_iter, flag)``, flag 0 = converged, 1 = ``max_iter`` reached, 4 = breakdown
@@ -187,7 +187,7 @@ def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
     r = b - hess_mv(x)
     if float(np.linalg.norm(r)) <= threshold:
         return x, 0, 0
-    z = inv_diag * r
+    z = precondition(r)
     p = z.copy()
     rz = float(r @ z)
     for it in range(1, max_iter + 1):
@@ -200,7 +200,7 @@ def _pcg(hess_mv, b, x0, inv_diag, rtol, max_iter):
         r -= step * q
         if float(np.linalg.norm(r)) <= threshold:
             return x, it, 0
-        z = inv_diag * r
+        z = precondition(r)
         rz_new = float(r @ z)
         p *= rz_new / rz
         p += z
@@ -249,20 +249,21 @@ class _NewtonSystem:
             def op(v):
                 return 2.0 * (self.gram @ v) + d1 * v
 
-            x, n_iter = None, -1
-            if not self.float64:
+            def scaled32():
                 s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
                 s32 = s.astype(np.float32)
                 M32 = 2.0 * self.gram32
                 M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
                 M32 *= s32[:, None]
                 M32 *= s32[None, :]
-                x, n_iter = self._refined(M32, s, op, rhs)
-            if x is None:
+                return M32, s
+
+            def exact64():
                 H = 2.0 * self.gram
                 H[np.diag_indices_from(H)] += d1
-                x = _cholesky_solve(H, rhs)
-            return x, n_iter
+                return H
+
+            return self._solve(scaled32, exact64, op, rhs)
         A = self.A
         inv_d = 1.0 / d1
         u = inv_d * rhs
@@ -271,8 +272,7 @@ class _NewtonSystem:
         def op(v):
             return v + 2.0 * (A @ (inv_d * (A.T @ v)))
 
-        w, n_iter = None, -1
-        if not self.float64:
+        def scaled32():
             inv_d32 = inv_d.astype(np.float32)
             s = 1.0 / np.sqrt(1.0 + 2.0 * (self.A32_sq @ inv_d32).astype(np.float64))
             # Rows of S B in float32, then S M S = S² + 2 (S B)(S B)ᵀ, lower triangle by syrk
@@ -281,12 +281,27 @@ class _NewtonSystem:
             self.buf *= s.astype(np.float32)[:, None]
             M32 = scipy.linalg.blas.ssyrk(2.0, self.buf.T, lower=1, trans=1)
             M32[np.diag_indices_from(M32)] += (s * s).astype(np.float32)
-            w, n_iter = self._refined(M32, s, op, b)
-        if w is None:
+            return M32, s
+
+        def exact64():
             M = scipy.linalg.blas.dsyrk(2.0, (A * np.sqrt(inv_d)).T, lower=1, trans=1)
             M[np.diag_indices_from(M)] += 1.0
-            w = _cholesky_solve(M, b)
+            return M
+
+        w, n_iter = self._solve(scaled32, exact64, op, b)
         return u - inv_d * (2.0 * (A.T @ w)), n_iter
+
+    def _solve(self, scaled32, exact64, op, b):
+        """op(x) = b for the SPD system whose Jacobi-scaled float32 lower triangle and scaling are
+        ``scaled32()`` -> (M32, s) and whose float64 matrix is ``exact64()``: by CG preconditioned
+        with the float32 factor (`_refined`), or by a float64 Cholesky factor once that has stopped
+        paying. Returns (x, CG iterations; −1 for the float64 factor).
+        """
+        if not self.float64:
+            x, n_iter = self._refined(*scaled32(), op, b)
+            if x is not None:
+                return x, n_iter
+        return _cholesky_solve(exact64(), b), -1
 
     def _refined(self, M32, s, op, b):
         """Solve op(x) = b (the exact SPD operator, float64) by CG preconditioned with the float32
@@ -297,37 +312,15 @@ class _NewtonSystem:
         factorised in float64) then, and when CG needed more than _REFINE_SWITCH_ITER.
         """
         factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
-        b_norm = float(np.linalg.norm(b))
-        if info == 0 and b_norm == 0.0:
-            return np.zeros_like(b), 0
         if info == 0:
             def precondition(r):
                 z, _ = scipy.linalg.lapack.spotrs(factor, (s * r).astype(np.float32), lower=1)
                 return s * z
 
-            x = precondition(b)
-            r = b - op(x)
-            z = precondition(r)
-            p = z.copy()
-            rz = float(r @ z)
-            for it in range(_REFINE_MAX_ITER + 1):
-                if float(np.linalg.norm(r)) <= _REFINE_RTOL * b_norm:
-                    self.float64 = it > _REFINE_SWITCH_ITER
-                    return x, it
-                if it == _REFINE_MAX_ITER:
-                    break
-                q = op(p)
-                pq = float(p @ q)
-                if not pq > 0.0:
-                    break
-                step = rz / pq
-                x += step * p
-                r -= step * q
-                z = precondition(r)
-                rz_new = float(r @ z)
-                p *= rz_new / rz
-                p += z
-                rz = rz_new
+            x, n_iter, flag = _pcg(op, b, precondition(b), precondition, _REFINE_RTOL, _REFINE_MAX_ITER)
+            if flag == 0:
+                self.float64 = n_iter > _REFINE_SWITCH_ITER
+                return x, n_iter
         self.float64 = True
         return None, -1
 
@@ -567,7 +560,7 @@ def l1ls_nonneg(
             else:
                 def hess_mv(v):
                     return 2.0 * (gram @ v) + d1 * v
-            dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, inv_precond, pcg_rtol, max_pcg)
+            dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, lambda r: inv_precond * r, pcg_rtol, max_pcg)
             n_pcg_total += pcg_iter
 
         # Notes step 6: backtracking line search on φ_t (α = 0.01, β = 0.5).
