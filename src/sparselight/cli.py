@@ -219,11 +219,9 @@ def _radiance(ctx, values, what):
     return np.maximum(values, 0)
 
 
-def cmd_recover(ctx):
-    from .io import read_image, write_image
-    from .methods import get_method
-    from .metrics import image_errors
-    from .photo import RobustMethod, prepare_photo
+def _scene_and_photo(ctx):
+    """The SCENE (with --camera if given) and IMAGE of 'recover' and 'insert', checked to match in size."""
+    from .io import read_image
 
     a = ctx.args
     scene = ctx.scene(a.scene)
@@ -233,6 +231,17 @@ def cmd_recover(ctx):
     h, w = scene.camera.height, scene.camera.width
     if image.shape[:2] != (h, w):
         raise InputError(f"{a.image}: image is {image.shape[1]}x{image.shape[0]} but the camera of {scene.name!r} is {w}x{h}")
+    return scene, image
+
+
+def cmd_recover(ctx):
+    from .io import write_image
+    from .methods import get_method
+    from .metrics import image_errors
+    from .photo import RobustMethod, prepare_photo
+
+    a = ctx.args
+    scene, image = _scene_and_photo(ctx)
     try:
         method = get_method(a.method, **_parse_params(a.param))
     except TypeError as exc:
@@ -286,22 +295,16 @@ def cmd_render(ctx):
 
 def cmd_insert(ctx):
     from .insertion import insert_objects
-    from .io import read_image, write_image
+    from .io import write_image
     from .lighting import Lighting
     from .scene import load_objects
 
     a = ctx.args
-    scene = ctx.scene(a.scene)
-    if a.camera:
-        scene = scene.with_camera(_camera_file(a.camera))
     if a.alpha and a.alpha.suffix.lower() not in (".exr", ".npy"):
         raise InputError(f"{a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy")
     lighting = Lighting.load(a.lighting)
     objects = load_objects(a.objects)
-    image = read_image(a.image, srgb=not a.linear)
-    h, w = scene.camera.height, scene.camera.width
-    if image.shape[:2] != (h, w):
-        raise InputError(f"{a.image}: image is {image.shape[1]}x{image.shape[0]} but the camera of {scene.name!r} is {w}x{h}")
+    scene, image = _scene_and_photo(ctx)
     if image.ndim == 3 and image.shape[2] == 3 and lighting.channels == 1:
         image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
     tr = ctx.transport(scene)
