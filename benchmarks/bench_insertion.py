@@ -5,7 +5,7 @@ For each builtin scene and probe: the "photo" is Mitsuba 3's render of the scene
 is Mitsuba's render of the scene with the ball, same probe, same sampler seed (so that pixels the
 ball does not change carry the same noise in both). The lighting is recovered from the photo by
 each method (N directions, 2×2 sub-pixels) and the ball inserted by differential rendering. Printed
-per method, as the paper's RMS (255 = the truth's maximum over geometry pixels, all channels):
+per method, as the paper's RMS (255 = the truth's maximum, all channels):
 
 - **changed**: over the pixels the ball changes in the truth (its own and those of its shadows:
   |truth − photo| above 1% of that maximum);
@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from sparselight.envmap import bundled_probe, bundled_probe_names, read_envmap
-from sparselight.insertion import insert_objects
+from sparselight.insertion import changed_pixels, insert_objects
 from sparselight.methods import get_method
+from sparselight.metrics import rms255
 from sparselight.reference import render_mitsuba
 from sparselight.scene import Scene, SceneObject, builtin_scene
 from sparselight.scenes.primitives import sphere
@@ -35,10 +36,6 @@ from sparselight.transport import build_transport
 BALLS = {"teacup": ([-0.07, -0.05, 0.035], 0.025), "table-chairs": ([0.2, -0.15, 0.85], 0.1)}
 BALL_ALBEDO = np.array([0.9, 0.3, 0.2])
 METHODS = ("sh", "paper", "sparse")
-
-
-def rms255(a, b, mask, peak):
-    return float(np.sqrt(np.mean((a[mask] - b[mask]) ** 2))) * 255.0 / peak
 
 
 def probes(folder):
@@ -71,11 +68,7 @@ def main():
         for probe, env in probe_list:
             photo = render_mitsuba(scene, envmap=env, spp=args.mitsuba_spp, seed=0)
             truth = render_mitsuba(augmented, envmap=env, spp=args.mitsuba_spp, seed=0)
-            geometry = np.zeros(photo.shape[:2], dtype=bool)
-            geometry.flat[transport.pixel_index] = True
-            peak = float(truth[geometry].max())
-            changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak
-            everywhere = np.ones_like(changed)
+            changed = changed_pixels(photo, truth)
             results = {}
             for method in METHODS:
                 lighting = get_method(method).fit(transport, transport.from_image(photo))
@@ -87,7 +80,7 @@ def main():
             results["no insertion"] = photo
             row = []
             for key in ("no insertion", "no shadows") + METHODS:
-                c, e = rms255(results[key], truth, changed, peak), rms255(results[key], truth, everywhere, peak)
+                c, e = rms255(truth, results[key], changed), rms255(truth, results[key])
                 totals.setdefault(key, []).append((c, e))
                 row.append(f"{c:9.2f} / {e:8.2f}")
             print(f"{name:<13} {probe:<20} {int(changed.sum()):6d}  " + "  ".join(f"{r:>20}" for r in row))

@@ -7,8 +7,9 @@ import pytest
 from conftest import RHO, plane_mesh
 from sparselight.camera import Camera
 from sparselight.errors import InputError
-from sparselight.insertion import insert_objects
+from sparselight.insertion import changed_pixels, insert_objects
 from sparselight.lighting import Lighting
+from sparselight.metrics import rms255
 from sparselight.scene import Scene, SceneObject
 from sparselight.scenes.primitives import sphere
 from sparselight.transport import build_transport, object_coverage
@@ -152,12 +153,11 @@ def test_insertion_agrees_with_mitsuba_rendering_the_scene_with_the_ball():
     transport = build_transport(scene, 300, 4, cache=False)
     lighting = get_method("sparse").fit(transport, transport.from_image(photo))
     out = insert_objects(photo, transport, lighting, [real_ball], cache=False)
-    peak = float(truth.max())
-    changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak  # the ball and its shadows
+    changed = changed_pixels(photo, truth)  # the ball and its shadows
     assert changed.sum() > 100
 
     def rms(image):
-        return float(np.sqrt(np.mean((image[changed] - truth[changed]) ** 2))) * 255 / peak
+        return rms255(truth, image, changed)
 
     a = out.alpha[..., None]
     no_shadow = a * out.after + (1 - a) * photo

@@ -51,7 +51,8 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
     Returns a dict: the truth image and the panels for `save_panels` (popped by the caller), and
     the numbers for the report (RMS on the 255 scale over the pixels the ball changes).
     """
-    from .insertion import insert_objects
+    from .insertion import changed_pixels, insert_objects
+    from .metrics import rms255
     from .scene import Scene, SceneObject
     from .scenes.primitives import sphere
 
@@ -65,11 +66,10 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
         fine = build_transport(augmented, n_truth, transport.spp, cache=cache, progress=progress)
         truth = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
     inserted = insert_objects(photo, transport, lighting, [ball], cache=cache, progress=progress)
-    peak = float(truth.max())
-    changed = np.abs(truth - photo).max(axis=2) > 0.01 * peak
+    changed = changed_pixels(photo, truth)
 
     def rms(image):
-        return float(np.sqrt(np.mean((image[changed] - truth[changed]) ** 2))) * 255.0 / peak
+        return rms255(truth, image, changed)
 
     return {"truth": truth, "panels": [("image without the ball", photo, rms(photo)), (f"ball inserted ({label})", inserted.composite, rms(inserted.composite))],
             "method": label, "changed_pixels": int(changed.sum()), "rms255_changed": rms(inserted.composite), "rms255_changed_without": rms(photo)}

@@ -28,7 +28,7 @@ from .errors import InputError
 from .scene import Scene
 from .transport import build_transport, object_coverage
 
-__all__ = ["Insertion", "insert_objects"]
+__all__ = ["Insertion", "insert_objects", "changed_pixels"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,14 @@ class Insertion:
     before: np.ndarray
     after: np.ndarray
     transport: object
+
+
+def changed_pixels(photo, truth, rel=0.01):
+    """(H, W) bool: where an image of the scene with the objects, ``truth``, differs from the
+    ``photo`` without them by more than ``rel`` × the truth's maximum in some channel — the objects'
+    own pixels and their shadows, the pixels an insertion is judged on."""
+    diff = np.abs(np.asarray(truth, dtype=np.float64) - np.asarray(photo, dtype=np.float64))
+    return (diff.max(axis=2) if diff.ndim == 3 else diff) > rel * float(np.max(truth))
 
 
 def insert_objects(image, transport, lighting, objects, *, cache=True, progress=False, name="image"):

@@ -18,10 +18,16 @@ def _flat(truth, estimate):
     return a.reshape(a.shape[0], -1), b.reshape(b.shape[0], -1)
 
 
-def rms255(truth, estimate):
-    """The paper's RMS over (d,) or (d, C) geometry-pixel values, truth scaled to a maximum of 255."""
+def rms255(truth, estimate, mask=None):
+    """The paper's RMS over (d,) or (d, C) geometry-pixel values, truth scaled to a maximum of 255.
+
+    ``mask``, a bool array over the leading axes (e.g. (H, W) for full images), restricts the mean
+    to those pixels; the scale stays the truth's maximum over all of them.
+    """
     a, b = _flat(truth, estimate)
     scale = 255.0 / max(float(a.max()), 1e-300)
+    if mask is not None:
+        a, b = np.asarray(truth, dtype=np.float64)[mask], np.asarray(estimate, dtype=np.float64)[mask]
     return float(np.sqrt(np.mean(((a - b) * scale) ** 2)))
 
 
