@@ -122,6 +122,7 @@ class _EmbreeTracer:
         got = self.occlusion_mask(origins, directions, np.array([_TFAR, _TFAR, -1.0], dtype=_EMBREE_DTYPE))
         return got.dtype == np.int32 and got.tolist() == [-1, 0, 0]
 
+
 def _check_directions(n):
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_DIRECTIONS:
         raise InputError(f"the number of directions must be an integer in [1, {MAX_DIRECTIONS}]; got {n!r}")
