@@ -5,7 +5,7 @@ import pytest
 
 from sparselight.envmap import downsample_envmap, read_envmap, rotate_envmap
 from sparselight.errors import InputError
-from sparselight.io import atomic_write, read_exr, read_hdr, read_image, write_exr, write_image
+from sparselight.io import atomic_write, read_exr, read_hdr, read_image, read_json, write_exr, write_image
 from sparselight.sphere import equirect_solid_angle
 
 
@@ -70,6 +70,26 @@ def test_missing_and_broken_files(tmp_path):
     (tmp_path / "x.tiff").write_bytes(b"")
     with pytest.raises(InputError, match="unsupported"):
         read_image(tmp_path / "x.tiff")
+
+
+def test_read_json_errors_are_one_line_and_name_the_file(tmp_path):
+    good = tmp_path / "ok.json"
+    good.write_text('{"a": [1, 2]}')
+    assert read_json(good, "scene file") == {"a": [1, 2]}
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"a": 1,\n "b": }')
+    not_text = tmp_path / "binary.json"
+    not_text.write_bytes(b"\xff\xfe\x00{")
+    cases = [
+        (tmp_path / "none.json", "none.json: scene file not found$"),
+        (broken, "broken.json: scene file is not valid JSON \\(Expecting value at line 2, column 7\\)$"),
+        (not_text, "binary.json: scene file is not valid JSON \\(not UTF-8 text\\)$"),
+        (tmp_path, "cannot read scene file: "),
+    ]
+    for path, match in cases:
+        with pytest.raises(InputError, match=match) as info:
+            read_json(path, "scene file")
+        assert "\n" not in str(info.value)
 
 
 def test_envmap_must_be_2_to_1(tmp_path):

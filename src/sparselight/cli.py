@@ -267,13 +267,9 @@ def cmd_recover(ctx):
 
 def _camera_file(path):
     from .camera import Camera
+    from .io import read_json
 
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: cannot read camera file: {exc}") from None
+    doc = read_json(path, "camera file")
     try:
         return Camera.from_dict(doc)
     except InputError as exc:

@@ -1,10 +1,12 @@
-"""Image files: EXR and Radiance .hdr (linear), PNG/JPEG (sRGB), atomic writes.
+"""Files: images (EXR and Radiance .hdr linear, PNG/JPEG sRGB), JSON documents, atomic writes.
 
-Every reader returns float32 linear radiance, (H, W) for one channel or (H, W, 3) for RGB, and
-rejects NaN, infinite and negative values with an `InputError` naming the file.
+Every image reader returns float32 linear radiance, (H, W) for one channel or (H, W, 3) for RGB,
+and rejects NaN, infinite and negative values with an `InputError` naming the file; `read_json`
+gives the same one-line errors for the JSON files (scene, lighting, camera, points, objects).
 """
 
 import hashlib
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -13,7 +15,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["atomic_write", "file_sha256", "read_image", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
+__all__ = ["atomic_write", "file_sha256", "read_json", "read_image", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
 
 # OpenEXR DWA compression leaves tiny negative values in dark texels of some probes
 # (shared/probes/README.md: interior.exr). Values above −1e-3 × the image maximum are taken as
@@ -49,6 +51,27 @@ def file_sha256(path):
         for chunk in iter(lambda: f.read(1 << 22), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def read_json(path, what):
+    """The JSON document in ``path``, or an `InputError` "PATH: <what> not found / is not valid JSON (...)".
+
+    ``what`` names the kind of file in the message, e.g. "scene file". The document's structure is
+    the caller's to check.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: {what} is not valid JSON (not UTF-8 text)") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: {what} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
 
 
 def srgb_to_linear(v):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import atomic_write
+from .io import atomic_write, read_json
 from .sphere import direction_to_equirect, equirect_directions, equirect_solid_angle, real_sh, sh_count
 
 __all__ = ["Lighting", "FORMAT"]
@@ -205,12 +205,7 @@ class Lighting:
     @classmethod
     def load(cls, path):
         path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: cannot read lighting file: {exc}") from None
+        doc = read_json(path, "lighting file")
         if not isinstance(doc, dict):
             raise InputError(f"{path}: a lighting file must hold a JSON object")
         return cls.from_dict(doc, str(path))

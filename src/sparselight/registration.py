@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from .camera import Camera
 from .errors import InputError
+from .io import read_json
 
 __all__ = ["Registration", "register_camera", "load_points", "camera_to_json"]
 
@@ -614,14 +615,7 @@ def load_points(path):
         Naming the file (and the pair) when it is missing, not JSON, or malformed.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    doc = read_json(path, "points file")
     if not isinstance(doc, dict) or "pairs" not in doc:
         raise InputError(f'{path}: expected an object {{"pairs": [[[x, y, z], [u, v]], ...]}}')
     unknown = set(doc) - {"pairs"}

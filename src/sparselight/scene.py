@@ -23,6 +23,7 @@ import trimesh
 
 from .camera import Camera
 from .errors import InputError
+from .io import read_json
 
 __all__ = ["SceneObject", "Scene", "load_scene", "load_objects", "builtin_scene", "builtin_scene_names"]
 
@@ -291,16 +292,6 @@ def scene_from_dict(doc, base=Path("."), source="scene"):
     return Scene(objects, camera, str(doc.get("name", Path(source).stem)))
 
 
-def _read_json(path, what):
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: {what} not found")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: cannot read {what}: {exc}") from None
-
-
 def load_objects(path):
     """Objects from a JSON file ``{"objects": [...]}`` whose entries are a scene file's (README).
 
@@ -308,7 +299,7 @@ def load_objects(path):
     the virtual objects of `sparselight.insertion.insert_objects`.
     """
     path = Path(path)
-    doc = _read_json(path, "objects file")
+    doc = read_json(path, "objects file")
     if not isinstance(doc, dict) or set(doc) != {"objects"} or not isinstance(doc["objects"], list) or not doc["objects"]:
         raise InputError(f"{path}: an objects file must hold {{\"objects\": [...]}}, a non-empty list of scene-file objects")
     objects = []
@@ -334,7 +325,7 @@ def load_scene(spec, width=None, height=None):
     path = Path(spec)
     if not path.is_file() and path.suffix.lower() != ".json":
         raise InputError(f"{spec}: neither a scene file nor a builtin scene ({', '.join(sorted(BUILTIN_SCENES))})")
-    scene = scene_from_dict(_read_json(path, "scene file"), path.parent, str(path))
+    scene = scene_from_dict(read_json(path, "scene file"), path.parent, str(path))
     if width or height:
         scene = scene.resized(width or scene.camera.width, height or scene.camera.height)
     return scene
