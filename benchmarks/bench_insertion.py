@@ -19,18 +19,21 @@ with the sparse method's shading but without its shadows (α R₁ + (1 − α) I
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from sparselight.envmap import bundled_probe, bundled_probe_names, read_envmap
-from sparselight.insertion import changed_pixels, insert_objects
-from sparselight.methods import get_method
-from sparselight.metrics import rms255
-from sparselight.reference import render_mitsuba
-from sparselight.scene import Scene, SceneObject, builtin_scene
-from sparselight.scenes.primitives import sphere
-from sparselight.transport import build_transport
+sys.path.insert(0, str(Path(__file__).parent))
+from _shared import SHARED_PROBES, probes  # noqa: E402
+
+from sparselight.insertion import changed_pixels, insert_objects  # noqa: E402
+from sparselight.methods import get_method  # noqa: E402
+from sparselight.metrics import rms255  # noqa: E402
+from sparselight.reference import render_mitsuba  # noqa: E402
+from sparselight.scene import Scene, SceneObject, builtin_scene  # noqa: E402
+from sparselight.scenes.primitives import sphere  # noqa: E402
+from sparselight.transport import build_transport  # noqa: E402
 
 # (centre, radius) of the virtual ball, resting on a surface of each scene; a reddish albedo.
 BALLS = {"teacup": ([-0.07, -0.05, 0.035], 0.025), "table-chairs": ([0.2, -0.15, 0.85], 0.1)}
@@ -38,22 +41,12 @@ BALL_ALBEDO = np.array([0.9, 0.3, 0.2])
 METHODS = ("sh", "paper", "sparse")
 
 
-def probes(folder):
-    """(name, envmap) of the full-size probes in ``folder`` when it exists, else the bundled copies."""
-    if folder is not None and folder.is_dir():
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".exr", ".hdr"))
-        if files:
-            return [(p.stem, read_envmap(p)) for p in files], f"probes from {folder}"
-    return [(n, bundled_probe(n)) for n in bundled_probe_names()], "bundled 256×128 probes (no ../shared/probes)"
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--directions", type=int, default=977)
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
-    default_probes = Path(__file__).resolve().parents[1] / ".." / "shared" / "probes"
-    ap.add_argument("--probes", type=Path, default=default_probes)
+    ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     args = ap.parse_args()
     probe_list, where = probes(args.probes)

@@ -15,7 +15,7 @@ error is not resolved.
 
 Scenes: a pole on a plane (built here, so it runs without the builtin scenes) and, when the builtin
 scenes are installed, ``teacup`` and ``table-chairs``; 128² by default. Probes: every file in
-/work/shared/probes (full 1024×512). Grid: N ∈ {250, 1000, 4000} × spp ∈ {1, 4, 16}.
+../shared/probes (full 1024×512; ``--probe-dir``). Grid: N ∈ {250, 1000, 4000} × spp ∈ {1, 4, 16}.
 
 The full grid traces ~10⁹ shadow rays and renders 30 Mitsuba images (2 × 1024 spp each): 24 min
 measured on two shared cores (13 min of CPU), 3 min of it per scene for N = 4000 at spp 16 alone.
@@ -57,14 +57,16 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from sparselight import reference
-from sparselight.camera import Camera
-from sparselight.envmap import envmap_to_weights, read_envmap
-from sparselight.errors import InputError
-from sparselight.scene import Scene, SceneObject
-from sparselight.transport import build_transport
+sys.path.insert(0, str(Path(__file__).parent))
+from _shared import SHARED_PROBES, probe_files  # noqa: E402
 
-PROBES = Path("/work/shared/probes")
+from sparselight import reference  # noqa: E402
+from sparselight.camera import Camera  # noqa: E402
+from sparselight.envmap import envmap_to_weights, read_envmap  # noqa: E402
+from sparselight.errors import InputError  # noqa: E402
+from sparselight.scene import Scene, SceneObject  # noqa: E402
+from sparselight.transport import build_transport  # noqa: E402
+
 BUILTINS = ("teacup", "table-chairs")
 
 
@@ -149,7 +151,8 @@ def main(argv=None):
     parser.add_argument("--spp", type=int, nargs="+", default=[1, 4, 16], help="transport sub-pixel sample counts")
     parser.add_argument("--mitsuba-spp", type=int, default=1024, help="Mitsuba samples per pixel per seed (power of 4)")
     parser.add_argument("--scenes", nargs="+", default=["pole", *BUILTINS], help="pole and/or builtin scene names")
-    parser.add_argument("--probes", nargs="+", default=None, help="probe file names in /work/shared/probes (default all)")
+    parser.add_argument("--probes", nargs="+", default=None, help="probe file names in --probe-dir (default all)")
+    parser.add_argument("--probe-dir", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)")
     parser.add_argument("--cache", default=None, help="folder to keep transports and Mitsuba renders in between runs")
     parser.add_argument("--json", default=None, help="also write the results as JSON here")
     parser.add_argument("--quick", action="store_true", help="smoke run: 64², N 250/1000, spp 1/4, two probes, 256 Mitsuba spp")
@@ -158,9 +161,9 @@ def main(argv=None):
         args.size, args.directions, args.spp, args.mitsuba_spp = 64, [250, 1000], [1, 4], 256
         args.probes = args.probes or ["grace.exr", "pedestrian_overpass.hdr"]
 
-    probe_paths = sorted(p for p in PROBES.iterdir() if p.suffix.lower() in (".exr", ".hdr"))
+    probe_paths = probe_files(args.probe_dir)
     if args.probes:
-        probe_paths = [PROBES / p for p in args.probes]
+        probe_paths = [args.probe_dir / p for p in args.probes]
     t_start = time.perf_counter()
     log(f"Mitsuba variant: {reference.mitsuba_variant()}")
     probes = {}

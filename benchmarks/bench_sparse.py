@@ -37,17 +37,21 @@ N = 4000, 16-spp ones take minutes).
 import argparse
 import os
 import statistics
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from sparselight.envmap import envmap_to_weights, read_envmap
-from sparselight.lighting import Lighting
-from sparselight.methods.paper import PaperMethod
-from sparselight.methods.sparse import SparseMethod
-from sparselight.scene import builtin_scene
-from sparselight.sphere import equirect_directions, equirect_solid_angle
-from sparselight.transport import build_transport
+sys.path.insert(0, str(Path(__file__).parent))
+from _shared import SHARED_PROBES, probe_files  # noqa: E402
+
+from sparselight.envmap import envmap_to_weights, read_envmap  # noqa: E402
+from sparselight.lighting import Lighting  # noqa: E402
+from sparselight.methods.paper import PaperMethod  # noqa: E402
+from sparselight.methods.sparse import SparseMethod  # noqa: E402
+from sparselight.scene import builtin_scene  # noqa: E402
+from sparselight.sphere import equirect_directions, equirect_solid_angle  # noqa: E402
+from sparselight.transport import build_transport  # noqa: E402
 
 SCENES = ("teacup", "table-chairs")
 TIMING_PROBES = ("grace", "quarry_01")
@@ -119,15 +123,16 @@ def evaluate(method_factory, transports, truths, setting):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--cache", type=Path, default=Path(os.environ.get("SPARSELIGHT_BENCH_CACHE", "/tmp/slcache_sparse")))
-    parser.add_argument("--probes", type=Path, default=Path("/work/shared/probes"))
+    parser.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True,
+                        help="transport cache folder (default: sparselight's, $SPARSELIGHT_CACHE_DIR or ~/.cache/sparselight)")
+    parser.add_argument("--probes", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)")
     parser.add_argument("--quick", action="store_true", help="in-model setting only (no fine transports)")
     parser.add_argument("--setting", choices=("in-model", "stand-in"), help="run one setting only")
     parser.add_argument("--timing", action="store_true", help="timings only (no RMS tables)")
     args = parser.parse_args()
     load_before = os.getloadavg()
 
-    probes = sorted(p for p in args.probes.iterdir() if p.suffix.lower() in (".exr", ".hdr"))
+    probes = probe_files(args.probes)
     settings = ("in-model",) if args.quick else ("in-model", "stand-in")
     if args.setting:
         settings = (args.setting,)
