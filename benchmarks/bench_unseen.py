@@ -1,0 +1,193 @@
+"""Recovery and transfer on scenes and probes sparselight was never developed on, against Mitsuba 3.
+
+Every method's parameters were chosen on the builtin scenes and the five shared probes; this
+benchmark draws new ones from a seed, so that nothing in it could have been tuned for:
+
+- **Scenes**: a ground plane and three to five trimesh primitives (torus, box, leaning cylinder,
+  capsule, cone, sphere) at random places, sizes and turns, each with a random gray or coloured
+  albedo, seen by a camera at a random azimuth, elevation (25–60°), distance and field of view, at
+  a random image size. They are written as OBJ meshes plus a scene file and read back with
+  `load_scene`, the way a user's scene arrives. Scenes come in pairs: the lighting recovered from
+  one scene's image is rendered on the other (transfer), both ways.
+- **Probes**: every probe of ../shared/probes (else the bundled 256×128 copies) turned about z by a
+  random azimuth, and synthetic skies (a gradient, a darker ground) with a 1°-radius sun at a
+  random elevation (15–70°) and azimuth, so its direction is on no grid.
+- **Truth**: Mitsuba 3 path tracing the scene's triangles under the probe, direct light only
+  (the image model of the paper, Eq. 1), ``--mitsuba-spp`` samples, RGB.
+- **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, N directions, 2×2 sub-pixels.
+  Recovered lightings are rendered by sparselight's transport (off-grid sources ray traced).
+
+Printed: per scene pair and probe, recovery RMS on the image's own scene and transfer RMS on the
+other (DESIGN.md §1: 255 = the truth's maximum over geometry pixels), each method; the means;
+and for probes with a sun (`bench_sparse.find_sun`) the angle between the sun and the strongest
+recovered source (issue #8's measure), and between the sun and the nearest source of at least half
+the strongest's irradiance: a probe can hold a second light as strong as its "sun" (the interior
+probe's two lamps), which the first measure then reports as a miss. ``--figures DIR`` also writes a
+truth/recovery panel per transfer.
+
+    python benchmarks/bench_unseen.py [--pairs 2] [--seed 2026] [--directions 977] [--mitsuba-spp 1024]
+        [--probes DIR] [--figures DIR]
+"""
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _shared import SHARED_PROBES, probes  # noqa: E402
+from bench_sparse import angle_deg, find_sun  # noqa: E402
+
+from sparselight.envmap import rotate_envmap  # noqa: E402
+from sparselight.metrics import rms255  # noqa: E402
+from sparselight.methods import get_method  # noqa: E402
+from sparselight.reference import render_mitsuba  # noqa: E402
+from sparselight.scene import load_scene  # noqa: E402
+from sparselight.sphere import equirect_directions  # noqa: E402
+from sparselight.transport import build_transport  # noqa: E402
+
+METHODS = ("sh", "paper", "sparse")
+SPP = 4  # sub-pixel samples of the fitting transport
+
+
+def _primitive(rng):
+    """One closed primitive standing on z = 0, its footprint within ~0.6 of the origin: (mesh, kind)."""
+    kind = rng.choice(["torus", "box", "cylinder", "capsule", "cone", "sphere"])
+    if kind == "torus":
+        r = rng.uniform(0.35, 0.6)
+        mesh = trimesh.creation.torus(major_radius=r, minor_radius=rng.uniform(0.08, 0.2) * r / 0.4)
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0.0, 1.4), [1, 0, 0]))
+    elif kind == "box":
+        mesh = trimesh.creation.box(extents=rng.uniform([0.3, 0.3, 0.3], [0.9, 0.9, 1.6]))
+    elif kind == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=rng.uniform(0.06, 0.2), height=rng.uniform(1.0, 2.0))
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0.0, 0.5), [1, 0, 0]))
+    elif kind == "capsule":
+        mesh = trimesh.creation.capsule(height=rng.uniform(0.3, 1.0), radius=rng.uniform(0.15, 0.35))
+    elif kind == "cone":
+        mesh = trimesh.creation.cone(radius=rng.uniform(0.2, 0.5), height=rng.uniform(0.5, 1.5))
+    else:
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=rng.uniform(0.2, 0.5))
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
+    # Stand it on the ground; a random lift makes some float (shadows detached from the object).
+    mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2] + (rng.uniform(0.2, 0.8) if rng.random() < 0.2 else 0.0)])
+    return mesh, str(kind)
+
+
+def sun_angles(lighting, sun):
+    """Degrees from the sun direction (3,) to the strongest source, and to the nearest source with ≥ ½ its irradiance."""
+    power = lighting.irradiance.mean(axis=1)
+    strong = lighting.directions[power >= 0.5 * power.max()]
+    return angle_deg(lighting.directions[np.argmax(power)], sun), min(angle_deg(d, sun) for d in strong)
+
+
+def random_scene(rng, folder, name):
+    """Write a random scene (OBJ meshes + scene file) into ``folder``; return the scene file's path."""
+    objects = []
+    for i in range(int(rng.integers(3, 6))):
+        mesh, kind = _primitive(rng)
+        radius, angle = rng.uniform(0.0, 1.8), rng.uniform(0, 2 * np.pi)
+        mesh.apply_translation([radius * np.cos(angle), radius * np.sin(angle), 0.0])
+        mesh.export(folder / f"{name}_{i}_{kind}.obj")
+        albedo = float(rng.uniform(0.4, 0.9)) if rng.random() < 0.5 else rng.uniform(0.3, 0.9, 3).round(3).tolist()
+        objects.append({"mesh": f"{name}_{i}_{kind}.obj", "albedo": albedo})
+    objects.append({"builtin": "ground", "size": 30.0, "albedo": float(rng.uniform(0.5, 0.85))})
+    azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(25, 60))
+    distance = rng.uniform(6.0, 8.0)
+    eye = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    width = 128
+    height = int(rng.choice([96, 112, 128]))
+    camera = {"eye": eye.round(4).tolist(), "target": [0.0, 0.0, 0.4], "up": [0, 0, 1],
+              "fov_y": float(rng.uniform(38, 50)), "width": width, "height": height}
+    path = folder / f"{name}.json"
+    path.write_text(json.dumps({"camera": camera, "objects": objects}, indent=1))
+    return path
+
+
+def sun_sky(rng, width=1024):
+    """A synthetic sky probe (H, W, 3) with a 1°-radius sun at a random direction: (name, envmap)."""
+    height = width // 2
+    dirs = equirect_directions(width, height)
+    z = dirs[..., 2:]
+    env = np.where(z > 0, np.array([0.35, 0.5, 0.9]) * (0.3 + 0.7 * z), np.array([0.12, 0.1, 0.08]))
+    elevation, azimuth = np.radians(rng.uniform(15, 70)), rng.uniform(0, 2 * np.pi)
+    sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    disc = dirs @ sun > np.cos(np.radians(1.0))
+    # Sun radiance so that its irradiance is ~4× the sky's on a horizontal plane (a clear day).
+    sky_irradiance = 0.35 * np.pi * 0.65
+    env[disc] = 4.0 * sky_irradiance / (np.pi * np.radians(1.0) ** 2) * np.array([1.0, 0.95, 0.85])
+    return f"sun-sky el {np.degrees(elevation):.0f}°", env.astype(np.float32)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--pairs", type=int, default=2, help="scene pairs (each scene is fitted and is the other's transfer target)")
+    ap.add_argument("--skies", type=int, default=2, help="synthetic sun-sky probes")
+    ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--directions", type=int, default=977)
+    ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
+    ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
+    ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
+    ap.add_argument("--figures", type=Path, help="write a transfer panel per case here")
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    real, where = probes(args.probes)
+    probe_list = [(f"{n} turned {a:.0f}°", rotate_envmap(env, a)) for (n, env), a in zip(real, rng.uniform(0, 360, len(real)))]
+    probe_list += [sun_sky(rng) for _ in range(args.skies)]
+    if args.figures:
+        from sparselight.report import save_panels
+
+        args.figures.mkdir(parents=True, exist_ok=True)
+    print(f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "
+          f"Mitsuba {args.mitsuba_spp} spp, {where}, {args.skies} synthetic skies\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        names = [f"s{i}" for i in range(2 * args.pairs)]
+        scenes = [load_scene(random_scene(rng, Path(tmp), name)) for name in names]
+        for name, sc in zip(names, scenes):
+            kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
+            print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
+        transports = [build_transport(sc, args.directions, SPP, cache=args.cache) for sc in scenes]
+        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in METHODS) + f" {'sun angle (°) paper  sparse':>28}")
+        rows, angles = [], []
+        for p in range(args.pairs):
+            for probe, env in probe_list:
+                sun = find_sun(env)
+                truths = [render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp) for i in (2 * p, 2 * p + 1)]
+                for a, b in ((0, 1), (1, 0)):
+                    ta, tb = transports[2 * p + a], transports[2 * p + b]
+                    row, case_angles, panels = {}, {}, []
+                    for m in METHODS:
+                        lighting = get_method(m).fit(ta, ta.from_image(truths[a]))
+                        transferred = tb.to_image(lighting.render(tb))
+                        row[m] = (rms255(ta.from_image(truths[a]), lighting.render(ta)), rms255(tb.from_image(truths[b]), tb.from_image(transferred)))
+                        panels.append((m, transferred, row[m][1]))
+                        if sun is not None and m != "sh" and lighting.n_sources:
+                            case_angles[m] = sun_angles(lighting, sun[0])
+                    rows.append(row)
+                    if case_angles:
+                        angles.append(case_angles)
+                    label = f"{names[2 * p + a]}→{names[2 * p + b]}"
+                    sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in ("paper", "sparse")) if case_angles else "no sun"
+                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in METHODS) + f" {sun_text:>28}", flush=True)
+                    if args.figures:
+                        stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_{len(rows)}"
+                        save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}")
+    print(f"\n{'mean':<42} " + " ".join(f"{np.mean([r[m][0] for r in rows]):9.2f} / {np.mean([r[m][1] for r in rows]):8.2f}" for m in METHODS))
+    ratio = np.mean([r["sparse"][1] for r in rows]) / np.mean([r["paper"][1] for r in rows])
+    print(f"sparse / paper mean transfer RMS: {ratio:.2f}; sparse recovery no worse than paper's in "
+          f"{sum(r['sparse'][0] <= r['paper'][0] for r in rows)} of {len(rows)} cases")
+    if angles:
+        print("\nsun angle (°), strongest source (nearest strong source):")
+        for m in ("paper", "sparse"):
+            v = np.array([c[m] for c in angles if m in c])
+            print(f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} ({v[:, 1].max():.2f}), "
+                  f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}")
+
+
+if __name__ == "__main__":
+    main()
