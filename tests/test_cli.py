@@ -195,3 +195,65 @@ def test_register_then_recover_a_photo_with_mask_and_robust_fit(tmp_path, capsys
     summary = json.loads(out)
     assert summary["excluded"]["mask"] == 480 and summary["excluded"]["saturated"] > 0
     assert summary["method"] == "robust"
+
+
+def _sun_sky(path, sun, radius_deg=2.0, width=256):
+    """A sky EXR (gradient, darker ground) with a sun disc of ``radius_deg`` around ``sun`` (3,)."""
+    from sparselight.sphere import equirect_directions
+
+    dirs = equirect_directions(width, width // 2)
+    z = dirs[..., 2:]
+    env = np.where(z > 0, np.array([0.35, 0.5, 0.9]) * (0.3 + 0.7 * z), np.array([0.12, 0.1, 0.08]))
+    env[dirs @ sun > np.cos(np.radians(radius_deg))] = [300.0, 285.0, 255.0]
+    write_exr(path, env.astype(np.float32))
+
+
+@pytest.mark.mitsuba
+def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
+    """A user's own scenes (OBJ/PLY/STL meshes + scene files) and probe (EXR), truth by Mitsuba, all
+    through the command line: `sparse` finds the sun and transfers to the other scene far better than SH."""
+    pytest.importorskip("mitsuba")
+    import trimesh
+
+    torus = trimesh.creation.torus(major_radius=0.8, minor_radius=0.25)
+    torus.apply_translation([0, 0, 1.3])
+    pedestal = trimesh.creation.box(extents=[0.6, 0.6, 1.05])
+    pedestal.apply_translation([0, 0, 0.525])
+    trimesh.util.concatenate([torus, pedestal]).export(tmp_path / "sculpture.obj")
+    post = trimesh.creation.cylinder(radius=0.15, height=2.0)
+    post.apply_transform(trimesh.transformations.rotation_matrix(0.4, [1, 0, 0]))
+    post.apply_translation([1.6, 0.8, 0.9])
+    post.export(tmp_path / "post.ply")
+    blocks = []
+    for i, (x, y, h) in enumerate([(-1, -1, 0.6), (1.2, -0.5, 1.4), (0.2, 1.1, 0.9)]):
+        b = trimesh.creation.box(extents=[0.7, 0.5, h])
+        b.apply_transform(trimesh.transformations.rotation_matrix(0.3 * i, [0, 0, 1]))
+        b.apply_translation([x, y, h / 2])
+        blocks.append(b)
+    trimesh.util.concatenate(blocks).export(tmp_path / "blocks.stl")
+    ground = {"builtin": "ground", "size": 24.0, "albedo": 0.75}
+    (tmp_path / "a.json").write_text(json.dumps({
+        "camera": {"eye": [4.5, -5.5, 4.0], "target": [0.3, 0.2, 0.6], "up": [0, 0, 1], "fov_y": 45, "width": 64, "height": 48},
+        "objects": [{"mesh": "sculpture.obj", "albedo": 0.7}, {"mesh": "post.ply", "albedo": [0.8, 0.6, 0.5]}, ground]}))
+    (tmp_path / "b.json").write_text(json.dumps({
+        "camera": {"eye": [-3.0, -6.0, 5.0], "target": [0, 0, 0.4], "up": [0, 0, 1], "fov_y": 42, "width": 56, "height": 56},
+        "objects": [{"mesh": "blocks.stl", "albedo": 0.8, "rotate_deg": [0, 0, 15]}, ground]}))
+    sun = np.array([np.sin(0.9) * np.cos(2.2), np.sin(0.9) * np.sin(2.2), np.cos(0.9)])  # between grid directions
+    _sun_sky(tmp_path / "sky.exr", sun)
+    grid = ["--directions", "400", "--spp", "4", "--quiet"]
+    for s in "ab":
+        assert _run(capsys, "synth", tmp_path / f"{s}.json", "--envmap", tmp_path / "sky.exr", "--renderer", "mitsuba",
+                    "--mitsuba-spp", "256", "--out", tmp_path / f"truth_{s}.exr", *grid)[0] == 0
+    transfer = {}
+    for method in ("sh", "sparse"):
+        light = tmp_path / f"{method}.json"
+        assert _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--method", method, "--out", light, *grid)[0] == 0
+        assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", tmp_path / f"{method}_b.exr", *grid)[0] == 0
+        truth, est = read_image(tmp_path / "truth_b.exr"), read_image(tmp_path / f"{method}_b.exr")
+        geometry = truth.max(axis=2) > 0
+        transfer[method] = float(np.sqrt(np.mean((est - truth)[geometry] ** 2))) * 255 / truth[geometry].max()
+    sources = json.loads((tmp_path / "sparse.json").read_text())["sources"]
+    strongest = max(sources, key=lambda s: np.mean(s["irradiance"]))["direction"]
+    angle = np.degrees(np.arccos(np.clip(np.dot(strongest, sun), -1, 1)))
+    assert angle < 2.0  # measured 0.22° (grid spacing at N = 400: ~7°)
+    assert transfer["sparse"] < 0.6 * transfer["sh"]  # measured 3.49 against 7.88
