@@ -103,18 +103,18 @@ def _png16(path, pixels):
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    ihdr = struct.pack(">IIBBBBB", w, h, 16, {1: 0, 3: 2, 4: 6}[c], 0, 0, 0)
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, {1: 0, 2: 4, 3: 2, 4: 6}[c], 0, 0, 0)
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
 
 
-def test_16_bit_png_gray_is_read_exactly_and_colour_refused(tmp_path):
+def test_16_bit_png_gray_is_read_exactly_colour_and_alpha_refused(tmp_path):
     gray = np.arange(0, 65536, 1024, dtype=np.uint16).reshape(8, 8, 1)
     _png16(tmp_path / "g16.png", gray)
     np.testing.assert_allclose(read_image(tmp_path / "g16.png", srgb=False), gray[..., 0] / 65535.0, rtol=0, atol=1e-7)
-    for channels in (3, 4):
+    for channels, mode in ((2, "LA"), (3, "RGB"), (4, "RGBA")):
         path = tmp_path / f"c{channels}.png"
         _png16(path, np.full((4, 4, channels), 40000, dtype=np.uint16))
-        with pytest.raises(InputError, match=f"c{channels}.png: 16-bit colour PNG"):
+        with pytest.raises(InputError, match=f"c{channels}.png: 16-bit {mode} PNG"):
             read_image(path)
 
 

@@ -192,8 +192,8 @@ def read_image(path, *, srgb=True):
     """Read an image as linear float32 radiance, (H, W) or (H, W, 3).
 
     EXR and .hdr are linear; PNG/JPEG are 8-bit (PNG also 16-bit gray) and decoded from sRGB
-    unless ``srgb`` is False; ``.npy`` holds a float array as is. A 16-bit colour PNG is refused
-    with an `InputError`: Pillow can only read it as 8-bit.
+    unless ``srgb`` is False; ``.npy`` holds a float array as is. A 16-bit colour or gray+alpha
+    PNG is refused with an `InputError`: Pillow can only read it as 8-bit.
     """
     path = Path(path)
     if not path.is_file():
@@ -221,10 +221,10 @@ def read_image(path, *, srgb=True):
                 arr = np.asarray(im)
         except (OSError, UnidentifiedImageError) as exc:
             raise InputError(f"{path}: cannot read image: {exc}") from None
-        if mode in ("RGB", "RGBA") and ";16" in str(rawmode):
-            # Pillow has no 16-bit colour mode: it would hand back the high bytes only (measured,
-            # Pillow 13: errors of up to 1/255 of the sRGB range), so refuse rather than degrade.
-            raise InputError(f"{path}: 16-bit colour PNG, which Pillow can only read as 8-bit; save it as EXR (linear) or as an 8-bit PNG")
+        if mode in ("RGB", "RGBA", "LA") and ";16" in str(rawmode):
+            # Pillow has 16-bit modes for plain gray only: colour or alpha it hands back as the
+            # high bytes (measured, Pillow 13: errors up to 1/255 of the sRGB range). Refuse.
+            raise InputError(f"{path}: 16-bit {str(rawmode).split(';')[0]} PNG, which Pillow can only read as 8-bit; save it as EXR (linear), 8-bit or 16-bit gray PNG")
         if arr.ndim == 3:
             arr = arr[..., :3]
         scale = 65535.0 if arr.dtype == np.uint16 or mode.startswith("I;16") else 255.0
