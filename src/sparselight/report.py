@@ -124,24 +124,34 @@ def save_hemisphere_lights(path, envmap, lightings, *, title=""):
     return save_figure(fig, path)
 
 
+def save_stems(path, panels, *, ylabel, title="", panel_size=(4.0, 2.8)):
+    """One stem plot over the directional sources k per (panel title, (N,) values), as paper Fig. 2."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(panel_size[0] * len(panels), panel_size[1]), squeeze=False)
+    for ax, (label, x) in zip(axes[0], panels):
+        x = np.asarray(x, dtype=np.float64)
+        ax.vlines(np.arange(len(x)), 0, x, linewidth=0.8)
+        ax.set_xlim(-5, len(x) + 5)
+        ax.set_ylim(min(float(x.min()), 0.0) * 1.08, max(float(x.max()), 1e-12) * 1.08)
+        ax.set_xlabel("directional source k")
+        ax.set_ylabel(ylabel)
+        ax.set_title(label, fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def save_coefficients(path, transport, lightings, *, title=""):
     """Source irradiance per grid direction k (paper Fig. 2), one panel per lighting."""
-    plt = pyplot()
-    n = len(lightings)
-    fig, axes = plt.subplots(1, n, figsize=(4 * n, 2.8), squeeze=False)
-    for ax, (label, lighting) in zip(axes[0], lightings):
+    panels = []
+    for label, lighting in lightings:
         weights, off = lighting.grid_weights(transport)
         w = weights.mean(axis=1)
         if len(off):  # off-grid sources: attribute to their nearest grid direction for the plot
             nearest = np.argmax(lighting.directions[off] @ transport.omega.T, axis=1)
             np.add.at(w, nearest, lighting.irradiance[off].mean(axis=1))
-        ax.vlines(np.arange(len(w)), 0, w, linewidth=0.8)
-        ax.set_xlabel("directional source k")
-        ax.set_ylabel("irradiance")
-        ax.set_title(f"{label}: {int(np.sum(w > 0))} non-zero", fontsize=9)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
+        panels.append((f"{label}: {int(np.sum(w > 0))} non-zero", w))
+    return save_stems(path, panels, ylabel="irradiance", title=title)
 
 
 def save_observability(path, transport, lighting):

@@ -13,7 +13,7 @@ Images are gray, as in the run: a transport image is (d,) over the geometry pixe
 import numpy as np
 
 from ..io import atomic_write
-from ..report import markdown_table, pyplot, save_figure, save_panels, tonemap, write_html
+from ..report import markdown_table, pyplot, save_figure, save_panels, save_stems, tonemap, write_html
 
 __all__ = ["write_figures", "write_report", "TRANSFER_KEYS"]
 
@@ -63,22 +63,6 @@ def _fig1(path, images, spectra, title):
     ax2.set_title("cumulative: cast shadows need many components", fontsize=9)
     ax2.legend(fontsize=7, loc="lower right")
     fig.suptitle(title, fontsize=10)
-    return save_figure(fig, path)
-
-
-def _fig2(path, coeffs, title):
-    """ℓ1 vs ℓ2 coefficients (paper Fig. 2): one panel per (title, (N,) coefficients x, note). Returns the PNG's path."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(coeffs), figsize=(5.2 * len(coeffs), 3.2), squeeze=False)
-    for ax, (label, x, note) in zip(axes[0], coeffs):
-        ax.vlines(np.arange(len(x)), 0, x, linewidth=0.8)
-        ax.set_xlim(-5, len(x) + 5)
-        ax.set_ylim(0, max(float(x.max()), 1e-12) * 1.08)
-        ax.set_xlabel("directional source k")
-        ax.set_ylabel("coefficient x_k")
-        ax.set_title(f"{label}\n{note}", fontsize=9)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     return save_figure(fig, path)
 
 
@@ -275,14 +259,14 @@ def write_figures(out, cfg, *, fit, truth, floors, recs, pkeys, variant, transfe
                       f"Fig. 1: flagpole under n equal directional sources at {fig1['elevation_deg']:.0f}° elevation (total irradiance fixed; shared tone map). "
                       "Bottom: PCA spectra of mean-subtracted source images"))
     sup = lambda key: f"{fig2[key][0]} above 1% of max, {fig2[key][1]} hold 99% of Σx"  # noqa: E731
-    coeffs = [(f"(a) ℓ1-regularised LS, λ = {fig2['lambda_l1']} (Alg. 1), RMS {fig2['rms_l1']:.2f}", fig2["x_l1"], sup("support_l1"))]
+    coeffs = [(f"(a) ℓ1-regularised LS, λ = {fig2['lambda_l1']} (Alg. 1), RMS {fig2['rms_l1']:.2f}\n{sup('support_l1')}", fig2["x_l1"])]
     if fig2["matched"] == "l2":
-        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (bisected to equal RMS), RMS {fig2['rms_l2']:.2f}", fig2["x_l2"], sup("support_l2")))
+        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (bisected to equal RMS), RMS {fig2['rms_l2']:.2f}\n{sup('support_l2')}", fig2["x_l2"]))
     else:
-        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (its least RMS), RMS {fig2['rms_l2']:.2f}", fig2["x_l2"], sup("support_l2")))
-        coeffs.append((f"(c) ℓ1, λ = {fig2['lambda_l1_matched']:.3g} (raised to equal (b)'s RMS), RMS {fig2['rms_l1_matched']:.2f}", fig2["x_l1_matched"], sup("support_l1_matched")))
-    figs.append(_fig2(out / "fig2_l1_vs_l2.png", coeffs,
-                      f"Fig. 2: coefficients x of the PCA-reduced problem (Eq. 7, m={fig2['n_components']}), teacup under {fig2['probe']}, N={fit['teacup'].n_directions}, in-model image; non-negative fits"))
+        coeffs.append((f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (its least RMS), RMS {fig2['rms_l2']:.2f}\n{sup('support_l2')}", fig2["x_l2"]))
+        coeffs.append((f"(c) ℓ1, λ = {fig2['lambda_l1_matched']:.3g} (raised to equal (b)'s RMS), RMS {fig2['rms_l1_matched']:.2f}\n{sup('support_l1_matched')}", fig2["x_l1_matched"]))
+    figs.append(save_stems(out / "fig2_l1_vs_l2.png", coeffs, ylabel="coefficient x_k", panel_size=(5.2, 3.2),
+                           title=f"Fig. 2: coefficients x of the PCA-reduced problem (Eq. 7, m={fig2['n_components']}), teacup under {fig2['probe']}, N={fit['teacup'].n_directions}, in-model image; non-negative fits"))
     figs.append(_fig4(out / "fig4_harmonic_images.png",
                       [(name, tr.to_image(tr.harmonic_images(2)), tr.mask) for name, tr in fit.items()],
                       f"Fig. 4: the nine harmonic images (cast shadows included) from N={cfg.n_directions} source images, each scaled to its own range [min, max]"))
