@@ -252,8 +252,9 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
         truth, est = read_image(tmp_path / "truth_b.exr"), read_image(tmp_path / f"{method}_b.exr")
         geometry = truth.max(axis=2) > 0
         transfer[method] = float(np.sqrt(np.mean((est - truth)[geometry] ** 2))) * 255 / truth[geometry].max()
-    sources = json.loads((tmp_path / "sparse.json").read_text())["sources"]
-    strongest = max(sources, key=lambda s: np.mean(s["irradiance"]))["direction"]
-    angle = np.degrees(np.arccos(np.clip(np.dot(strongest, sun), -1, 1)))
+    code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)
+    strongest = json.loads(out)["strongest_source"]  # the default method is sparse
+    assert strongest["elevation_deg"] == pytest.approx(np.degrees(np.arcsin(strongest["direction"][2])))
+    angle = np.degrees(np.arccos(np.clip(np.dot(strongest["direction"], sun), -1, 1)))
     assert angle < 2.0  # measured 0.22° (grid spacing at N = 400: ~7°)
     assert transfer["sparse"] < 0.6 * transfer["sh"]  # measured 3.49 against 7.88

@@ -259,10 +259,27 @@ def cmd_recover(ctx):
     fitted = lighting.render(tr)
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
+    if lighting.n_sources:
+        strongest = _strongest_source(lighting)
+        ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
+                f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
+        ctx.summary["strongest_source"] = strongest
     if a.render:
         write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
+
+
+def _strongest_source(lighting):
+    """The source of largest mean irradiance: its direction, elevation and azimuth (DESIGN.md §1), irradiance and share of all."""
+    import numpy as np
+
+    power = lighting.irradiance.mean(axis=1)
+    k = int(np.argmax(power))
+    x, y, z = (float(v) for v in lighting.directions[k])
+    return {"direction": [x, y, z], "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
+            "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
+            "irradiance": [float(v) for v in lighting.irradiance[k]], "share": float(power[k] / power.sum())}
 
 
 def _camera_file(path):
