@@ -253,6 +253,7 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
         geometry = truth.max(axis=2) > 0
         transfer[method] = float(np.sqrt(np.mean((est - truth)[geometry] ** 2))) * 255 / truth[geometry].max()
     code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)
+    assert code == 0
     strongest = json.loads(out)["strongest_source"]  # the default method is sparse
     assert strongest["elevation_deg"] == pytest.approx(np.degrees(np.arcsin(strongest["direction"][2])))
     angle = np.degrees(np.arccos(np.clip(np.dot(strongest["direction"], sun), -1, 1)))
