@@ -13,12 +13,15 @@ benchmark draws new ones from a seed, so that nothing in it could have been tune
   random azimuth, and synthetic skies (a gradient, a darker ground) with a 1°-radius sun at a
   random elevation (15–70°) and azimuth, so its direction is on no grid.
 - **Truth**: Mitsuba 3 path tracing the scene's triangles under the probe, direct light only
-  (the image model of the paper, Eq. 1), ``--mitsuba-spp`` samples, RGB.
+  (the image model of the paper, Eq. 1), ``--mitsuba-spp`` samples, RGB. ``--bounces 8`` adds
+  interreflections, which no method models: then the printed "true light" column, the probe
+  itself rendered by sparselight (direct light only, N directions), is the floor of the model.
 - **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, N directions, 2×2 sub-pixels.
   Recovered lightings are rendered by sparselight's transport (off-grid sources ray traced).
 
 Printed: per scene pair and probe, recovery RMS on the image's own scene and transfer RMS on the
-other (DESIGN.md §1: 255 = the truth's maximum over geometry pixels), each method; the means;
+other (DESIGN.md §1: 255 = the truth's maximum over geometry pixels), each method and the true
+light (the probe integrated into the N cells, rendered by sparselight on both scenes); the means;
 and for probes with a sun (`bench_sparse.find_sun`) the angle between the sun and the strongest
 recovered source (issue #8's measure), and between the sun and the nearest source of at least half
 the strongest's irradiance: a probe can hold a second light as strong as its "sun" (the interior
@@ -43,7 +46,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _shared import SHARED_PROBES, probes  # noqa: E402
 from bench_sparse import angle_deg, find_sun  # noqa: E402
 
-from sparselight.envmap import rotate_envmap  # noqa: E402
+from sparselight.envmap import envmap_to_weights, rotate_envmap  # noqa: E402
+from sparselight.lighting import Lighting  # noqa: E402
 from sparselight.metrics import rms255  # noqa: E402
 from sparselight.methods import get_method  # noqa: E402
 from sparselight.reference import render_mitsuba  # noqa: E402
@@ -52,6 +56,7 @@ from sparselight.sphere import equirect_directions  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 
 METHODS = ("sh", "paper", "sparse")
+COLUMNS = METHODS + ("true light",)  # the probe itself on the fitting grid: the model's floor
 SPP = 4  # sub-pixel samples of the fitting transport
 
 
@@ -131,6 +136,7 @@ def main():
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--directions", type=int, default=977)
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
+    ap.add_argument("--bounces", type=int, default=1, help="Mitsuba light bounces (1: direct light, the methods' model)")
     ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     ap.add_argument("--figures", type=Path, help="write a transfer panel per case here")
@@ -144,7 +150,7 @@ def main():
 
         args.figures.mkdir(parents=True, exist_ok=True)
     print(f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "
-          f"Mitsuba {args.mitsuba_spp} spp, {where}, {args.skies} synthetic skies\n")
+          f"Mitsuba {args.mitsuba_spp} spp and {args.bounces} bounce(s), {where}, {args.skies} synthetic skies\n")
     with tempfile.TemporaryDirectory() as tmp:
         names = [f"s{i}" for i in range(2 * args.pairs)]
         scenes = [load_scene(random_scene(rng, Path(tmp), name)) for name in names]
@@ -152,12 +158,12 @@ def main():
             kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
             print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
         transports = [build_transport(sc, args.directions, SPP, cache=args.cache) for sc in scenes]
-        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in METHODS) + f" {'sun angle (°) paper  sparse':>28}")
+        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse':>28}")
         rows, angles = [], []
         for p in range(args.pairs):
             for probe, env in probe_list:
                 sun = find_sun(env)
-                truths = [render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp) for i in (2 * p, 2 * p + 1)]
+                truths = [render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp, bounces=args.bounces) for i in (2 * p, 2 * p + 1)]
                 for a, b in ((0, 1), (1, 0)):
                     ta, tb = transports[2 * p + a], transports[2 * p + b]
                     row, case_angles, panels = {}, {}, []
@@ -168,16 +174,18 @@ def main():
                         panels.append((m, transferred, row[m][1]))
                         if sun is not None and m != "sh" and lighting.n_sources:
                             case_angles[m] = sun_angles(lighting, sun[0])
+                    probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))
+                    row["true light"] = (rms255(ta.from_image(truths[a]), probe_light.render(ta)), rms255(tb.from_image(truths[b]), probe_light.render(tb)))
                     rows.append(row)
                     if case_angles:
                         angles.append(case_angles)
                     label = f"{names[2 * p + a]}→{names[2 * p + b]}"
                     sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in ("paper", "sparse")) if case_angles else "no sun"
-                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in METHODS) + f" {sun_text:>28}", flush=True)
+                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>28}", flush=True)
                     if args.figures:
                         stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_{len(rows)}"
                         save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}")
-    print(f"\n{'mean':<42} " + " ".join(f"{np.mean([r[m][0] for r in rows]):9.2f} / {np.mean([r[m][1] for r in rows]):8.2f}" for m in METHODS))
+    print(f"\n{'mean':<42} " + " ".join(f"{np.mean([r[m][0] for r in rows]):9.2f} / {np.mean([r[m][1] for r in rows]):8.2f}" for m in COLUMNS))
     ratio = np.mean([r["sparse"][1] for r in rows]) / np.mean([r["paper"][1] for r in rows])
     print(f"sparse / paper mean transfer RMS: {ratio:.2f}; sparse recovery no worse than paper's in "
           f"{sum(r['sparse'][0] <= r['paper'][0] for r in rows)} of {len(rows)} cases")
