@@ -157,6 +157,26 @@ def test_probe_folder_falls_back_to_bundled_copies_and_says_grace_is_missing(tmp
         paper._load_probes(tmp_path / "nope", ["interior"], lines.append)
 
 
+def test_other_probes_in_the_folder_become_extra_columns_of_the_full_run(tmp_path):
+    from sparselight.io import write_exr
+
+    env = np.full((32, 64, 3), 0.5, dtype=np.float32)
+    env[3, 10] = 500.0
+    for name in ("interior.exr", "my_studio.exr", "forest.exr"):
+        write_exr(tmp_path / name, env)
+    (tmp_path / "my_studio.hdr").write_bytes(b"same stem: the .exr is the one taken")
+    (tmp_path / "notes.txt").write_text("not a probe")
+    lines = []
+    probes, notes, _, _ = paper._load_probes(tmp_path, ["interior", "grace"], lines.append, extras=True)
+    assert [p["spec"].key for p in probes] == ["interior", "forest", "my_studio"]
+    assert probes[0]["source"] == "given folder" and probes[0]["spec"].paper == "kitchen"
+    assert all(p["spec"].paper is None and p["source"] == "given folder" for p in probes[1:])
+    assert any("grace" in n and "missing" in n for n in notes)
+    quick, quick_notes, _, _ = paper._load_probes(tmp_path, ["interior"], lines.append)
+    assert [p["spec"].key for p in quick] == ["interior"]
+    assert any("forest, my_studio" in n and "full run only" in n for n in quick_notes)
+
+
 def test_truth_cache_key_separates_every_input():
     from sparselight.scene import builtin_scene
 

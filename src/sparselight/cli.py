@@ -135,7 +135,7 @@ def _parser():
     p.add_argument("name", choices=["paper", "photos"], help="paper: synthetic Tables 1-3 and figures; photos: photo-like Tables 4-5 (Sec. 6.3)")
     p.add_argument("--out", type=Path, required=True, help="output folder for the report")
     p.add_argument("--quick", action="store_true", help="smaller images, fewer directions, two probes (a smoke test)")
-    p.add_argument("--probes", type=Path, help="folder of full-size probes (default ../shared/probes when present, else the bundled copies)")
+    p.add_argument("--probes", type=Path, help="folder of full-size probes (default ../shared/probes when present, else the bundled copies); other .exr/.hdr files in it are extra columns of the full run")
 
     p = add("register", "register a camera to a photo from 2-D/3-D point pairs (paper Sec. 6.3.2)")
     p.add_argument("scene", metavar="SCENE", help="gives the intrinsics and image size")

@@ -177,17 +177,32 @@ def _probe_folder(probes):
     return None, "bundled"
 
 
-def _load_probes(probes, wanted, log):
-    """Probes to use: list of dicts (spec, env, path, source, sha256), and notes for the report."""
+def _extra_probes(folder):
+    """ProbeSpecs (extra columns) for the .exr/.hdr files in ``folder`` that are none of `PROBES`' files, one per stem."""
+    known = {f for spec in PROBES for f in spec.files} | {spec.key for spec in PROBES}
+    extras = {}
+    for path in sorted(folder.iterdir()):
+        if path.suffix.lower() in (".exr", ".hdr") and path.name not in known and path.stem not in known:
+            extras.setdefault(path.stem, ProbeSpec(path.stem, None, (path.name,)))
+    return list(extras.values())
+
+
+def _load_probes(probes, wanted, log, extras=False):
+    """Probes to use: list of dicts (spec, env, path, source, sha256), and notes for the report.
+
+    ``wanted`` keys of `PROBES`; with ``extras``, every other .exr/.hdr file of the folder follows
+    as an extra column (a probe the paper does not have), so a run can cover probes of one's own.
+    """
     folder, how = _probe_folder(probes)
     bundled = set(bundled_probe_names())
     from .. import envmap as _envmap
 
     data_dir = Path(_envmap.__file__).parent / "data"  # where bundled_probe reads from
     out, notes = [], []
-    for spec in PROBES:
-        if spec.key not in wanted:
-            continue
+    others = _extra_probes(folder) if folder is not None else []
+    if others and not extras:
+        notes.append(f"{len(others)} other probe(s) in {folder} ({', '.join(s.key for s in others)}) are used by the full run only")
+    for spec in [spec for spec in PROBES if spec.key in wanted] + (others if extras else []):
         path = next((folder / f for f in spec.files if folder is not None and (folder / f).is_file()), None)
         if path is not None:
             env, source = read_envmap(path), f"{how} folder"
@@ -518,7 +533,7 @@ def _select_probes(cfg, probes, log):
     Raises `InputError` when none is available.
     """
     wanted = QUICK_PROBES if cfg.quick else tuple(p.key for p in PROBES)
-    probe_list, probe_notes, probe_folder, probe_how = _load_probes(probes, wanted, log)
+    probe_list, probe_notes, probe_folder, probe_how = _load_probes(probes, wanted, log, extras=not cfg.quick)
     if not probe_list:
         raise InputError("no probes available")
     if cfg.quick:
