@@ -1099,7 +1099,8 @@ def _pattern_search(start, objective, h0, h_min, budget):
     to the 7 values and tries its minimum when it lies within 1.5 h; the best point becomes the
     centre. h halves unless the best point is on the ring (the minimum may lie further out).
     Stops when h < h_min or the trace budget cannot pay for another round. The start is traced in
-    one batch with the first hexagon (each `Transport.source_images` call has a set-up cost).
+    one batch with the first hexagon: traced alone, one direction keeps one of the tracer's two
+    threads idle (measured, teacup 128², 4 spp: 26 ms for the 7 together, 28–38 ms as 1 + 6).
 
     Returns (ω, its image (d,), traces used).
     """
