@@ -64,6 +64,7 @@ from sparselight import reference  # noqa: E402
 from sparselight.camera import Camera  # noqa: E402
 from sparselight.envmap import envmap_to_weights, read_envmap  # noqa: E402
 from sparselight.errors import InputError  # noqa: E402
+from sparselight.experiments import cached_render  # noqa: E402
 from sparselight.scene import Scene, SceneObject  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 
@@ -135,13 +136,9 @@ def mitsuba_render(scene, probe_name, env, spp, seed, cache):
             json.dumps([scene.content_hash, probe_name, hashlib.sha256(env.tobytes()).hexdigest(), spp, seed, reference.mitsuba_variant()]).encode()
         ).hexdigest()[:24]
         path = Path(cache) / "mitsuba" / f"{key}.npy"
-        if path.is_file():
-            return np.load(path)
-    image = reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed)
-    if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(path, image)
-    return image
+    shape = (scene.camera.height, scene.camera.width, 3)
+    return cached_render(path, shape, lambda: reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed), "Mitsuba render")[0]
 
 
 def main(argv=None):
