@@ -169,9 +169,9 @@ def main():
                     row, case_angles, panels = {}, {}, []
                     for m in METHODS:
                         lighting = get_method(m).fit(ta, ta.from_image(truths[a]))
-                        transferred = tb.to_image(lighting.render(tb))
-                        row[m] = (rms255(ta.from_image(truths[a]), lighting.render(ta)), rms255(tb.from_image(truths[b]), tb.from_image(transferred)))
-                        panels.append((m, transferred, row[m][1]))
+                        on_b = lighting.render(tb)
+                        row[m] = (rms255(ta.from_image(truths[a]), lighting.render(ta)), rms255(tb.from_image(truths[b]), on_b))
+                        panels.append((m, tb.to_image(on_b), row[m][1]))
                         if sun is not None and m != "sh" and lighting.n_sources:
                             case_angles[m] = sun_angles(lighting, sun[0])
                     probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))

@@ -9,6 +9,7 @@ import pytest
 
 from sparselight.cli import main
 from sparselight.io import read_image, write_exr
+from sparselight.metrics import rms255
 
 SMALL = ["--size", "32", "32", "--directions", "120", "--spp", "1"]
 
@@ -249,9 +250,8 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
         light = tmp_path / f"{method}.json"
         assert _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--method", method, "--out", light, *grid)[0] == 0
         assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", tmp_path / f"{method}_b.exr", *grid)[0] == 0
-        truth, est = read_image(tmp_path / "truth_b.exr"), read_image(tmp_path / f"{method}_b.exr")
-        geometry = truth.max(axis=2) > 0
-        transfer[method] = float(np.sqrt(np.mean((est - truth)[geometry] ** 2))) * 255 / truth[geometry].max()
+        truth = read_image(tmp_path / "truth_b.exr")
+        transfer[method] = rms255(truth, read_image(tmp_path / f"{method}_b.exr"), truth.max(axis=2) > 0)  # geometry pixels
     code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)
     assert code == 0
     strongest = json.loads(out)["strongest_source"]  # the default method is sparse
