@@ -325,9 +325,9 @@ def cmd_insert(ctx):
     write_image(a.out, out.composite)
     if a.alpha:
         write_image(a.alpha, out.alpha.astype("float32"))
-    ctx.say(f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} "
-            f"({int((out.alpha > 0).sum())} pixels covered) -> {a.out}")
-    ctx.summary.update(out=str(a.out), objects=[o.name for o in objects], covered_pixels=int((out.alpha > 0).sum()))
+    covered = int((out.alpha > 0).sum())
+    ctx.say(f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} ({covered} pixels covered) -> {a.out}")
+    ctx.summary.update(out=str(a.out), objects=[o.name for o in objects], covered_pixels=covered)
 
 
 def cmd_synth(ctx):
