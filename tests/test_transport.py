@@ -1,5 +1,6 @@
 """Closed forms and invariants of the ray-traced light transport."""
 
+import json
 import warnings
 
 import numpy as np
@@ -11,7 +12,7 @@ from sparselight.envmap import envmap_to_weights
 from sparselight.errors import InputError
 from sparselight.scene import Scene, SceneObject
 from sparselight.sphere import fibonacci_hemisphere
-from sparselight.transport import _direction_blocks, _primary_samples, _trace_sources, build_transport
+from sparselight.transport import Transport, _direction_blocks, _primary_samples, _trace_sources, build_transport
 
 
 def _far_from_pole(transport, k, margin=0.5):
@@ -218,6 +219,38 @@ def test_cache_round_trip_and_corruption_is_rebuilt(tmp_path):
         d = build_transport(scene, 30, 1, cache=tmp_path)  # rebuilt entry is valid again
     assert d.timings.get("cached")
     assert not list(tmp_path.glob("*.part"))  # no partial files left behind
+
+
+def test_gram_is_cached_beside_the_entry(tmp_path, monkeypatch):
+    """TᵀT is computed once per cache entry: a later process reads it back (checksummed); a
+    corrupt copy is recomputed with a warning; a subset (other pixels) never uses it."""
+    scene = box_scene(16, 16)
+    a = build_transport(scene, 30, 1, cache=tmp_path)
+    T64 = a.T.astype(np.float64)
+    assert np.allclose(a.gram, T64.T @ T64, rtol=1e-12, atol=1e-12)
+    gram_file = next(tmp_path.glob("*.gram.npy"))
+    assert "gram_sha256" in json.loads(next(tmp_path.glob("*.json")).read_text())
+
+    def no_recompute(self):
+        raise AssertionError("TᵀT recomputed although cached")
+
+    with monkeypatch.context() as m:
+        m.setattr(Transport, "_row_blocks", no_recompute)
+        b = build_transport(scene, 30, 1, cache=tmp_path)
+        assert np.array_equal(b.gram, a.gram) and not b.gram.flags.writeable
+    sub = b.subset(np.arange(0, b.n_pixels, 2))
+    T_sub = sub.T.astype(np.float64)
+    assert np.allclose(sub.gram, T_sub.T @ T_sub, rtol=1e-12, atol=1e-12)
+    data = bytearray(gram_file.read_bytes())
+    data[-8] ^= 0xFF
+    gram_file.write_bytes(bytes(data))
+    with pytest.warns(RuntimeWarning, match="gram.npy is unusable .checksum"):
+        c = build_transport(scene, 30, 1, cache=tmp_path).gram
+    assert np.array_equal(c, a.gram)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(build_transport(scene, 30, 1, cache=tmp_path).gram, a.gram)  # rewritten, valid again
+    assert not list(tmp_path.glob("*.part"))
 
 
 def test_cache_key_depends_on_scene_and_parameters(tmp_path):

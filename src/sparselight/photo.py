@@ -165,7 +165,9 @@ class PreparedPhoto:
         ``mask`` (the user mask), ``saturated`` (an 8-bit channel ≥ 254), ``dark`` (every channel
         ≤ 2), ``albedo`` (the albedo image or the scene albedo is 0 there).
     transport : Transport
-        ``full.subset(rows)``: fit any method on it, ``method.fit(prep.transport, prep.pixels)``.
+        ``full.subset(rows)``, or ``full`` itself when no pixel is excluded (so that what is
+        cached with it, TᵀT and the `sparse` method's Gram data, serves the fit): fit any method
+        on it, ``method.fit(prep.transport, prep.pixels)``.
     full : Transport
         The transport it came from; render the recovered lighting on it.
     """
@@ -279,7 +281,8 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
     rows.setflags(write=False)
     pixels = b[rows]
     pixels.setflags(write=False)
-    return PreparedPhoto(rows=rows, pixels=pixels, excluded=excluded, transport=transport.subset(rows), full=transport)
+    fit_on = transport if len(rows) == transport.n_pixels else transport.subset(rows)
+    return PreparedPhoto(rows=rows, pixels=pixels, excluded=excluded, transport=fit_on, full=transport)
 
 
 # -- robust fitting --------------------------------------------------------------------------------------

@@ -166,6 +166,7 @@ class Transport:
         self._samples = {k: _readonly(v) for k, v in samples.items()}
         self.spp = int(spp)
         self.timings = {}
+        self._cache_entry = None  # (npz, json) paths of this transport's disk-cache entry, if any
 
     def __repr__(self):
         h, w = self.image_shape
@@ -302,10 +303,21 @@ class Transport:
 
     @cached_property
     def gram(self):
-        """TᵀT, (N, N) float64, accumulated in float64 over row blocks; read-only."""
+        """TᵀT, (N, N) float64, accumulated in float64 over row blocks; read-only.
+
+        A transport from the disk cache (`build_transport`) keeps it beside its entry, so that it is
+        computed once per entry rather than once per process (0.3 s at 128², N = 977; every
+        command line call that fits lighting needs it).
+        """
+        if self._cache_entry is not None:
+            G = _load_cached_gram(*self._cache_entry, self.n_directions)
+            if G is not None:
+                return G
         G = np.zeros((self.n_directions, self.n_directions))
         for block in self._row_blocks():
             G += block.T @ block
+        if self._cache_entry is not None:
+            _save_cached_gram(*self._cache_entry, G)
         return _readonly(G)
 
     def adjoint(self, values):
@@ -543,7 +555,53 @@ def _load_cached(path_npz, path_meta, scene):
         return None
 
 
+def _gram_path(path_npz):
+    return path_npz.with_name(path_npz.stem + ".gram.npy")
+
+
+def _load_cached_gram(path_npz, path_meta, n):
+    """The entry's cached TᵀT (n, n), or None when absent. A corrupt one warns and returns None.
+
+    Its checksum is in the entry's JSON (``gram_sha256``), written after the matrix itself.
+    """
+    path = _gram_path(path_npz)
+    try:
+        expected = json.loads(path_meta.read_text()).get("gram_sha256")
+        if expected is None or not path.is_file():
+            return None
+        if file_sha256(path) != expected:
+            raise ValueError("checksum mismatch")
+        G = np.load(path, allow_pickle=False)
+        if G.shape != (n, n) or G.dtype != np.float64:
+            raise ValueError(f"shape {G.shape} or dtype {G.dtype}, expected ({n}, {n}) float64")
+        return _readonly(G)
+    except (OSError, ValueError, json.JSONDecodeError) as exc:
+        warnings.warn(f"transport cache entry {path.name} is unusable ({exc}); recomputing it", RuntimeWarning, stacklevel=4)
+        return None
+
+
+def _save_cached_gram(path_npz, path_meta, G):
+    """Store TᵀT beside the entry, then its checksum in the entry's JSON (both atomically).
+
+    Nothing is written when the entry's JSON is gone or unreadable (the cache was cleared meanwhile).
+    """
+    path = _gram_path(path_npz)
+    try:
+        meta = json.loads(path_meta.read_text())
+    except (OSError, json.JSONDecodeError):
+        return
+
+    def write_npy(tmp):
+        with open(tmp, "wb") as f:
+            np.save(f, G)
+
+    atomic_write(path, write_npy)
+    meta["gram_sha256"] = file_sha256(path)
+    atomic_write(path_meta, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
+
+
 def _save_cached(transport, path_npz, path_meta):
+    _gram_path(path_npz).unlink(missing_ok=True)  # a rebuilt entry's old TᵀT is stale
     arrays = {
         "omega": transport.omega,
         "solid_angle": transport.solid_angle,
@@ -616,6 +674,7 @@ def build_transport(scene, n_directions=977, spp=4, *, omega=None, cache=True, p
         paths = (folder / f"{key}.npz", folder / f"{key}.json")
         cached = _load_cached(*paths, scene)
         if cached is not None:
+            cached._cache_entry = paths
             return cached
 
     t0 = time.perf_counter()
@@ -628,4 +687,5 @@ def build_transport(scene, n_directions=977, spp=4, *, omega=None, cache=True, p
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
     if paths is not None:
         _save_cached(transport, *paths)
+        transport._cache_entry = paths
     return transport
