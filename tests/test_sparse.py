@@ -66,9 +66,11 @@ def test_shared_support_across_channels_with_distinct_colours(box_transport, gri
     assert np.min(np.abs(chroma[:, None, :] - chroma[None, :, :]).sum(axis=2) + 10 * np.eye(3)) > 0.3
 
 
-def test_lambda_rule_is_scale_free(box_transport, grid_sources, fitted):
-    method, lighting = fitted
-    again = SparseMethod(refine=False)
+@pytest.mark.parametrize("rule", ["noise", "cv"])
+def test_lambda_rule_is_scale_free(box_transport, grid_sources, rule):
+    method = SparseMethod(rule, refine=False)
+    lighting = method.fit(box_transport, grid_sources[2])
+    again = SparseMethod(rule, refine=False)
     scaled = again.fit(box_transport, 1000.0 * grid_sources[2])
     assert again.lambda_ratio_ == method.lambda_ratio_
     assert np.isclose(again.lambda_, 1000.0 * method.lambda_, rtol=1e-9)
@@ -77,6 +79,49 @@ def test_lambda_rule_is_scale_free(box_transport, grid_sources, fitted):
     assert np.allclose(scaled.irradiance, 1000.0 * lighting.irradiance, rtol=1e-6, atol=1e-9 * scaled.irradiance.max())
     assert np.allclose(scaled.sh, 1000.0 * lighting.sh, atol=1e-7 * scaled.irradiance.max())
     assert lighting.params["lambda_ratio"] == method.lambda_ratio_
+    assert (len(method.cv_path_) > 0) == (rule == "cv") and (method.noise_sigma_ is None) == (rule == "cv")
+
+
+def _noisy(transport, x, sigma_rel, seed):
+    """Image of smooth SH light plus the grid sources x (N,), and iid Gaussian noise of σ = sigma_rel × its max."""
+    sh = np.zeros(9)
+    sh[0], sh[3] = 1.0, 0.3
+    clean = transport.harmonic_images(2) @ sh + transport.render_weights(x)
+    sigma = sigma_rel * clean.max()
+    return clean + sigma * np.random.default_rng(seed).standard_normal(len(clean)), sigma
+
+
+def test_noise_rule_keeps_noise_out_and_estimates_its_level(box_transport):
+    """The scaled lasso on smooth light plus white noise selects no source, and σ̂ is the noise's σ."""
+    for seed in range(3):
+        y, sigma = _noisy(box_transport, np.zeros(box_transport.n_directions), 0.01, seed)
+        method = SparseMethod(refine=False)
+        lighting = method.fit(box_transport, box_transport.to_image(y))
+        assert lighting.n_sources == 0 and method.lambda_ratio_ == 1.0
+        assert abs(method.noise_sigma_ / sigma - 1.0) < 0.05
+
+
+def test_noise_rule_is_the_scaled_lasso_fixed_point(box_transport):
+    """With sources in the noise: λ = σ̂ √(2 log N max_k ‖(I − P)T_k‖²) / d, σ̂ the residual RMS of
+    the lasso at that λ (recomputed here in pixel space), and the sources are all found."""
+    ks = np.array([40, 170, 330])
+    x = np.zeros(box_transport.n_directions)
+    x[ks] = [1.0, 0.6, 0.8]
+    y, sigma = _noisy(box_transport, x, 0.003, 0)
+    method = SparseMethod(refine=False)
+    method.fit(box_transport, box_transport.to_image(y))
+    T = box_transport.T.astype(np.float64)
+    H = box_transport.harmonic_images(2)
+    proj = lambda v: v - H @ np.linalg.lstsq(H, v, rcond=None)[0]  # noqa: E731  (I − P) v
+    R = proj(T)
+    d, N = T.shape
+    lam0 = np.sqrt(2 * np.log(N) * np.max(np.sum(R * R, axis=0))) / d
+    s, _ = solve_nonneg_lasso_gram(R.T @ R, R.T @ proj(y), d * method.lambda_)
+    sigma_hat = np.linalg.norm(proj(y) - R @ s) / np.sqrt(d)
+    assert np.isclose(method.noise_sigma_, sigma_hat, rtol=1e-6)
+    assert np.isclose(method.lambda_, sigma_hat * lam0, rtol=2e-4)
+    assert 1.0 < method.noise_sigma_ / sigma < 1.15  # the ℓ1 bias adds a little to the noise
+    assert set(ks) <= set(method.support_.tolist())
 
 
 def test_selection_satisfies_kkt(box_transport, grid_sources, fitted):

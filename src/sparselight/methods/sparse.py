@@ -5,8 +5,11 @@ Beyond the paper's Algorithm 1 (`sparselight.methods.paper`), which it keeps as 
 - **No PCA.** The fit works in the full pixel space; the data enter only through the exact
   Gram products TᵀT, HᵀT and their per-fold pieces (computed once per transport and cached with
   it) and the image's Tᵀb, all in float64.
-- **Scale-free λ.** λ is chosen by K-fold cross-validation over held-out *blocks* of pixels on a
-  path of ratios λ/λ_max, so scaling the image scales the lighting and changes nothing else.
+- **Scale-free λ.** λ is set to the image's noise level by the scaled lasso (Sun & Zhang 2012):
+  the universal threshold that keeps noise alone out of the support, with the noise level σ
+  estimated jointly from the fit's own residual; or, with ``lambda_rule="cv"``, by K-fold
+  cross-validation over held-out *blocks* of pixels on a path of ratios λ/λ_max. Either way
+  scaling the image scales the lighting and changes nothing else.
 - **One support for all channels.** Sources are selected on the luminance (the mean of the
   albedo-corrected channels); every selected source then gets its own colour.
 - **No ℓ1 bias.** The selected sources and the SH part are refit by non-negative least squares.
@@ -68,6 +71,12 @@ _KKT_TOL = 1e-7
 _LAMBDA_MIN_RATIO = 1e-4
 _PER_DECADE = 4
 _PATIENCE = 3
+
+# Scaled lasso (the default λ rule): the fixed point λ = σ̂ λ₀ is solved for until λ and σ̂ λ₀ agree
+# to _SCALED_RTOL (relative; far below any change of the support), in at most _SCALED_MAX_ITER
+# solves (secant steps: 3–10 on the builtin scenes).
+_SCALED_RTOL = 1e-4
+_SCALED_MAX_ITER = 50
 
 # The refinement's pattern search stops when its step is below this fraction of a grid spacing;
 # the step shrinks by _SEARCH_SHRINK after each round that does not move to the ring.
@@ -663,15 +672,21 @@ class SparseMethod(Method):
 
     Parameters
     ----------
+    lambda_rule : {"noise", "cv"}, default="noise"
+        How λ is chosen (Notes, step 2). "noise": the scaled lasso, λ at the noise level σ̂ that
+        the fit's own residual shows — a few warm-started solves on all pixels, several times
+        faster than "cv". "cv": K-fold cross-validation over held-out pixel blocks along the λ
+        path, which assumes nothing about the error but costs a λ path per fold.
     cv_folds : int, default=5
-        K of the K-fold cross-validation that chooses λ (the standard choice; each fold holds out
-        a fifth of the image).
+        K of the K-fold cross-validation (``lambda_rule="cv"``; the standard choice: each fold
+        holds out a fifth of the image).
     block_fraction : float, default=0.125
         Side of the held-out pixel blocks as a fraction of the image's larger side (16 px at
-        128²): contiguous blocks, because neighbouring pixels are correlated, so that a held-out
-        pixel is not predicted from its twin next door.
+        128²; ``lambda_rule="cv"``): contiguous blocks, because neighbouring pixels are
+        correlated, so that a held-out pixel is not predicted from its twin next door.
     cv_rule : {"min", "1se"}, default="min"
-        λ with the least cross-validated error, or the largest λ within one standard error of it.
+        λ with the least cross-validated error, or the largest λ within one standard error of it
+        (``lambda_rule="cv"``).
     refine : bool, default=True
         Move the strongest sources off the grid (ray traces shadows; needs the transport's scene).
     refine_sources : int, default=3
@@ -685,11 +700,10 @@ class SparseMethod(Method):
         centroid with them removed, and the joint refit afterwards keeps them only if they still
         help the fit.
     random_state : int, default=0
-        Seed of the assignment of pixel blocks to folds.
+        Seed of the assignment of pixel blocks to folds (``lambda_rule="cv"``).
     lambda_ratio : float in (0, 1] or None, default=None
-        None: λ by cross-validation (the recommended rule). A number fixes λ = ratio · λ_max
-        instead — still scale-free, and about (K + 1)× faster, for batch work on images like
-        ones whose cross-validated ratio is known (``lighting.params["lambda_ratio"]``).
+        None: λ by ``lambda_rule``. A number fixes λ = ratio · λ_max instead — still scale-free —
+        for batch work on images like ones whose ratio is known (``lighting.params["lambda_ratio"]``).
 
     Attributes
     ----------
@@ -698,8 +712,12 @@ class SparseMethod(Method):
         The chosen λ, in the units of the luminance objective below.
     lambda_ratio_ : float
         λ / λ_max (the path's coordinate; 1 means no sources).
+    noise_sigma_ : float or None
+        σ̂, the noise level the scaled lasso settled on (RMS per pixel of the luminance residual,
+        in image units; ``lambda_rule="noise"``), else None.
     cv_path_ : (J, 3) float64
-        Rows (λ/λ_max, cross-validated mean squared error per pixel, its standard error).
+        Rows (λ/λ_max, cross-validated mean squared error per pixel, its standard error); empty
+        unless ``lambda_rule="cv"``.
     support_ : (k,) int
         Grid directions selected by the lasso at λ (before refit and refinement).
     observability_ : (N,) float64
@@ -721,10 +739,22 @@ class SparseMethod(Method):
        in Gram form Q = Tᵀ(I − P)T = TᵀT − (HᵀT)ᵀ(HᵀH)⁻¹HᵀT, q = Tᵀ(I − P)y, solved exactly by an
        active-set method (ℓ1 with s ≥ 0 is linear: NNLS with linear term q − dλ) and checked
        against its KKT conditions. λ_max = max_k q_k / d gives s = 0.
-    2. **λ** by K-fold cross-validation over pixel blocks on λ = λ_max · 10^(−j/4), j = 0 … 16:
-       each fold fits steps 1 and 3 on the other folds' pixels and scores the squared error of
-       the *refit* prediction on its own. Everything is scale-free: b → a b gives λ → a λ, the
-       same support and s → a s.
+    2. **λ**, by one of two rules, both scale-free (b → a b gives λ → a λ, the same support and
+       s → a s), held within λ/λ_max ∈ [1e-4, 1]:
+
+       - "noise" (default): the scaled lasso (Sun & Zhang, Biometrika 99(4), 2012). Noise of
+         level σ in every pixel alone gives |q_k|/d ≤ σ ‖(I − P)T_k‖ √(2 log N) / d for all k with
+         high probability (the universal threshold, Donoho & Johnstone 1994), so
+         λ = σ λ₀, λ₀ = √(2 log N · max_k ‖(I − P)T_k‖²) / d, selects no source that noise alone
+         would explain. σ is unknown; it is estimated jointly, as the residual RMS of the fit at
+         that λ, σ̂ = ‖(I − P)(y − T s)‖ / √d, by iterating λ ← σ̂ λ₀ from s = 0 (each step one
+         warm-started solve; the fixed point minimises the jointly convex
+         ‖(I − P)(y − T s)‖² / (2dσ) + σ / 2 + λ₀ Σ_k s_k). σ̂ counts every error the model leaves
+         (sensor noise, the grid, interreflections), and the theory's independent-noise
+         assumption holds only for the first: it is the rule's stated principle, not a guarantee.
+       - "cv": K-fold cross-validation over pixel blocks on λ = λ_max · 10^(−j/4), j = 0 … 16:
+         each fold fits steps 1 and 3 on the other folds' pixels and scores the squared error of
+         the *refit* prediction on its own.
     3. **Refit** without the ℓ1 bias, per channel, on the shared support S:
        min_{c, s_S ≥ 0} ‖b_c − H c − T_S s_S‖² (NNLS in Gram form, KKT-checked).
     4. **Off-grid refinement** (``refine=True``), for the ``refine_sources`` strongest lights in
@@ -739,13 +769,14 @@ class SparseMethod(Method):
        really sits on the grid stays there. After the last move kept, one global NNLS refit of
        all sources (warm-started) lets the far ones adapt to the new shadows.
 
-    Cost: the image-independent Gram data (Q on all pixels and on each fold's training pixels,
-    K + 1 matrices N × N in float64: 48 MB at N = 1000) is computed once per transport and
-    cached with it (`basis_s`). A fit (`solve_s`) is then one pass over T for Tᵀb, the K folds'
-    warm-started λ paths (`_ActiveSet`; each about one bordered factorisation of its largest
-    support, O(k³)) and one solve on all pixels warm-started on the folds' supports at the chosen
-    λ; with ``lambda_ratio`` fixed, only the last. The refinement (`refine_s`) ray traces at most
-    ``max_traces`` shadow images.
+    Cost: the image-independent Gram data (Q on all pixels, and for "cv" on each fold's training
+    pixels: 1 or K + 1 matrices N × N in float64, 8 MB each at N = 1000) is computed once per
+    transport and cached with it (`basis_s`). A fit (`solve_s`) is then one pass over T for Tᵀb
+    and, for "noise", the scaled lasso's warm-started solves on all pixels (`_ActiveSet`;
+    together about one bordered factorisation of the final support, O(k³)); for "cv", the K
+    folds' warm-started λ paths and one solve on all pixels warm-started on the folds' supports
+    at the chosen λ; with ``lambda_ratio`` fixed, only the last. The refinement (`refine_s`) ray
+    traces at most ``max_traces`` shadow images.
 
     The rendered image is H c + Σ_k s_k T_k: sources of irradiance s_k at ω_k plus SH radiance c
     (`Lighting`), which transfers to other scenes as is.
@@ -753,6 +784,7 @@ class SparseMethod(Method):
 
     name = "sparse"
     _parameter_constraints = {
+        "lambda_rule": [Options("noise", "cv")],
         "cv_folds": [Interval(Integral, 2, None)],
         "block_fraction": [Interval(Real, 0, 1, closed="right")],
         "cv_rule": [Options("min", "1se")],
@@ -764,8 +796,9 @@ class SparseMethod(Method):
         "lambda_ratio": [Interval(Real, 0, 1, closed="right"), Options(None)],
     }
 
-    def __init__(self, cv_folds=5, *, block_fraction=0.125, cv_rule="min", refine=True, refine_sources=3,
-                 max_traces=150, merge_radius=1.5, random_state=0, lambda_ratio=None):
+    def __init__(self, lambda_rule="noise", *, cv_folds=5, block_fraction=0.125, cv_rule="min", refine=True,
+                 refine_sources=3, max_traces=150, merge_radius=1.5, random_state=0, lambda_ratio=None):
+        self.lambda_rule = lambda_rule
         self.cv_folds = cv_folds
         self.block_fraction = block_fraction
         self.cv_rule = cv_rule
@@ -781,7 +814,7 @@ class SparseMethod(Method):
     def _fit(self, transport, b):
         d, C = b.shape
         N = transport.n_directions
-        K = self.cv_folds if self.lambda_ratio is None else 0
+        K = self.cv_folds if self.lambda_ratio is None and self.lambda_rule == "cv" else 0
         with self._timed("basis_s"):
             data = _gram_data(transport, K, self.block_fraction, self.random_state)
         Y_omega, full, fold = data["Y_omega"], data["full"], data["fold"]
@@ -796,22 +829,26 @@ class SparseMethod(Method):
             lam_max = max(float(q_y.max()), 0.0) / d
             # Path: ratio 1 stands for "no sources" (the SH fit alone), then 10^(−j/4), j = 1 … 16.
             ratios = 10.0 ** (-np.arange(0, _PER_DECADE * int(round(-np.log10(_LAMBDA_MIN_RATIO))) + 1) / _PER_DECADE)
-            if self.lambda_ratio is None:
+            path, self.noise_sigma_ = [], None
+            # The selection on all pixels, then the per-channel refit on its support: the linear
+            # terms F = [q_y, 1, q_1 … q_C], so that f = q_y − dλ for c = at(λ/λ_max).
+            solver = _ActiveSet(full.Q, np.column_stack([q_y, np.ones(N), full.project(Utb)]))
+            at = lambda r: np.concatenate([[1.0, -d * lam_max * r], np.zeros(C)])  # noqa: E731
+            kkt = 0.0
+            if self.lambda_ratio is not None:
+                ratio = float(self.lambda_ratio)
+                if ratio < 1 and lam_max > 0:
+                    kkt = solver.solve(at(ratio))
+            elif self.lambda_rule == "cv":
                 path, supports = self._cross_validate(transport, data, y, u_y, u_ho, lam_max, ratios)
                 j = self._choose(path)
-                ratio, guess = float(ratios[j]), supports[j]
+                ratio = float(ratios[j])
+                if j > 0 and lam_max > 0:  # warm-started on the folds' supports at λ
+                    solver.start(supports[j])
+                    kkt = solver.solve(at(ratio))
             else:
-                ratios, path = ratios[:0], []
-                ratio = float(self.lambda_ratio)
-                j, guess = (1 if ratio < 1 else 0), ()
+                ratio, self.noise_sigma_, kkt = self._scaled_lasso(solver, at, data, y, u_y, q_y, lam_max)
             self.cv_path_ = _readonly(np.column_stack([ratios[: len(path)], np.asarray(path).reshape(-1, 2)]))
-            # Final selection on all pixels, warm-started on the folds' supports at λ, then the
-            # per-channel refit on its support: F = [q_y, 1, q_1 … q_C].
-            solver = _ActiveSet(full.Q, np.column_stack([q_y, np.ones(N), full.project(Utb)]))
-            kkt = 0.0
-            if j > 0 and lam_max > 0:
-                solver.start(guess)
-                kkt = solver.solve(np.concatenate([[1.0, -d * lam_max * ratio], np.zeros(C)]))
             on = solver.z > 0
             order = np.argsort(solver.fac.indices[on])
             S = solver.fac.indices[on][order]
@@ -846,8 +883,10 @@ class SparseMethod(Method):
             "lambda": float(self.lambda_),
             "lambda_ratio": float(self.lambda_ratio_),
             "lambda_max": float(lam_max),
-            "lambda_rule": (f"{K}-fold block cross-validation of the refit model, rule {self.cv_rule!r}" if K
-                            else "fixed ratio to lambda_max (lambda_ratio parameter)"),
+            "lambda_rule": ("fixed ratio to lambda_max (lambda_ratio parameter)" if self.lambda_ratio is not None
+                            else f"{K}-fold block cross-validation of the refit model, rule {self.cv_rule!r}" if K
+                            else "scaled lasso: lambda = sigma * sqrt(2 log N max_k ||(I-P)T_k||^2) / d, sigma the residual RMS"),
+            "noise_sigma": self.noise_sigma_,
             "cv_path": [[float(v) for v in row] for row in self.cv_path_],
             "n_support": int(len(S)),
             "n_sources": int(len(s)),
@@ -917,6 +956,57 @@ class SparseMethod(Method):
                 if since_best >= _PATIENCE:
                     break
         return path, supports
+
+    def _scaled_lasso(self, solver, at, data, y, u_y, q_y, lam_max):
+        """λ at the noise level by the scaled lasso (class Notes, step 2): the fixed point λ = σ̂(λ) λ₀.
+
+        ``solver`` (the selection on all pixels) is left holding the solution at the returned λ;
+        ``at(r)`` is its combination for λ = r·λ_max. With s = 0 the residual is (I − P)y, whose
+        squared norm is yᵀy − hᵀM⁻¹h (h = Hᵀy = Y_Ωᵀ Tᵀy, M = HᵀH); for s on the passive set it is
+        that − 2 q_yᵀs + sᵀQs. In x = log(λ/λ_max) the fixed point is the root of
+        g(x) = x − log(σ̂(x) λ₀ / λ_max), increasing in x (σ̂ grows with λ, more slowly); it is found
+        by secant steps (plain iteration λ ← σ̂ λ₀ is the secant step with slope 1, and needs
+        ~30 solves where the residual is nearly all ℓ1 bias), bisecting once the root is
+        bracketed, to |g| ≤ _SCALED_RTOL. λ/λ_max is held in [_LAMBDA_MIN_RATIO, 1], the range of
+        the "cv" path; each solve is warm-started on the last.
+
+        Returns (λ / λ_max, σ̂, KKT violation of the last solve).
+        """
+        d, N = len(y), len(q_y)
+        full = data["full"]
+        h = data["Y_omega"].T @ u_y
+        r2_sh = max(float(y @ y - h @ np.linalg.solve(full.M, h)), 0.0)
+        lam0 = np.sqrt(2.0 * np.log(N) * float(data["diag_Q"].max(initial=0.0))) / d
+        sigma0 = np.sqrt(r2_sh / d)
+        if lam_max <= 0 or sigma0 * lam0 >= lam_max:  # noise alone would explain every source
+            return 1.0, float(sigma0), 0.0
+        lo_x, kkt = np.log(_LAMBDA_MIN_RATIO), 0.0
+
+        def g(x):
+            nonlocal kkt
+            kkt = solver.solve(at(np.exp(x)))
+            idx, z = solver.fac.indices, solver.z
+            r2 = r2_sh - 2.0 * float(q_y[idx] @ z) + float(z @ solver.fac.Qz(z)[idx])
+            sigma = np.sqrt(max(r2, 0.0) / d)
+            return x - np.log(max(sigma, 1e-300) * lam0 / lam_max), sigma
+
+        prev = (0.0, -np.log(sigma0 * lam0 / lam_max))  # x = 0: s = 0, g > 0
+        x = max(prev[0] - prev[1], lo_x)
+        below, above = None, prev[0]  # the bracket: g(below) < 0 < g(above)
+        for _ in range(_SCALED_MAX_ITER):
+            gx, sigma = g(x)
+            if abs(gx) <= _SCALED_RTOL or (x == lo_x and gx > 0):
+                break
+            if gx < 0:
+                below = x
+            else:
+                above = x
+            slope = (gx - prev[1]) / (x - prev[0]) if x != prev[0] else 0.0
+            step = gx / slope if 0 < slope < np.inf else gx  # else the plain iteration
+            prev, x = (x, gx), min(max(x - step, lo_x), 0.0)
+            if below is not None and not below < x < above:
+                x = 0.5 * (below + above)
+        return float(np.exp(x)), float(sigma), kkt
 
     def _choose(self, path):
         err = np.array([p[0] for p in path])
