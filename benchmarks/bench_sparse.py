@@ -20,12 +20,12 @@ Prints tables (not a test):
    images of the grace and quarry_01 probes (in-model and, unless --quick, stand-in), best of 3
    after a warm-up:
 
-   - **fit** = ``solve_s``: everything that depends on the image — Tᵀb, the cross-validated λ
-     path of every fold, the final selection on all pixels and the per-channel refit, SH and
-     observability. Not included: ``basis_s``, the image-independent Gram data (TᵀT, its
-     harmonic projection and the folds' training and held-out pieces, the analogue of the
-     paper's basis), computed once per transport and shared by every image (printed apart).
-     Target < 0.05 s.
+   - **fit** = ``solve_s``: everything that depends on the image — Tᵀb, the choice of λ (the
+     scaled lasso's warm-started solves on all pixels), the selection and the per-channel
+     refit, SH and observability. Not included: ``basis_s``, the image-independent Gram data
+     (TᵀT and its harmonic projection, the analogue of the paper's basis), computed once per
+     transport and shared by every image (printed apart). Target < 0.05 s. The same fit with
+     λ by cross-validation (``lambda_rule="cv"``) and at a fixed λ is printed beside it.
    - **refine** = ``refine_s``: the off-grid refinement, its shadow ray tracing included.
      Target: fit + refine < 2 s.
 
@@ -211,11 +211,11 @@ def best_of(factory, transport, image, repeats=3):
 
 def print_timings(transports, timing_images, load_before):
     print(f"\n## Timings against issue #8, N = {FIT[0]}, 128², {FIT[1]} sub-pixels (best of 3 after a warm-up; seconds)\n")
-    print("fit = solve_s: everything that depends on the image (Tᵀb, the folds' λ paths, final selection, refit, SH);")
-    print("basis_s, the method's image-independent Gram data cached per transport (its harmonic projection and the")
-    print("folds' pieces; TᵀT itself is cached on the transport), is excluded and printed once per scene.")
+    print("fit = solve_s: everything that depends on the image (Tᵀb, the scaled lasso's solves, selection, refit, SH);")
+    print("basis_s, the method's image-independent Gram data cached per transport (its harmonic projection; TᵀT")
+    print("itself is cached on the transport), is excluded and printed once per scene.")
     print("refine = refine_s: the off-grid refinement with its ray tracing. Targets: fit < 0.05 s, fit + refine < 2 s.\n")
-    print(f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} {'λ/λmax':>8} {'fixed-λ fit':>11}")
+    print(f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} {'λ/λmax':>8} {'cv fit':>7} {'fixed-λ fit':>11}")
     verdict = {"fit": [], "total": []}
     for name in SCENES:
         tr = transports[name]["fit"]
@@ -229,15 +229,17 @@ def print_timings(transports, timing_images, load_before):
                 basis = SparseMethod(refine=False).fit(tr, img).timings["basis_s"]
                 print(f"{name:<13} {'(basis_s, once)':<20} {basis:7.3f}")
             timings, L = best_of(SparseMethod, tr, img)
+            cv, _ = best_of(lambda: SparseMethod("cv", refine=False), tr, img)
             fixed, _ = best_of(lambda: SparseMethod(refine=False, lambda_ratio=L.params["lambda_ratio"]), tr, img)
             fit, refine = timings["solve_s"], timings.get("refine_s", 0.0)
             ok_fit, ok_total = fit < 0.05, fit + refine < 2.0
             verdict["fit"].append(ok_fit)
             verdict["total"].append(ok_total)
             print(f"{name:<13} {label:<20} {fit:7.3f} {'PASS' if ok_fit else 'FAIL':4} {refine:7.3f} {fit + refine:8.3f} {'PASS' if ok_total else 'FAIL':4} "
-                  f"{L.params['n_support']:4d} {L.params['n_traces']:6d} {L.params['lambda_ratio']:8.1e} {fixed['solve_s']:11.3f}")
+                  f"{L.params['n_support']:4d} {L.params['n_traces']:6d} {L.params['lambda_ratio']:8.1e} {cv['solve_s']:7.3f} {fixed['solve_s']:11.3f}")
     print(f"\nfit < 0.05 s: {sum(verdict['fit'])}/{len(verdict['fit'])} PASS; fit + refine < 2 s: {sum(verdict['total'])}/{len(verdict['total'])} PASS")
-    print("k: sources selected (n_support); fixed-λ fit: the same image with lambda_ratio given (no cross-validation).")
+    print("k: sources selected (n_support); cv fit: the same image with lambda_rule='cv' (5-fold cross-validation);")
+    print("fixed-λ fit: with lambda_ratio given (no choice of λ).")
     print(f"load average (1, 5, 15 min) before: {', '.join(f'{v:.1f}' for v in load_before)}; after: "
           f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores (shared machine: other jobs inflate these)")
 

@@ -16,7 +16,8 @@ benchmark draws new ones from a seed, so that nothing in it could have been tune
   (the image model of the paper, Eq. 1), ``--mitsuba-spp`` samples, RGB. ``--bounces 8`` adds
   interreflections, which no method models: then the printed "true light" column, the probe
   itself rendered by sparselight (direct light only, N directions), is the floor of the model.
-- **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, N directions, 2×2 sub-pixels.
+- **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, and ``sparse`` with λ by
+  cross-validation (``lambda_rule="cv"``, column "sparse cv"), N directions, 2×2 sub-pixels.
   Recovered lightings are rendered by sparselight's transport (off-grid sources ray traced).
 
 Printed: per scene pair and probe, recovery RMS on the image's own scene and transfer RMS on the
@@ -55,8 +56,10 @@ from sparselight.scene import load_scene  # noqa: E402
 from sparselight.sphere import equirect_directions  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 
-METHODS = ("sh", "paper", "sparse")
-COLUMNS = METHODS + ("true light",)  # the probe itself on the fitting grid: the model's floor
+# column -> (method, hyper-parameters); "sparse cv" is sparse with its other λ rule
+METHODS = {"sh": ("sh", {}), "paper": ("paper", {}), "sparse": ("sparse", {}), "sparse cv": ("sparse", {"lambda_rule": "cv"})}
+COLUMNS = tuple(METHODS) + ("true light",)  # the probe itself on the fitting grid: the model's floor
+SUN_COLUMNS = ("paper", "sparse", "sparse cv")
 SPP = 4  # sub-pixel samples of the fitting transport
 
 
@@ -158,7 +161,7 @@ def main():
             kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
             print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
         transports = [build_transport(sc, args.directions, SPP, cache=args.cache) for sc in scenes]
-        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse':>28}")
+        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse  sparse cv':>40}")
         rows, angles = [], []
         for p in range(args.pairs):
             for probe, env in probe_list:
@@ -167,8 +170,8 @@ def main():
                 for a, b in ((0, 1), (1, 0)):
                     ta, tb = transports[2 * p + a], transports[2 * p + b]
                     row, case_angles, panels = {}, {}, []
-                    for m in METHODS:
-                        lighting = get_method(m).fit(ta, ta.from_image(truths[a]))
+                    for m, (name, params) in METHODS.items():
+                        lighting = get_method(name, **params).fit(ta, ta.from_image(truths[a]))
                         on_b = lighting.render(tb)
                         row[m] = (rms255(ta.from_image(truths[a]), lighting.render(ta)), rms255(tb.from_image(truths[b]), on_b))
                         panels.append((m, tb.to_image(on_b), row[m][1]))
@@ -180,18 +183,19 @@ def main():
                     if case_angles:
                         angles.append(case_angles)
                     label = f"{names[2 * p + a]}→{names[2 * p + b]}"
-                    sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in ("paper", "sparse")) if case_angles else "no sun"
-                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>28}", flush=True)
+                    sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in SUN_COLUMNS) if case_angles else "no sun"
+                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>40}", flush=True)
                     if args.figures:
                         stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_{len(rows)}"
                         save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}")
     print(f"\n{'mean':<42} " + " ".join(f"{np.mean([r[m][0] for r in rows]):9.2f} / {np.mean([r[m][1] for r in rows]):8.2f}" for m in COLUMNS))
-    ratio = np.mean([r["sparse"][1] for r in rows]) / np.mean([r["paper"][1] for r in rows])
-    print(f"sparse / paper mean transfer RMS: {ratio:.2f}; sparse recovery no worse than paper's in "
-          f"{sum(r['sparse'][0] <= r['paper'][0] for r in rows)} of {len(rows)} cases")
+    for m in ("sparse", "sparse cv"):
+        ratio = np.mean([r[m][1] for r in rows]) / np.mean([r["paper"][1] for r in rows])
+        print(f"{m} / paper mean transfer RMS: {ratio:.2f}; {m} recovery no worse than paper's in "
+              f"{sum(r[m][0] <= r['paper'][0] for r in rows)} of {len(rows)} cases")
     if angles:
         print("\nsun angle (°), strongest source (nearest strong source):")
-        for m in ("paper", "sparse"):
+        for m in SUN_COLUMNS:
             v = np.array([c[m] for c in angles if m in c])
             print(f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} ({v[:, 1].max():.2f}), "
                   f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}")

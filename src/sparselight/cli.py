@@ -259,6 +259,11 @@ def cmd_recover(ctx):
     fitted = lighting.render(tr)
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
+    chosen = {k: lighting.params[k] for k in ("lambda", "lambda_ratio", "noise_sigma") if k in lighting.params}
+    if "lambda_ratio" in chosen:  # sparse: say which λ its rule chose
+        sigma = f", noise level σ̂ = {chosen['noise_sigma']:.3g}" if chosen.get("noise_sigma") is not None else ""
+        ctx.say(f"λ = {chosen['lambda']:.3g} = {chosen['lambda_ratio']:.3g} λ_max ({lighting.params['lambda_rule'].split(':')[0]}{sigma})")
+        ctx.summary.update(chosen)
     if lighting.n_sources:
         strongest = _strongest_source(lighting)
         ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
