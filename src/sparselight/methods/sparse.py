@@ -833,7 +833,10 @@ class SparseMethod(Method):
             # The selection on all pixels, then the per-channel refit on its support: the linear
             # terms F = [q_y, 1, q_1 … q_C], so that f = q_y − dλ for c = at(λ/λ_max).
             solver = _ActiveSet(full.Q, np.column_stack([q_y, np.ones(N), full.project(Utb)]))
-            at = lambda r: np.concatenate([[1.0, -d * lam_max * r], np.zeros(C)])  # noqa: E731
+
+            def at(r):
+                return np.concatenate([[1.0, -d * lam_max * r], np.zeros(C)])
+
             kkt = 0.0
             if self.lambda_ratio is not None:
                 ratio = float(self.lambda_ratio)
@@ -995,6 +998,7 @@ class SparseMethod(Method):
         below, above = None, prev[0]  # the bracket: g(below) < 0 < g(above)
         for _ in range(_SCALED_MAX_ITER):
             gx, sigma = g(x)
+            ratio = float(np.exp(x))  # the solver holds the solution at this λ
             if abs(gx) <= _SCALED_RTOL or (x == lo_x and gx > 0):
                 break
             if gx < 0:
@@ -1006,7 +1010,7 @@ class SparseMethod(Method):
             prev, x = (x, gx), min(max(x - step, lo_x), 0.0)
             if below is not None and not below < x < above:
                 x = 0.5 * (below + above)
-        return float(np.exp(x)), float(sigma), kkt
+        return ratio, float(sigma), kkt
 
     def _choose(self, path):
         err = np.array([p[0] for p in path])
