@@ -77,6 +77,12 @@ _PATIENCE = 3
 # solves (secant steps: 3–10 on the builtin scenes).
 _SCALED_RTOL = 1e-4
 _SCALED_MAX_ITER = 50
+# Until the root is bracketed, a step lowers λ by at most a decade: far above the root the secant
+# slope is poor (σ̂ falls fast while the first sources enter) and its step can overshoot down to
+# the bottom of the range, where the solve selects half the grid and the next must remove it again
+# (measured: 30 + 7 ms at k ≈ 500 against the 1–2 ms steps near the root). It changes the
+# solves, not the fixed point found.
+_SCALED_MAX_STEP = float(np.log(10.0))
 
 # The refinement's pattern search stops when its step is below this fraction of a grid spacing;
 # the step shrinks by _SEARCH_SHRINK after each round that does not move to the ring.
@@ -993,9 +999,10 @@ class SparseMethod(Method):
             sigma = np.sqrt(max(r2, 0.0) / d)
             return x - np.log(max(sigma, 1e-300) * lam0 / lam_max), sigma
 
-        prev = (0.0, -np.log(sigma0 * lam0 / lam_max))  # x = 0: s = 0, g > 0
-        x = max(prev[0] - prev[1], lo_x)
-        below, above = None, prev[0]  # the bracket: g(below) < 0 < g(above)
+        # From x = 0 (s = 0, g > 0) two plain steps, which stay above the root (σ̂ falls with λ);
+        # the secant needs points where sources are in (σ̂ is constant for λ ≥ λ_max, a kink at 0).
+        x = max(np.log(sigma0 * lam0 / lam_max), lo_x)
+        below, above, prev = None, 0.0, None  # the bracket: g(below) < 0 < g(above)
         for _ in range(_SCALED_MAX_ITER):
             gx, sigma = g(x)
             ratio = float(np.exp(x))  # the solver holds the solution at this λ
@@ -1005,8 +1012,10 @@ class SparseMethod(Method):
                 below = x
             else:
                 above = x
-            slope = (gx - prev[1]) / (x - prev[0]) if x != prev[0] else 0.0
+            slope = (gx - prev[1]) / (x - prev[0]) if prev is not None and x != prev[0] else 0.0
             step = gx / slope if 0 < slope < np.inf else gx  # else the plain iteration
+            if below is None:
+                step = min(step, _SCALED_MAX_STEP)
             prev, x = (x, gx), min(max(x - step, lo_x), 0.0)
             if below is not None and not below < x < above:
                 x = 0.5 * (below + above)
