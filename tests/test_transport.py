@@ -251,6 +251,15 @@ def test_gram_is_cached_beside_the_entry(tmp_path, monkeypatch):
         warnings.simplefilter("error")
         assert np.array_equal(build_transport(scene, 30, 1, cache=tmp_path).gram, a.gram)  # rewritten, valid again
     assert not list(tmp_path.glob("*.part"))
+    gram_file.unlink()
+
+    def read_only(path, write):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    with monkeypatch.context() as m:  # a read-only cache (chmod does not stop root): TᵀT is computed, not stored
+        m.setattr(transport_module, "atomic_write", read_only)
+        d = build_transport(scene, 30, 1, cache=tmp_path)
+        assert np.array_equal(d.gram, a.gram) and not gram_file.exists()
 
 
 def test_cache_key_depends_on_scene_and_parameters(tmp_path):

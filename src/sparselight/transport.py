@@ -583,21 +583,22 @@ def _load_cached_gram(path_npz, path_meta, n):
 def _save_cached_gram(path_npz, path_meta, G):
     """Store TᵀT beside the entry, then its checksum in the entry's JSON (both atomically).
 
-    Nothing is written when the entry's JSON is gone or unreadable (the cache was cleared meanwhile).
+    Best effort: nothing is stored when the entry's JSON is gone or unreadable (the cache was
+    cleared meanwhile) or the folder cannot be written (a shared, read-only cache).
     """
     path = _gram_path(path_npz)
-    try:
-        meta = json.loads(path_meta.read_text())
-    except (OSError, json.JSONDecodeError):
-        return
 
     def write_npy(tmp):
         with open(tmp, "wb") as f:
             np.save(f, G)
 
-    atomic_write(path, write_npy)
-    meta["gram_sha256"] = file_sha256(path)
-    atomic_write(path_meta, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
+    try:
+        meta = json.loads(path_meta.read_text())
+        atomic_write(path, write_npy)
+        meta["gram_sha256"] = file_sha256(path)
+        atomic_write(path_meta, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
+    except (OSError, json.JSONDecodeError):
+        return
 
 
 def _save_cached(transport, path_npz, path_meta):
