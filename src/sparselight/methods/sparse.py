@@ -997,11 +997,11 @@ class SparseMethod(Method):
             idx, z = solver.fac.indices, solver.z
             r2 = r2_sh - 2.0 * float(q_y[idx] @ z) + float(z @ solver.fac.Qz(z)[idx])
             sigma = np.sqrt(max(r2, 0.0) / d)
-            return x - np.log(max(sigma, 1e-300) * lam0 / lam_max), sigma
+            return x - np.log(max(sigma * lam0, 1e-300) / lam_max), sigma
 
         # From x = 0 (s = 0, g > 0) two plain steps, which stay above the root (σ̂ falls with λ);
         # the secant needs points where sources are in (σ̂ is constant for λ ≥ λ_max, a kink at 0).
-        x = max(np.log(sigma0 * lam0 / lam_max), lo_x)
+        x = max(np.log(max(sigma0 * lam0, 1e-300) / lam_max), lo_x)
         below, above, prev = None, 0.0, None  # the bracket: g(below) < 0 < g(above)
         for _ in range(_SCALED_MAX_ITER):
             gx, sigma = g(x)
