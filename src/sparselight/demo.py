@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from .envmap import bundled_probe, envmap_to_weights
+from .io import write_json
 from .methods import COMPARISON, METHODS, get_method
 from .metrics import image_errors
-from .report import markdown_table, save_coefficients, save_hemisphere_lights, save_observability, save_panels, write_html, write_json
+from .report import markdown_table, save_coefficients, save_hemisphere_lights, save_observability, save_panels, write_html
 from .scene import builtin_scene
 from .transport import build_transport
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["atomic_write", "file_sha256", "read_json", "read_image", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
+__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
 
 # OpenEXR DWA compression leaves tiny negative values in dark texels of some probes
 # (shared/probes/README.md: interior.exr). Values above −1e-3 × the image maximum are taken as
@@ -72,6 +72,13 @@ def read_json(path, what):
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: {what} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+
+
+def write_json(path, data):
+    """Write ``data`` as indented JSON, atomically (numpy scalars as floats); returns the `Path`."""
+    text = json.dumps(data, indent=1, default=float)
+    atomic_write(Path(path), lambda tmp: tmp.write_text(text))
+    return Path(path)
 
 
 def srgb_to_linear(v):

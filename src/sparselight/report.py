@@ -6,7 +6,6 @@ panels can be compared by eye; error images share one colour scale per figure.
 """
 
 import html
-import json
 from pathlib import Path
 
 import numpy as np
@@ -198,11 +197,5 @@ def write_html(path, title, sections):
         for img in images:
             parts.append(f"<p><img src='{html.escape(str(img))}'></p>")
     text = "\n".join(parts)
-    atomic_write(Path(path), lambda tmp: tmp.write_text(text))
-    return Path(path)
-
-
-def write_json(path, data):
-    text = json.dumps(data, indent=1, default=float)
     atomic_write(Path(path), lambda tmp: tmp.write_text(text))
     return Path(path)

@@ -31,7 +31,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .errors import InputError
-from .io import atomic_write, file_sha256
+from .io import atomic_write, file_sha256, write_json
 from .sphere import fibonacci_hemisphere, real_sh
 
 __all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "MAX_DIRECTIONS", "MAX_SPP"]
@@ -596,7 +596,7 @@ def _save_cached_gram(path_npz, path_meta, G):
         meta = json.loads(path_meta.read_text())
         atomic_write(path, write_npy)
         meta["gram_sha256"] = file_sha256(path)
-        atomic_write(path_meta, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
+        write_json(path_meta, meta)
     except (OSError, json.JSONDecodeError):
         return
 
@@ -627,7 +627,7 @@ def _save_cached(transport, path_npz, path_meta):
         "sha256": file_sha256(path_npz),
         "timings": transport.timings,
     }
-    atomic_write(path_meta, lambda tmp: tmp.write_text(json.dumps(meta, indent=1)))
+    write_json(path_meta, meta)
 
 
 def build_transport(scene, n_directions=977, spp=4, *, omega=None, cache=True, progress=False):

@@ -48,13 +48,12 @@ import numpy as np
 
 from ..envmap import bundled_probe, bundled_probe_names, envmap_to_weights, read_envmap
 from ..errors import InputError
-from ..io import file_sha256, linear_to_srgb, srgb_to_linear
+from ..io import file_sha256, linear_to_srgb, srgb_to_linear, write_json
 from ..lighting import Lighting
 from ..methods import method_class
 from ..methods.base import top_k
 from ..methods.paper import PaperBasis
 from ..metrics import image_errors, rms255
-from ..report import write_json
 from ..scene import builtin_scene
 from ..solvers import l1ls_nonneg
 from ..transport import build_transport, default_cache_dir

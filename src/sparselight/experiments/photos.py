@@ -56,12 +56,12 @@ import numpy as np
 
 from ..envmap import bundled_probe, read_envmap, rotate_envmap
 from ..errors import InputError
-from ..io import atomic_write, file_sha256, linear_to_srgb, read_image
+from ..io import atomic_write, file_sha256, linear_to_srgb, read_image, write_json
 from ..lighting import Lighting
 from ..metrics import image_errors, rms255
 from ..photo import RobustMethod, prepare_photo
 from ..registration import camera_to_json, load_points, register_camera
-from ..report import markdown_table, pyplot, save_figure, save_panels, write_html, write_json
+from ..report import markdown_table, pyplot, save_figure, save_panels, write_html
 from ..scene import builtin_scene
 from ..sphere import real_sh
 from ..transport import build_transport, default_cache_dir
