@@ -2,7 +2,7 @@
 
 Prints, for the builtin teacup and table-chairs at 256² with N = 1000 directions and spp 1 and 4:
 the builder's rate in million shadow rays per second (rays counted: samples with n·ω > 0 and
-non-zero albedo; the build time covers the camera rays and all of `_trace_sources`, the
+non-zero albedo; the build time covers the camera rays and all of `trace_sources`, the
 allocation of T included), the rate of embreex's occluded query alone on exactly those rays,
 gathered beforehand into contiguous arrays and run over the same 2-thread pool (no masking, no
 accumulation), their ratio, and PASS or FAIL against the target: builder ≥ 80% of raw.
@@ -29,7 +29,7 @@ import numpy as np
 
 from sparselight.scene import builtin_scene
 from sparselight.sphere import fibonacci_hemisphere
-from sparselight.transport import _THREADS, _primary_samples, _trace_sources
+from sparselight.transport._embree import THREADS, primary_samples, trace_sources
 
 TARGET = 0.8  # builder rate / raw Embree rate (issue #2)
 
@@ -48,16 +48,16 @@ def time_raw(tracer, jobs):
     """(wall, CPU) seconds for occlusion queries only, one task per direction over the builder's thread pool."""
     scene = tracer._scene
     t0, c0 = time.perf_counter(), time.process_time()
-    with ThreadPoolExecutor(_THREADS) as pool:
+    with ThreadPoolExecutor(THREADS) as pool:
         list(pool.map(lambda job: scene.run(job[0], job[1], query="OCCLUDED"), jobs))
     return time.perf_counter() - t0, time.process_time() - c0
 
 
 def time_build(scene, omega, spp, name):
-    """(wall, CPU) seconds for a full build: camera rays, then `_trace_sources`."""
+    """(wall, CPU) seconds for a full build: camera rays, then `trace_sources`."""
     t0, c0 = time.perf_counter(), time.process_time()
-    tracer, pixel_index, _, samples = _primary_samples(scene, spp)
-    T = _trace_sources(tracer, samples, omega, len(pixel_index), spp, False, name)
+    tracer, pixel_index, _, samples = primary_samples(scene, spp)
+    T = trace_sources(tracer, samples, omega, len(pixel_index), spp, False, name)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     del T  # freed outside the timing, as raw Embree's results are
     return wall, cpu
@@ -72,13 +72,13 @@ def main():
     ap.add_argument("--repeat", type=int, default=5, help="rounds of builder and raw, alternating (best of)")
     args = ap.parse_args()
     omega, _ = fibonacci_hemisphere(args.directions)
-    print(f"{args.size}², N = {args.directions}, {_THREADS} threads, best of {args.repeat}; load average {os.getloadavg()[0]:.2f} at start")
+    print(f"{args.size}², N = {args.directions}, {THREADS} threads, best of {args.repeat}; load average {os.getloadavg()[0]:.2f} at start")
     print(f"{'scene':14s} {'spp':>4s} {'rays (M)':>9s} {'build (s)':>10s} {'build Mrays/s':>14s} {'raw Mrays/s':>12s} {'ratio':>6s} {'rounds':>10s} {'cpu':>5s}  target {TARGET:.2f}")
     failed = 0
     for name in args.scenes:
         scene = builtin_scene(name, args.size, args.size)
         for spp in args.spp:
-            tracer, _, _, samples = _primary_samples(scene, spp)
+            tracer, _, _, samples = primary_samples(scene, spp)
             jobs = raw_jobs(samples, omega)
             rays = sum(len(o) for o, _ in jobs)
             t_build, t_raw = [], []

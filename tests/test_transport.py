@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from conftest import RHO, box_scene, plane_mesh, pole_scene
-from sparselight import transport as transport_module
+from sparselight.transport import _embree, cache as transport_cache
 from sparselight.envmap import envmap_to_weights
 from sparselight.errors import InputError
 from sparselight.scene import Scene, SceneObject
 from sparselight.sphere import fibonacci_hemisphere
-from sparselight.transport import Transport, _direction_blocks, _primary_samples, _trace_sources, build_transport
+from sparselight.transport import Transport, build_transport
+from sparselight.transport._embree import _direction_blocks, primary_samples, trace_sources
 
 
 def _far_from_pole(transport, k, margin=0.5):
@@ -125,14 +126,14 @@ def test_blocked_tracer_matches_plain_tracing_bit_for_bit(spp, block, exact_mask
     # a small ground plane, so that sub-pixel samples at its edge miss (zero normal, zero weight)
     box = box_scene(20, 20)
     scene = Scene([SceneObject("ground", plane_mesh(3.0), np.full(3, RHO)), box.objects[1]], box.camera, "box")
-    tracer, pixel_index, _, samples = _primary_samples(scene, spp)
+    tracer, pixel_index, _, samples = primary_samples(scene, spp)
     assert spp == 1 or np.any(samples["weight"] == 0)
     assert tracer.mask_is_exact  # embreex 4: −1 free, 0 occluded or skipped
     tracer.__dict__["mask_is_exact"] = exact_mask  # False: the path for an embreex that differs
     omega, _ = fibonacci_hemisphere(37)
     omega = np.insert(omega, 5, [0.0, 0.6, -0.8], axis=0)  # below the horizon: a zero column
-    monkeypatch.setattr(transport_module, "_BLOCK_BYTES", block * 4 * len(pixel_index))
-    T = _trace_sources(tracer, samples, omega, len(pixel_index), spp, False, scene.name)
+    monkeypatch.setattr(_embree, "_BLOCK_BYTES", block * 4 * len(pixel_index))
+    T = trace_sources(tracer, samples, omega, len(pixel_index), spp, False, scene.name)
     expected = _trace_one_column_at_a_time(tracer, samples, omega, len(pixel_index), spp)
     assert np.array_equal(T.view(np.int32), expected.view(np.int32))  # same bits, no −0
     assert np.all(T[:, 5] == 0) and np.all(T >= 0)
@@ -257,7 +258,7 @@ def test_gram_is_cached_beside_the_entry(tmp_path, monkeypatch):
         raise PermissionError(13, "Permission denied", str(path))
 
     with monkeypatch.context() as m:  # a read-only cache (chmod does not stop root): TᵀT is computed, not stored
-        m.setattr(transport_module, "atomic_write", read_only)
+        m.setattr(transport_cache, "atomic_write", read_only)
         d = build_transport(scene, 30, 1, cache=tmp_path)
         assert np.array_equal(d.gram, a.gram) and not gram_file.exists()
 
@@ -286,7 +287,7 @@ def test_subset_and_weights(box_transport, rng):
 
 @pytest.mark.parametrize("shape", [(3, 5), (2048, 1000)])  # below and above numpy's huge-page size
 def test_zeros_for_t_are_writable_zeros(shape):
-    a = transport_module._zeros(shape, np.float32)
+    a = _embree._zeros(shape, np.float32)
     assert a.shape == shape and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable
     assert not a.any()
     a[-1, -1] = 1.0

@@ -390,25 +390,18 @@ def cmd_envmap(ctx):
 
 
 def cmd_cache(ctx):
-    import shutil
+    from .transport import cache
 
-    from .transport import default_cache_dir
-
-    folder = Path(ctx.args.cache_dir) if ctx.args.cache_dir else default_cache_dir()
-    entries = sorted(folder.glob("*.json")) if folder.is_dir() else []
-    size = sum(f.stat().st_size for f in folder.iterdir()) if folder.is_dir() else 0
+    folder = Path(ctx.args.cache_dir) if ctx.args.cache_dir else cache.default_cache_dir()
     if ctx.args.action == "clear":
-        if folder.is_dir():
-            shutil.rmtree(folder)
+        entries, size = cache.clear(folder)
         ctx.say(f"cleared {len(entries)} entries ({size / 1e6:.1f} MB) from {folder}")
-    elif not ctx.args.json:
-        print(f"{folder}: {len(entries)} entries, {size / 1e6:.1f} MB")
-        for e in entries:
-            try:
-                meta = json.loads(e.read_text())
-                print(f"  {e.stem}: {meta['scene']} {meta['shape'][1]}x{meta['shape'][0]} N={meta['n_directions']} spp={meta['spp']}")
-            except (OSError, ValueError, KeyError):
-                print(f"  {e.stem}: unreadable")
+    else:
+        entries, size = cache.list_entries(folder)
+        if not ctx.args.json:
+            print(f"{folder}: {len(entries)} entries, {size / 1e6:.1f} MB")
+            for key, desc in entries:
+                print(f"  {key}: {desc or 'unreadable'}")
     ctx.summary.update(folder=str(folder), entries=len(entries), bytes=size)
 
 

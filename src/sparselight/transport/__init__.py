@@ -1,0 +1,365 @@
+"""Light transport: the scene's directional source images with cast shadows (paper Sec. 4.1, Eq. 2).
+
+T[p, k] is pixel p of the image of the scene lit by a directional light of unit irradiance from
+ω_k (DESIGN.md §2 step 2)::
+
+    T[p, k] = 1/S Σ_s ρ_s/π · max(0, n_s·ω_k) · V(x_s, ω_k)
+
+over the S = spp stratified sub-pixel samples s of pixel p (box filter; samples whose camera ray
+misses all geometry contribute 0). ρ_s is the gray albedo (mean of RGB) of the surface hit by
+sample s, n_s its geometric normal turned toward the camera, and V the binary visibility of the
+light, traced with Embree. An image under radiance L is then I = Σ_k x_k T[:, k] with
+x_k = ∫_cell k L dω (`sparselight.envmap.envmap_to_weights`).
+
+For RGB albedo, channel c of the image is ``chroma[:, c] * (T x_c)`` where chroma is the ratio of
+the pixel's RGB albedo to its gray albedo; this is exact wherever a pixel's samples share one
+albedo colour (everywhere but boundaries between objects of different colour).
+"""
+
+import time
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .._arrays import readonly
+from ..errors import InputError
+from ..sphere import fibonacci_hemisphere, real_sh
+from ._embree import EmbreeTracer, primary_samples, trace_sources
+from .cache import CacheEntry, default_cache_dir
+
+__all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "DEFAULT_DIRECTIONS", "DEFAULT_SPP",
+           "MAX_DIRECTIONS", "MAX_SPP"]
+
+DEFAULT_DIRECTIONS = 977  # the paper's grid (Sec. 6.1.2: "about one thousand")
+DEFAULT_SPP = 4  # 2 × 2 stratified sub-pixel samples
+MAX_DIRECTIONS = 20000
+MAX_SPP = 64
+_BLOCK_ROWS = 4096  # rows of T converted to float64 at a time for exact Gram products
+# Rows of T converted to float64 at a time by `Transport.adjoint`: a 64 × N block stays in cache,
+# which makes the exact float64 product 1.2× the cost of a float32 one (128², N = 1000; 4096-row
+# blocks made it 2–3× slower). A float32 product is not enough for the sparse method: its
+# cross-validation errors are differences of terms up to 10⁸ times larger on noise-free images.
+_ADJOINT_ROWS = 64
+
+
+def _check_directions(n):
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_DIRECTIONS:
+        raise InputError(f"the number of directions must be an integer in [1, {MAX_DIRECTIONS}]; got {n!r}")
+
+
+def _check_spp(spp):
+    s = int(round(np.sqrt(spp))) if isinstance(spp, (int, np.integer)) and spp > 0 else 0
+    if isinstance(spp, bool) or s * s != spp or not 1 <= spp <= MAX_SPP:
+        raise InputError(f"spp must be a square number in [1, {MAX_SPP}] (1, 4, 9, 16, ...); got {spp!r}")
+
+
+class Transport:
+    """A scene's light transport: directional source images on the geometry pixels.
+
+    Build one with `build_transport`. Arrays are read-only.
+
+    Attributes
+    ----------
+    scene : Scene
+    omega : (N, 3) float64
+        Light directions (upper hemisphere, toward the light).
+    solid_angle : (N,) float64
+        Ω_k in sr, summing to 2π.
+    T : (d, N) float32
+        Directional source images for unit irradiance, on the d geometry pixels.
+    pixel_index : (d,) int64
+        Flat (row-major) index of each geometry pixel in the H × W image.
+    chroma : (d, 3) float32
+        RGB albedo over gray albedo per pixel (ones for gray scenes).
+    spp : int
+        Sub-pixel samples per pixel.
+    """
+
+    def __init__(self, scene, omega, solid_angle, T, pixel_index, chroma, samples, spp):
+        self.scene = scene
+        self.omega = readonly(np.asarray(omega, dtype=np.float64))
+        self.solid_angle = readonly(np.asarray(solid_angle, dtype=np.float64))
+        self.T = readonly(np.asarray(T, dtype=np.float32))
+        self.pixel_index = readonly(np.asarray(pixel_index, dtype=np.int64))
+        self.chroma = readonly(np.asarray(chroma, dtype=np.float32))
+        self._samples = {k: readonly(v) for k, v in samples.items()}
+        self.spp = int(spp)
+        self.timings = {}
+        self._cache_entry = None  # this transport's disk-cache entry (`CacheEntry`), if any
+        self._harmonic = {}  # harmonic_images per order
+
+    def __repr__(self):
+        h, w = self.image_shape
+        return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp})"
+
+    @property
+    def n_pixels(self):
+        return self.T.shape[0]
+
+    @property
+    def n_directions(self):
+        return self.T.shape[1]
+
+    @property
+    def image_shape(self):
+        """(height, width) of the full image."""
+        return self.scene.camera.height, self.scene.camera.width
+
+    @cached_property
+    def albedo(self):
+        """(d, 3) float64 scene albedo at each geometry pixel, read-only.
+
+        The mean RGB albedo over the pixel's sub-pixel samples that hit geometry, 0 where none
+        does; its mean over channels is the gray albedo ρ̄_p of T[p, k] = ρ̄_p · coverage_p ·
+        (shading), so a pixel of a surface with albedo A shows A/ρ_p times what the transport
+        predicts. A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
+        """
+        weight = self._samples["weight"].astype(np.float64).reshape(-1, self.spp)  # ρ/π per sample
+        hit = np.any(self._samples["normal"] != 0, axis=1).reshape(-1, self.spp)
+        n_hit = hit.sum(axis=1)
+        gray = np.divide(np.pi * weight.sum(axis=1), n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
+        return readonly(gray[:, None] * self.chroma.astype(np.float64))
+
+    @property
+    def mask(self):
+        """(H, W) bool geometry mask: pixels whose camera rays hit geometry."""
+        m = np.zeros(self.image_shape[0] * self.image_shape[1], dtype=bool)
+        m[self.pixel_index] = True
+        return m.reshape(self.image_shape)
+
+    def subset(self, rows, weights=None):
+        """A Transport on some of the geometry pixels, optionally with per-pixel weights.
+
+        Parameters
+        ----------
+        rows : (d',) int or (d,) bool
+            Geometry pixels to keep (indices into 0..d−1, or a mask).
+        weights : (d',) float, optional
+            Non-negative weights w_p; the rows of T are scaled by √w_p, so a least-squares fit on
+            the subset with pixels also scaled by √w_p minimises Σ_p w_p (T x − b)_p². Such a
+            transport is a fitting device: render the recovered `Lighting` on the full transport.
+
+        Returns
+        -------
+        Transport
+            Sharing the scene and directions; images map back to the same H × W frame.
+        """
+        rows = np.asarray(rows)
+        rows = np.flatnonzero(rows) if rows.dtype == bool else rows.astype(np.int64)
+        if len(rows) == 0:
+            raise InputError("no pixels left to fit (the mask excludes every geometry pixel)")
+        T = self.T[rows]
+        if weights is not None:
+            w = np.asarray(weights, dtype=np.float64)
+            if w.shape != rows.shape or np.any(w < 0) or not np.all(np.isfinite(w)):
+                raise ValueError(f"weights must be finite, non-negative and of shape {rows.shape}; got {w.shape}")
+            T = T * np.sqrt(w).astype(np.float32)[:, None]
+        sample_rows = (rows[:, None] * self.spp + np.arange(self.spp)).ravel()
+        samples = {k: v[sample_rows] for k, v in self._samples.items()}
+        sub = Transport(self.scene, self.omega, self.solid_angle, T, self.pixel_index[rows], self.chroma[rows], samples, self.spp)
+        if weights is not None:
+            sub._samples["weight"] = (samples["weight"] * np.repeat(np.sqrt(w), self.spp)).astype(np.float32)
+        sub.__dict__["_tracer"] = self._tracer
+        return sub
+
+    @cached_property
+    def _tracer(self):
+        return EmbreeTracer(self.scene.triangles)
+
+    # -- images <-> pixel vectors -------------------------------------------------------------
+    def from_image(self, image, name="image"):
+        """The geometry pixels of an (H, W) or (H, W, C) image: (d,) or (d, C) float64.
+
+        Raises `InputError` when the image does not match the camera's size or holds NaN/inf.
+        """
+        img = np.asarray(image)
+        h, w = self.image_shape
+        if img.ndim not in (2, 3) or img.shape[:2] != (h, w) or (img.ndim == 3 and img.shape[2] not in (1, 3)):
+            raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {img.shape}")
+        if not np.all(np.isfinite(img)):
+            raise InputError(f"{name} has NaN or infinite values")
+        flat = img.reshape(h * w, -1)[self.pixel_index].astype(np.float64)
+        return flat[:, 0] if flat.shape[1] == 1 else flat
+
+    def to_image(self, values):
+        """Scatter (d,) or (d, C) pixel values into an (H, W) or (H, W, C) float32 image; background 0."""
+        v = np.asarray(values)
+        h, w = self.image_shape
+        out = np.zeros((h * w,) + v.shape[1:], dtype=np.float32)
+        out[self.pixel_index] = v
+        return out.reshape((h, w) + v.shape[1:])
+
+    # -- derived bases --------------------------------------------------------------------------
+    def source_images(self, omega, *, progress=False):
+        """Directional source images at arbitrary directions, ray traced now.
+
+        Parameters
+        ----------
+        omega : (K, 3) array_like
+            Unit directions toward the light; those with ω_z ≤ 0 give zero images.
+
+        Returns
+        -------
+        images : (d, K) float32
+            Pixel values for unit irradiance from each direction (module docstring).
+        """
+        omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
+        return trace_sources(self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name)
+
+    def harmonic_images(self, order=2):
+        """Images under real-SH radiance Y_j (paper Sec. 4.2, Alg. 1 step 2; DESIGN.md §2 step 4).
+
+        H[:, j] = Σ_k Y_j(ω_k) Ω_k T[:, k], cast shadows included.
+
+        Returns
+        -------
+        H : (d, (order+1)²) float64, read-only (cached per order).
+        """
+        if order not in self._harmonic:
+            weights = (real_sh(order, self.omega) * self.solid_angle[:, None]).astype(np.float32)
+            self._harmonic[order] = readonly((self.T @ weights).astype(np.float64))
+        return self._harmonic[order]
+
+    @cached_property
+    def gram(self):
+        """TᵀT, (N, N) float64, accumulated in float64 over row blocks; read-only.
+
+        A transport from the disk cache (`build_transport`) keeps it beside its entry, so that it is
+        computed once per entry rather than once per process (0.3 s at 128², N = 977; every
+        command line call that fits lighting needs it).
+        """
+        if self._cache_entry is not None:
+            G = self._cache_entry.load_gram(self.n_directions)
+            if G is not None:
+                return readonly(G)
+        G = np.zeros((self.n_directions, self.n_directions))
+        for block in self._row_blocks():
+            G += block.T @ block
+        if self._cache_entry is not None:
+            self._cache_entry.save_gram(G)
+        return readonly(G)
+
+    def adjoint(self, values):
+        """Tᵀ v for pixel values v (d,) or (d, C), in float64: (N,) or (N, C).
+
+        Exact products of the float32 T: it is converted to float64 `_ADJOINT_ROWS` rows at a
+        time into one buffer that stays in cache.
+        """
+        v = np.asarray(values, dtype=np.float64)
+        v2 = v.reshape(len(v), -1)
+        out = np.zeros((self.n_directions, v2.shape[1]))
+        buf = np.empty((_ADJOINT_ROWS, self.n_directions))
+        for start in range(0, self.n_pixels, _ADJOINT_ROWS):
+            block = buf[: min(_ADJOINT_ROWS, self.n_pixels - start)]
+            np.copyto(block, self.T[start : start + _ADJOINT_ROWS])
+            out += block.T @ v2[start : start + _ADJOINT_ROWS]
+        return out.reshape((self.n_directions,) + v.shape[1:])
+
+    def _row_blocks(self):
+        for start in range(0, self.n_pixels, _BLOCK_ROWS):
+            yield self.T[start : start + _BLOCK_ROWS].astype(np.float64)
+
+    def render_weights(self, weights):
+        """The image Σ_k x_k T[:, k] of directional-source irradiances ``weights`` (N,) or (N, C): (d,) or (d, C).
+
+        RGB weights are tinted by the pixels' albedo chroma.
+        """
+        x = np.asarray(weights, dtype=np.float64)
+        img = self.T.astype(np.float64) @ x if x.ndim == 1 else (self.T @ x.astype(np.float32)).astype(np.float64)
+        return img * self.chroma if img.ndim == 2 and img.shape[1] == 3 else img
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def object_coverage(scene, spp=4):
+    """Each object's share of each pixel: alpha mattes of the scene's objects as the camera sees them.
+
+    Parameters
+    ----------
+    scene : Scene
+    spp : int, default=4
+        Stratified sub-pixel camera rays per pixel, a square number (as `build_transport`).
+
+    Returns
+    -------
+    coverage : (H, W, n_objects) float64 in [0, 1]
+        The fraction of the pixel's sub-pixel rays whose first hit is on each object, in the order
+        of ``scene.objects``; over the objects it sums to the pixel's geometry coverage (≤ 1).
+    """
+    _check_spp(spp)
+    cam = scene.camera
+    eye, dirs = cam.rays(cam.pixel_samples(spp))
+    prim, _ = EmbreeTracer(scene.triangles).intersect(np.broadcast_to(eye, dirs.shape), dirs)
+    first_face = np.cumsum([0] + [len(o.mesh.faces) for o in scene.objects])
+    hit = prim >= 0
+    owner = np.searchsorted(first_face, prim[hit], side="right") - 1  # object of each hit triangle
+    counts = np.zeros((cam.height * cam.width, len(scene.objects)))
+    np.add.at(counts, (np.flatnonzero(hit) // spp, owner), 1.0)
+    return (counts / spp).reshape(cam.height, cam.width, len(scene.objects))
+
+
+
+def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True, progress=False):
+    """Ray trace (or load from the cache) the light transport of a scene.
+
+    Parameters
+    ----------
+    scene : Scene
+    n_directions : int, default=977
+        N, the number of directional sources on the upper hemisphere (Fibonacci spiral, Ω_k = 2π/N);
+        the paper uses 977. Ignored when ``omega`` is given.
+    spp : int, default=4
+        Stratified sub-pixel samples per pixel, a square number (4 = 2 × 2).
+    omega : (N, 3) array_like, optional
+        Explicit unit directions; their solid angles are then taken equal, 2π/N.
+    cache : bool or path-like, default=True
+        False: always trace. True: use `default_cache_dir`. A path: use that folder. Entries are
+        keyed by the scene's content hash, the directions and spp, written atomically and verified
+        by checksum on load; a corrupt or stale entry is rebuilt with a warning.
+    progress : bool, default=False
+        Show a progress bar while tracing.
+
+    Returns
+    -------
+    Transport
+    """
+    if omega is None:
+        _check_directions(n_directions)
+        omega, solid_angle = fibonacci_hemisphere(n_directions)
+    else:
+        omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
+        _check_directions(len(omega))
+        omega = omega / np.linalg.norm(omega, axis=1, keepdims=True)
+        if np.any(omega[:, 2] <= 0):
+            raise InputError("light directions must lie on the upper hemisphere (z > 0)")
+        solid_angle = np.full(len(omega), 2 * np.pi / len(omega))
+    _check_spp(spp)
+
+    entry = None
+    if cache:
+        entry = CacheEntry.for_transport(default_cache_dir() if cache is True else Path(cache), scene, omega, spp)
+        loaded = entry.load(scene)
+        if loaded is not None:
+            arrays, samples, meta = loaded
+            transport = Transport(scene, arrays["omega"], arrays["solid_angle"], arrays["T"], arrays["pixel_index"],
+                                  arrays["chroma"], samples, int(meta["spp"]))
+            transport.timings = {**meta.get("timings", {}), "cached": True}
+            transport._cache_entry = entry
+            return transport
+
+    t0 = time.perf_counter()
+    tracer, pixel_index, chroma, samples = primary_samples(scene, spp)
+    t1 = time.perf_counter()
+    T = trace_sources(tracer, samples, omega, len(pixel_index), spp, progress, scene.name)
+    t2 = time.perf_counter()
+    transport = Transport(scene, omega, solid_angle, T, pixel_index, chroma, samples, spp)
+    transport.__dict__["_tracer"] = tracer
+    transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
+    if entry is not None:
+        arrays = {k: getattr(transport, k) for k in ("omega", "solid_angle", "T", "pixel_index", "chroma")}
+        entry.save(arrays, transport._samples, {"scene": scene.name, "scene_hash": scene.content_hash,
+                                                "n_directions": transport.n_directions, "spp": transport.spp,
+                                                "shape": list(transport.image_shape), "timings": transport.timings})
+        transport._cache_entry = entry
+    return transport
