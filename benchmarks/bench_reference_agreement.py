@@ -64,7 +64,7 @@ from sparselight import reference  # noqa: E402
 from sparselight.camera import Camera  # noqa: E402
 from sparselight.envmap import envmap_to_weights, read_envmap  # noqa: E402
 from sparselight.errors import InputError  # noqa: E402
-from sparselight.experiments import cached_render  # noqa: E402
+from sparselight.experiments._common import cached_render  # noqa: E402
 from sparselight.scene import Scene, SceneObject  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 

@@ -149,7 +149,7 @@ def main():
     probe_list = [(f"{n} turned {a:.0f}°", rotate_envmap(env, a)) for (n, env), a in zip(real, rng.uniform(0, 360, len(real)))]
     probe_list += [sun_sky(rng) for _ in range(args.skies)]
     if args.figures:
-        from sparselight.report import save_panels
+        from sparselight.plot import save_panels
 
         args.figures.mkdir(parents=True, exist_ok=True)
     print(f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "

@@ -3,7 +3,8 @@
 import json
 import math
 
-from sparselight.demo import comparison, run_demo
+from sparselight.demo import run_demo
+from sparselight.methods import comparison
 
 
 def test_quick_demo_writes_a_complete_report(tmp_path):

@@ -16,6 +16,7 @@ from conftest import json_numbers
 from sparselight.experiments import paper, peer
 from sparselight.experiments.paper import PEER_LABELS, run_paper_experiments
 from sparselight.methods import COMPARISON
+from sparselight.solvers import nonneg_ridge
 
 QUICK_PROBES = ("interior", "pedestrian_overpass")
 FIGURES = (
@@ -219,7 +220,7 @@ def test_nonneg_ridge_matches_nnls_on_the_augmented_system(rng):
     A = rng.standard_normal((15, 40))  # under-determined, as the PCA-reduced A* of Eq. (7)
     y = rng.standard_normal(15)
     for lam in (1e-6, 1e-2, 1.0):
-        x = paper._nonneg_ridge(A, y, lam)
+        x = nonneg_ridge(A, y, lam)
         ref = nnls_gram(A.T @ A + lam * np.eye(40), A.T @ y).x
         assert np.all(x >= 0)
         obj = lambda v: np.sum((A @ v - y) ** 2) + lam * np.sum(v ** 2)  # noqa: E731
@@ -280,7 +281,7 @@ def test_peer_refuses_a_mismatched_image():
 
 
 def test_cached_render_reuses_good_entries_and_rerenders_bad_ones(tmp_path):
-    from sparselight.experiments import cached_render
+    from sparselight.experiments._common import cached_render
 
     calls = []
 

@@ -9,7 +9,8 @@ from sparselight.io import read_image, srgb_to_linear
 from sparselight.lighting import Lighting
 from sparselight.methods import get_method
 from sparselight.metrics import rms255
-from sparselight.photo import RobustMethod, load_mask, prepare_photo
+from sparselight.methods.robust import RobustMethod
+from sparselight.photo import load_mask, prepare_photo
 from sparselight.scene import Scene, SceneObject, builtin_scene
 from sparselight.transport import build_transport
 

@@ -238,7 +238,8 @@ def cmd_recover(ctx):
     from .io import write_image
     from .methods import get_method
     from .metrics import image_errors
-    from .photo import RobustMethod, prepare_photo
+    from .methods.robust import RobustMethod
+    from .photo import prepare_photo
 
     a = ctx.args
     scene, image = _scene_and_photo(ctx)

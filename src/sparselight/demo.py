@@ -21,9 +21,10 @@ import numpy as np
 
 from .envmap import bundled_probe, envmap_to_weights
 from .io import write_json
-from .methods import COMPARISON, METHODS, get_method
+from .methods import comparison, get_method
 from .metrics import image_errors
-from .report import markdown_table, save_coefficients, save_hemisphere_lights, save_observability, save_panels, write_html
+from .plot import save_coefficients, save_hemisphere_lights, save_observability, save_panels
+from .report import markdown_table, write_html
 from .scene import builtin_scene
 from .transport import build_transport
 
@@ -38,12 +39,6 @@ def truth_renderer():
     from importlib.util import find_spec
 
     return "mitsuba" if find_spec("mitsuba") is not None else "transport"
-
-
-def comparison():
-    """The methods the demo and the experiments compare: the paper's, plus `sparse` when registered."""
-    extra = [("sparse", "sparse", {})] if "sparse" in METHODS else []
-    return COMPARISON + extra
 
 
 def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_truth, mitsuba_spp, cache, progress):

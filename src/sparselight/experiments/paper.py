@@ -40,7 +40,6 @@ figures and the report are written by `sparselight.experiments.paper_report`.
 import hashlib
 import platform
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,13 +50,13 @@ from ..errors import InputError
 from ..io import file_sha256, linear_to_srgb, srgb_to_linear, write_json
 from ..lighting import Lighting
 from ..methods import method_class
-from ..methods.base import top_k
 from ..methods.paper import PaperBasis
 from ..metrics import image_errors, rms255
 from ..scene import builtin_scene
-from ..solvers import l1ls_nonneg
-from ..transport import build_transport, default_cache_dir
-from . import StepTimer, available_methods, cached_render
+from ..solvers import l1ls_nonneg, nonneg_ridge
+from ..transport import build_transport
+from ._common import (ENV_FLOOR, ExperimentConfig, FitRunner, StepTimer, available_methods, cache_folder, cached_render,
+                      cpu_count, fit_seconds, floored, probe_folder, span_floor_image)
 from . import peer
 from .paper_report import TRANSFER_KEYS, write_figures, write_report
 
@@ -125,11 +124,6 @@ _BOUNCES = 1  # direct light only: the paper's model (Eq. 1) has no interreflect
 _MITSUBA_SAMPLER = "ldsampler"
 _MITSUBA_SUPERSAMPLE = 2
 _TRUTH_VERSION = "sparselight.experiments.truth/1"
-# Mitsuba's envmap needs radiance >= 0; resampling a map with exact zeros next to very bright
-# texels (interior.exr) can leave round-off of -1e-14 × max. Lifting every texel to 1e-9 × the
-# map's maximum removes that and changes the power by < 1e-9 relative; the same floored map lights
-# the transport, so truth and model see the same probe.
-_ENV_FLOOR = 1e-9
 _L1_LAMBDA = 0.01  # the paper's λ (Sec. 6.1.2), as in PaperMethod
 _PEER_EVAL_SEED = 2  # the peer's maps are rendered with a seed the truth (seeds 0, 1) does not use
 _NOT_IN_MODEL = "not applicable: the peer's forward model is Mitsuba, not the transport"
@@ -139,17 +133,11 @@ _FIG1_ELEVATION_DEG = 45.0
 
 
 @dataclass(frozen=True)
-class _Config:
-    quick: bool
-    size: int
-    n_directions: int
-    spp: int
-    mitsuba_spp: int
-    mitsuba_seeds: tuple
-    fallback_factor: int
-    fig13_ks: tuple
-    method_budget_s: float
-    ring: int
+class _Config(ExperimentConfig):
+    mitsuba_seeds: tuple  # seeds of the Mitsuba truth renders averaged per image
+    fallback_factor: int  # without Mitsuba: the truth transport has this many times the directions
+    method_budget_s: float  # wall-clock budget per method over the whole run (s)
+    ring: int  # Fig. 1: directional sources on the ring at 45° elevation
     peer_budget_s: float  # the peer's wall-clock budget per fit (s)
     peer_max_iter: int  # the peer's iteration cap when run to convergence
     peer_eval_spp: int  # spp of the Mitsuba renders of the peer's maps (ldsampler, one render)
@@ -157,25 +145,16 @@ class _Config:
     @staticmethod
     def make(quick):
         if quick:
-            return _Config(True, 64, 300, 4, 256, (0, 1), 4, (5, 10, 20, 30, 50, 100, 200, 300), 45.0, 120, 2.0, 100, 256)
-        return _Config(False, 128, 977, 4, 4096, (0, 1), 4, (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), 400.0, 360,
-                       20.0, 400, 1024)
+            return _Config(quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=256,
+                           fig13_ks=(5, 10, 20, 30, 50, 100, 200, 300), mitsuba_seeds=(0, 1), fallback_factor=4,
+                           method_budget_s=45.0, ring=120, peer_budget_s=2.0, peer_max_iter=100, peer_eval_spp=256)
+        return _Config(quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=4096,
+                       fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), mitsuba_seeds=(0, 1),
+                       fallback_factor=4, method_budget_s=400.0, ring=360, peer_budget_s=20.0, peer_max_iter=400,
+                       peer_eval_spp=1024)
 
 
 # -- probes -------------------------------------------------------------------------------------
-def _probe_folder(probes):
-    """(folder or None, how it was chosen)."""
-    if probes is not None:
-        folder = Path(probes)
-        if not folder.is_dir():
-            raise InputError(f"probe folder {folder} does not exist")
-        return folder, "given"
-    shared = Path(__file__).resolve().parents[3] / ".." / "shared" / "probes"
-    if shared.is_dir():
-        return shared.resolve(), "shared"
-    return None, "bundled"
-
-
 def _extra_probes(folder):
     """ProbeSpecs (extra columns) for the .exr/.hdr files in ``folder`` that are none of `PROBES`' files, one per stem."""
     known = {f for spec in PROBES for f in spec.files} | {spec.key for spec in PROBES}
@@ -192,7 +171,7 @@ def _load_probes(probes, wanted, log, extras=False):
     ``wanted`` keys of `PROBES`; with ``extras``, every other .exr/.hdr file of the folder follows
     as an extra column (a probe the paper does not have), so a run can cover probes of one's own.
     """
-    folder, how = _probe_folder(probes)
+    folder, how = probe_folder(probes)
     bundled = set(bundled_probe_names())
     from .. import envmap as _envmap
 
@@ -215,8 +194,7 @@ def _load_probes(probes, wanted, log, extras=False):
             notes.append(f"{spec.key} (the paper's {spec.paper}) is missing: not found {where}; its column is left out")
             log(f"[paper] probe {spec.key}: MISSING ({where})")
             continue
-        env = np.asarray(env, dtype=np.float32)
-        env = np.maximum(env, _ENV_FLOOR * float(env.max()))
+        env = floored(env)
         sha = file_sha256(path) if path is not None and Path(path).is_file() else hashlib.sha256(env.tobytes()).hexdigest()
         out.append({"spec": spec, "env": env, "path": str(path) if path else None, "source": source, "sha256": sha})
         log(f"[paper] probe {spec.key} ({spec.paper or 'extra'}): {source}, {env.shape[1]}x{env.shape[0]}")
@@ -234,15 +212,9 @@ def _mitsuba_status():
         return None, f"{type(exc).__name__}: {exc}"
 
 
-def _cache_folder(cache):
-    if cache is False or cache is None:
-        return None
-    return default_cache_dir() if cache is True else Path(cache)
-
-
 def _truth_key(scene, probe_sha, spp, seed):
     h = hashlib.sha256(_TRUTH_VERSION.encode())
-    for part in (scene.content_hash, probe_sha, str(spp), str(_BOUNCES), str(seed), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), repr(_ENV_FLOOR)):
+    for part in (scene.content_hash, probe_sha, str(spp), str(_BOUNCES), str(seed), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), repr(ENV_FLOOR)):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:32]
@@ -264,72 +236,12 @@ def _gray_weights(env, omega):
     return envmap_to_weights(np.asarray(env, dtype=np.float64).mean(axis=2), omega)[:, 0]
 
 
-# -- fitting --------------------------------------------------------------------------------------
-class _Runner:
-    """Fits methods, times them, keeps each method within a time budget, never lets one crash the run."""
-
-    def __init__(self, budget_s, log):
-        self.budget_s = budget_s
-        self.log = log
-        self.used = {}
-        self.last = {}
-        self.skipped = {}
-        self.failures = {}
-
-    def fit(self, label, name, params, transport, image):
-        """(Lighting or None, status): status 'ok', 'skipped (...)' or 'failed: ...'."""
-        used, last = self.used.get(label, 0.0), self.last.get(label, 0.0)
-        if used > 0 and used + last > self.budget_s:
-            self.skipped[label] = self.skipped.get(label, 0) + 1
-            return None, f"skipped (time budget {self.budget_s:.0f} s per method used up: {used:.0f} s so far)"
-        t0 = time.perf_counter()
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # solver chatter; failures are caught below
-                lighting = method_class(name)(**params).fit(transport, image)
-        except Exception as exc:  # a method's failure is a result, not a crash
-            self.failures.setdefault(label, []).append(f"{type(exc).__name__}: {exc}")
-            self.log(f"[paper]   {label}: FAILED ({type(exc).__name__}: {exc})")
-            return None, f"failed: {type(exc).__name__}: {exc}"
-        finally:
-            dt = time.perf_counter() - t0
-            self.used[label] = used + dt
-            self.last[label] = dt
-        return lighting, "ok"
-
-
-def _fit_times(lighting):
-    t = {k: float(v) for k, v in lighting.timings.items() if isinstance(v, (int, float)) and k.endswith("_s")}
-    return float(sum(t.values())), float(t.get("solve_s", 0.0))
-
-
 def _cell(truth, rec, lighting, status):
     if lighting is None:
         return {"status": status}
     e = image_errors(truth, rec)
-    fit_s, solve_s = _fit_times(lighting)
+    fit_s, solve_s = fit_seconds(lighting)
     return {"status": status, "rms255": e["rms255"], "rel_l2": e["rel_l2"], "fit_s": fit_s, "solve_s": solve_s, "n_sources": int(lighting.n_sources)}
-
-
-# -- the paper's reduced problem (for Figs. 2 and 13) ----------------------------------------------
-class _PaperBasis(PaperBasis):
-    """`PaperBasis` plus what Figs. 2 and 13 need: the reduced problem at the default m, truncation."""
-
-    def reduced(self, b):
-        """(A*, b*, scale, m) of Eq. (7) for image b scaled to max 1, m by PaperMethod's "auto" rule."""
-        m = self.auto_components()
-        scale = 1.0 / max(float(b.max()), 1e-300)
-        A_red, b_red = self.pca_problem(b * scale, m)
-        return A_red, b_red, scale, m
-
-    def truncate(self, b, lighting_all, k):
-        """The paper's lighting keeping the k largest x_k = s_k ‖R_k‖ of an all-sources fit."""
-        w, _ = lighting_all.grid_weights(self.transport)
-        s = w.mean(axis=1)
-        keep = top_k(s * self.norms, k)
-        s_k = np.zeros_like(s)
-        s_k[keep] = s[keep]
-        return self.lighting(b, s_k, method="paper")
 
 
 def _mean_rms(cells):
@@ -446,7 +358,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
 
     methods, method_info = available_methods(log, "paper")
     labels = [label for label, _, _ in comparison()]
-    runner = _Runner(cfg.method_budget_s, log)
+    runner = FitRunner(log, "paper", cfg.method_budget_s)
 
     scenes, fit = _transports(cfg, cache, progress, log)
     step("transports")
@@ -473,7 +385,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log)
     step("fig 12")
 
-    basis = _PaperBasis(fit["teacup"])  # the teacup's reduced problem (Eq. 7), shared by Figs. 13 and 2
+    basis = PaperBasis(fit["teacup"])  # the teacup's reduced problem (Eq. 7), shared by Figs. 13 and 2
     fig13 = _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log)
     step("fig 13")
 
@@ -516,7 +428,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         "method_time_s": runner.used,
         "figures": [p.name for p in figs],
         "timings_s": step.steps,
-        "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": _cpu_count()},
+        "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": cpu_count()},
     }
     results["wall_s"] = time.perf_counter() - t_start
     write_report(out, results, probe_list, all_labels, variant, renderer_label, cfg, scenes=SCENES, transfer_probe=TRANSFER_PROBE)
@@ -567,10 +479,10 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     info : dict
         ``results["truth"]``: the renderer's description, Mitsuba's variant (or why it is
         unavailable), the renderer's noise RMS per image (None for the fallback), the gap and the
-        floor (`_ls_in_span`) per image, and whether every Mitsuba render came from the cache.
+        floor (`span_floor_image`) per image, and whether every Mitsuba render came from the cache.
     """
     variant, why_not = _mitsuba_status()
-    folder = _cache_folder(cache)
+    folder = cache_folder(cache)
     penv = {p["spec"].key: p["env"] for p in probe_list}
     psha = {p["spec"].key: p["sha256"] for p in probe_list}
     truth = {"renderer": {}, "in_model": {}}
@@ -610,7 +522,7 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
                 noise.setdefault(name, {})[key] = None
             truth["renderer"].setdefault(name, {})[key] = img
             gap = image_errors(img, truth["in_model"][name][key])
-            ls = image_errors(img, _ls_in_span(tr, img))
+            ls = image_errors(img, span_floor_image(tr, img))
             floors.setdefault(name, {})[key] = {**gap, "ls_rms255": ls["rms255"], "ls_rel_l2": ls["rel_l2"]}
     info = {"renderer": renderer_label, "mitsuba_variant": variant, "mitsuba_unavailable_reason": why_not,
             "noise_rms255": noise, "floor": floors, "all_cached": bool(truth_cached) and all(truth_cached)}
@@ -648,7 +560,7 @@ def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner,
                 if method_info[label]["status"] == "unavailable":
                     cells[label] = {"status": "unavailable"}
             for label, mname, params in methods:
-                lighting, status = runner.fit(label, mname, params, tr, b)
+                lighting, status = runner.fit(label, method_class(mname)(**params), tr, b)
                 rec = lighting.render(tr) if lighting is not None else None
                 cells[label] = _cell(b, rec, lighting, status)
                 if lighting is not None:
@@ -770,7 +682,7 @@ def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
     for v in _VARIANTS:
         for key in pkeys:
             b = truth[v]["teacup"][key]
-            lighting, status = runner.fit("paper (random projection)", "paper", {"projection": "random"}, fit["teacup"], b)
+            lighting, status = runner.fit("paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b)
             rec = lighting.render(fit["teacup"]) if lighting is not None else None
             pca = tables[v]["teacup"][key].get("paper", {})
             fig12[v][key] = {"random": _cell(b, rec, lighting, status), "pca": pca}
@@ -787,7 +699,7 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
 
     One ℓ1 solve with all N sources on each of the in-model image, the renderer's truth and a
     photo-like version of it (`_photo_like`), then the k largest x_k kept for each k of
-    ``cfg.fig13_ks`` (`_PaperBasis.truncate` on ``basis``, the teacup's).
+    ``cfg.fig13_ks`` (`PaperBasis.truncate` on ``basis``, the teacup's).
 
     Returns
     -------
@@ -806,7 +718,7 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
     fig13_inputs = {"in_model": truth["in_model"]["teacup"][f13key], "renderer": truth["renderer"]["teacup"][f13key], "photo_like": photo}
     all_fits = {}
     for v, b in fig13_inputs.items():
-        lighting_all, status = runner.fit("paper (all sources)", "paper", {"max_sources": tr.n_directions}, tr, b)
+        lighting_all, status = runner.fit("paper (all sources)", method_class("paper")(max_sources=tr.n_directions), tr, b)
         all_fits[v] = lighting_all
         if lighting_all is None:
             fig13[v] = {"status": status}
@@ -910,31 +822,6 @@ def _fig1_data(cfg, fit, cache, progress):
     return fig1, fig1_images, spectra
 
 
-def _cpu_count():
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count()
-
-
-def _ls_in_span(transport, b):
-    """The least-squares image T x of b over any real x (N,): a lower bound for every method on this grid.
-
-    Every method's image lies in span(T) (harmonic images are T Y Ω, Haar and SDP lighting sit on
-    the grid), so ‖b − T x_LS‖ bounds their error from below. Via the eigenvectors of TᵀT, with
-    eigenvalues below 1e-10 × the largest dropped; cached per transport.
-    """
-    cache = transport.__dict__.setdefault("_experiments_span", {})
-    if "U" not in cache:
-        ev, U = np.linalg.eigh(transport.gram)
-        keep = ev > 1e-10 * ev.max()
-        cache["U"], cache["ev"] = U[:, keep], ev[keep]
-    U, ev = cache["U"], cache["ev"]
-    return transport.render_weights(U @ ((U.T @ transport.adjoint(b)) / ev))
-
-
 def _pca_spectrum(G):
     """PCA variances (descending, ≥ 0) of images X with Gram G = XᵀX, mean image subtracted."""
     n = G.shape[0]
@@ -987,45 +874,6 @@ def _bisect(f, lo, hi, target, *, rtol=0.01, max_iter=14):
     return mid, n
 
 
-def _nonneg_ridge(A, y, lam, *, max_iter=200, kkt_tol=1e-9):
-    """argmin_{x ≥ 0} ‖A x − y‖² + λ ‖x‖² (λ > 0) by semi-smooth Newton on the dual.
-
-    With r = y − A x and multiplier u, the dual is the unconstrained, concave, piecewise-quadratic
-    maximisation of g(u) = 2uᵀy − ‖u‖² − ‖max(0, Aᵀu)‖²/λ, and x = max(0, Aᵀu)/λ. Its generalised
-    Hessian −2(I + A_S A_Sᵀ/λ) (S: where Aᵀu > 0) is m × m, so each step costs one m × m solve —
-    for the under-determined A* of Eq. (7) (m < N) this is much cheaper and far more robust than an
-    active-set NNLS on the N × N augmented Gram AᵀA + λI, which is nearly singular for small λ.
-    Backtracking (Armijo) line search. Stops when the primal KKT conditions hold to ``kkt_tol`` ×
-    max|2Aᵀy|; raises `RuntimeError` if they do not within ``max_iter`` steps.
-    """
-    m = A.shape[0]
-    u = np.array(y, dtype=np.float64)
-
-    def dual(u):
-        z = np.maximum(A.T @ u, 0.0)
-        return 2.0 * u @ y - u @ u - z @ z / lam, z
-
-    val, z = dual(u)
-    scale = max(float(np.max(np.abs(2.0 * A.T @ y))), 1e-300)
-    for _ in range(max_iter):
-        x = z / lam
-        grad_p = 2.0 * (A.T @ (A @ x - y)) + 2.0 * lam * x
-        kkt = float(np.max(np.abs(np.where(x > 0, grad_p, np.minimum(grad_p, 0.0)))))
-        if kkt <= kkt_tol * scale:
-            return x
-        grad = 2.0 * y - 2.0 * u - 2.0 * (A @ z) / lam
-        S = z > 0
-        step = np.linalg.solve(2.0 * np.eye(m) + (2.0 / lam) * (A[:, S] @ A[:, S].T), grad)
-        t, slope = 1.0, float(grad @ step)
-        while True:
-            new_val, new_z = dual(u + t * step)
-            if new_val >= val + 1e-4 * t * slope or t < 1e-14:
-                break
-            t *= 0.5
-        u, val, z = u + t * step, new_val, new_z
-    raise RuntimeError(f"non-negative ridge: KKT violation {kkt:.3g} after {max_iter} Newton steps (λ = {lam:g})")
-
-
 def _l1_vs_l2(basis, b, log):
     """ℓ1 (λ = 0.01, l1_ls) vs non-negative ridge on the reduced problem (Eq. 7), at matched RMS.
 
@@ -1047,7 +895,7 @@ def _l1_vs_l2(basis, b, log):
     x1 = l1(_L1_LAMBDA)
     rms1 = rms255(b, render(x1))
     def ridge(log_lam2):
-        return _nonneg_ridge(A, y, 10.0 ** log_lam2)
+        return nonneg_ridge(A, y, 10.0 ** log_lam2)
 
     grid = np.arange(-6.0, 2.01, 1.0)
     grid_rms = np.array([rms255(b, render(ridge(g))) for g in grid])

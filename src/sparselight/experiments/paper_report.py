@@ -13,7 +13,8 @@ Images are gray, as in the run: a transport image is (d,) over the geometry pixe
 import numpy as np
 
 from ..io import atomic_write
-from ..report import markdown_table, pyplot, save_figure, save_panels, save_stems, tonemap, write_html
+from ..plot import pyplot, save_figure, save_panels, save_stems, tonemap
+from ..report import markdown_table, write_html
 
 __all__ = ["write_figures", "write_report", "TRANSFER_KEYS"]
 

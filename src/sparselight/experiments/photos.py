@@ -57,15 +57,17 @@ import numpy as np
 from ..envmap import bundled_probe, read_envmap, rotate_envmap
 from ..errors import InputError
 from ..io import atomic_write, file_sha256, linear_to_srgb, read_image, write_json
-from ..lighting import Lighting
+from ..methods.paper import PaperBasis
 from ..metrics import image_errors, rms255
-from ..photo import RobustMethod, prepare_photo
+from ..methods.robust import RobustMethod
+from ..photo import prepare_photo
 from ..registration import camera_to_json, load_points, register_camera
-from ..report import markdown_table, pyplot, save_figure, save_panels, write_html
+from ..plot import pyplot, save_figure, save_panels
+from ..report import markdown_table, write_html
 from ..scene import builtin_scene
-from ..sphere import real_sh
-from ..transport import build_transport, default_cache_dir
-from . import StepTimer, available_methods, cached_render
+from ..transport import build_transport
+from ._common import (ENV_FLOOR, ExperimentConfig, FitRunner, StepTimer, available_methods, cache_folder, cached_render,
+                      cpu_count, fit_seconds, floored, loadavg, probe_folder, span_floor_image)
 
 __all__ = [
     "run_photo_experiments",
@@ -112,9 +114,6 @@ PROBE_FILES = ("interior.exr", "interior.hdr")
 # azimuth ≈ 30–100°, behind the objects as the cameras see them (the cameras look along azimuth
 # ≈ 64°): the windows cast the shadows toward the camera and the table's gloss reflects them.
 PROBE_ROTATE_DEG = -154.0
-# Mitsuba's envmap needs radiance ≥ 0; resampling exact zeros beside very bright texels leaves
-# round-off of −1e-14 × max. Lifting every texel to 1e-9 × the maximum changes the power by < 1e-9.
-_ENV_FLOOR = 1e-9
 
 #: The table's BSDF (Mitsuba 3 ``blendbsdf``, wrapped ``twosided``): 94% Lambertian reflectance 0.8
 #: plus 6% of a GGX specular lobe of roughness α = 0.15 (``roughconductor`` with reflectance 1), i.e.
@@ -161,20 +160,16 @@ REGISTRATION_TOL = {"displacement_rms_px": 2.0, "centre_rel": 0.2, "rotation_deg
 
 
 @dataclass(frozen=True)
-class _Config:
-    quick: bool
-    size: int
-    n_directions: int
-    spp: int
-    mitsuba_spp: int
-    robust_iter: int
-    fig13_ks: tuple
+class _Config(ExperimentConfig):
+    robust_iter: int  # reweightings of RobustMethod
 
     @classmethod
     def make(cls, quick):
         if quick:
-            return cls(True, 64, 300, 4, 64, 2, (5, 10, 20, 30, 50, 75, 100, 150, 200, 300))
-        return cls(False, 128, 977, 4, 1024, 3, (5, 10, 20, 30, 50, 75, 100, 150, 200, 250, 300, 400, 500, 700, 977))
+            return cls(quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=64, robust_iter=2,
+                       fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300))
+        return cls(quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=1024, robust_iter=3,
+                   fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 250, 300, 400, 500, 700, 977))
 
 
 # -- probe --------------------------------------------------------------------------------------------------
@@ -182,29 +177,18 @@ class _Config:
 
 def _load_probe(probes, log):
     """(env (H, W, 3) float32, floored and rotated; info dict)."""
-    if probes is not None:
-        folder = Path(probes)
-        if not folder.is_dir():
-            raise InputError(f"probe folder {folder} does not exist")
-        how = "given folder"
-    else:
-        folder = (Path(__file__).resolve().parents[3] / ".." / "shared" / "probes").resolve()
-        how = "shared folder"
-        if not folder.is_dir():
-            folder = None
+    folder, how = probe_folder(probes)
     path = next((folder / f for f in PROBE_FILES if folder is not None and (folder / f).is_file()), None)
     notes = []
     if path is not None:
-        env, source, sha = read_envmap(path), f"{how} {folder}", file_sha256(path)
+        env, source, sha = read_envmap(path), f"{how} folder {folder}", file_sha256(path)
     else:
         env = bundled_probe(PROBE)
         source = "bundled 256×128 CC0 copy"
         sha = hashlib.sha256(np.ascontiguousarray(env, dtype=np.float32).tobytes()).hexdigest()
         if folder is not None:
             notes.append(f"{PROBE}: not found in {folder}; used the bundled 256×128 copy")
-    env = np.asarray(env, dtype=np.float32)
-    env = np.maximum(env, _ENV_FLOOR * float(env.max()))
-    env = rotate_envmap(env, PROBE_ROTATE_DEG)
+    env = rotate_envmap(floored(env), PROBE_ROTATE_DEG)
     log(f"[photos] probe {PROBE}: {source}, {env.shape[1]}x{env.shape[0]}, turned {PROBE_ROTATE_DEG:+.0f} deg about z")
     return env, {"name": PROBE, "source": source, "path": str(path) if path else None, "sha256": sha,
                  "rotate_deg": PROBE_ROTATE_DEG, "size": [int(env.shape[1]), int(env.shape[0])], "notes": notes}
@@ -213,15 +197,9 @@ def _load_probe(probes, log):
 # -- Mitsuba renders (cached) ---------------------------------------------------------------------------------
 
 
-def _cache_folder(cache):
-    if cache is False or cache is None:
-        return None
-    return (default_cache_dir() if cache is True else Path(cache)) / "mitsuba"
-
-
 def _render_key(scene, probe_sha, bsdf, bounces, spp, variant):
     h = hashlib.sha256(_RENDER_VERSION.encode())
-    parts = (scene.content_hash, probe_sha, repr(PROBE_ROTATE_DEG), repr(_ENV_FLOOR), json.dumps(bsdf, sort_keys=True),
+    parts = (scene.content_hash, probe_sha, repr(PROBE_ROTATE_DEG), repr(ENV_FLOOR), json.dumps(bsdf, sort_keys=True),
              str(bounces), str(spp), str(_MITSUBA_SEED), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), variant)
     for part in parts:
         h.update(part.encode())
@@ -317,64 +295,6 @@ def _object_points(scene):
 
 
 # -- fitting --------------------------------------------------------------------------------------------------
-
-
-def _fit_seconds(lighting):
-    return float(sum(v for k, v in lighting.timings.items() if k.endswith("_s") and isinstance(v, (int, float))))
-
-
-def _try_fit(method, transport, b, label, log):
-    """(Lighting, wall seconds, None) or (None, wall seconds, 'failed: ...'); a failure is a result, not a crash."""
-    t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # solver chatter; failures are caught below
-            lighting = method.fit(transport, b)
-    except Exception as exc:
-        log(f"[photos]   {label}: FAILED ({type(exc).__name__}: {exc})")
-        return None, time.perf_counter() - t0, f"failed: {type(exc).__name__}: {exc}"
-    return lighting, time.perf_counter() - t0, None
-
-
-def _span_floor(transport, b):
-    """RMS of the least-squares image T x of b over any real x (N,): a lower bound for every method here.
-
-    Every method's image lies in span(T) (harmonic images are T·Y·Ω; SDP, Haar and the sources sit
-    on the grid), so ‖b − T x_LS‖ bounds their error from below. Via the eigenvectors of TᵀT, with
-    eigenvalues below 1e-10 × the largest dropped.
-    """
-    ev, U = np.linalg.eigh(transport.gram)
-    keep = ev > 1e-10 * ev.max()
-    U, ev = U[:, keep], ev[keep]
-    x = U @ ((U.T @ transport.adjoint(b)) / ev)
-    return rms255(b, transport.render_weights(x))
-
-
-def _residual_norms_and_refit(transport, b):
-    """For Fig. 13: ‖R_k‖ (N,) and a function s ↦ SH coefficients c' = (HᵀH)⁻¹Hᵀ(b − T s) (DESIGN.md §2)."""
-    Y_omega = real_sh(2, transport.omega) * transport.solid_angle[:, None]
-    G = transport.gram
-    HtT = (G @ Y_omega).T
-    HtH = HtT @ Y_omega
-    norms = np.sqrt(np.maximum(np.diag(G) - np.sum(HtT * np.linalg.solve(HtH, HtT), axis=0), 1e-300))
-    Htb = Y_omega.T @ transport.adjoint(b)
-
-    def refit(s):
-        return np.linalg.solve(HtH, Htb - HtT @ s)
-
-    return norms, refit
-
-
-def _truncated(transport, b, lighting_all, norms, refit, k):
-    """The paper's lighting with only the k largest x_k = s_k ‖R_k‖ kept and the SH part refitted."""
-    s, _ = lighting_all.grid_weights(transport)
-    s = s[:, 0]
-    x = s * norms
-    order = np.argsort(-x, kind="stable")[:k]
-    order = order[x[order] > 0]
-    s_k = np.zeros_like(s)
-    s_k[order] = s[order]
-    return Lighting(refit(s_k)[None, :], transport.omega[order], s_k[order][:, None])
 
 
 # -- figures -----------------------------------------------------------------------------------------------------
@@ -523,7 +443,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     out.mkdir(parents=True, exist_ok=True)
     step = StepTimer()
 
-    load_start = _loadavg()
+    load_start = loadavg()
     with warnings.catch_warnings(record=True) as caught:  # the scalar fallback warns; say so in the log instead
         warnings.simplefilter("always")
         variant = mitsuba_variant()  # ImportError without Mitsuba: no photos can be made
@@ -532,11 +452,12 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     log(f"[photos] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp}, "
         f"Mitsuba {variant} {cfg.mitsuba_spp} spp, {BOUNCES} bounces -> {out}")
     env, probe_info = _load_probe(probes, log)
-    folder = _cache_folder(cache)
+    folder = cache_folder(cache, "mitsuba")
     step("setup")
 
     # --- methods ---
     methods, method_info = available_methods(log, "photos")
+    runner = FitRunner(log, "photos")
 
     # --- the shoot: Mitsuba renders (cached) ---
     scenes = {name: builtin_scene(name, cfg.size, cfg.size) for name in OBJECTS}
@@ -624,16 +545,18 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
             tr, prep, b, rows, ref = fd["transport"], fd["prep"], fd["b"], fd["rows"], fd["ref"]
             for variant_key, make in (("plain", lambda: method_class(name)(**params)),
                                       ("robust", lambda: RobustMethod(method_class(name)(**params), n_iter=cfg.robust_iter, loss=ROBUST_LOSS))):
+                run_label = f"{label} ({variant_key}) on {obj}"
                 method = make()
-                lighting, wall, failure = _try_fit(method, prep.transport, b, f"{label} ({variant_key}) on {obj}", log)
+                lighting, status = runner.fit(run_label, method, prep.transport, b)
+                wall = runner.last[run_label]
                 target = row if variant_key == "plain" else row_r
                 if lighting is None:
-                    target[obj] = {"status": failure, "wall_s": wall}
+                    target[obj] = {"status": status, "wall_s": wall}
                     continue
                 rec = lighting.render(tr)
                 cell = {"status": "ok", "rms255": rms255(b, rec[rows]), "rel_l2": image_errors(b, rec[rows])["rel_l2"],
                         "rms255_vs_lambertian_reference": rms255(ref[rows], rec[rows]),
-                        "fit_s": _fit_seconds(lighting), "wall_s": wall, "n_sources": int(lighting.n_sources)}
+                        "fit_s": fit_seconds(lighting)[0], "wall_s": wall, "n_sources": int(lighting.n_sources)}
                 if variant_key == "robust":
                     cell.update({"n_reweighted": int(lighting.params.get("n_reweighted", 0)),
                                  "n_downweighted": int(lighting.params.get("n_downweighted", 0)),
@@ -689,14 +612,15 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
         tr_true = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
         prep_true = prepare_photo(tr_true, read_image(out / photos[obj]["jpeg"]))
         b_true = prep_true.pixels.mean(axis=1)
-        entry = {"floor_registered": _span_floor(fd["prep"].transport, fd["b"]), "floor_true_camera": _span_floor(prep_true.transport, b_true)}
+        entry = {"floor_registered": rms255(fd["b"], span_floor_image(fd["prep"].transport, fd["b"])),
+                 "floor_true_camera": rms255(b_true, span_floor_image(prep_true.transport, b_true))}
         for label, name, params in methods:
             if label not in ORACLE_METHODS:
                 continue
-            lighting, _, failure = _try_fit(method_class(name)(**params), prep_true.transport, b_true, f"{label} (true camera) on {obj}", log)
+            lighting, status = runner.fit(f"{label} (true camera) on {obj}", method_class(name)(**params), prep_true.transport, b_true)
             registered = next((r[obj] for r in table4 if r["method"] == label), {})
             entry[label] = {"true_camera": rms255(b_true, lighting.render(prep_true.transport)) if lighting is not None else None,
-                            "registered": registered.get("rms255"), "status": failure or "ok"}
+                            "registered": registered.get("rms255"), "status": status}
         budget[obj] = entry
         log(f"[photos] {obj}: best image in span(T) vs photo: {entry['floor_registered']:.2f} (registered camera), "
             f"{entry['floor_true_camera']:.2f} (true camera); " + ", ".join(
@@ -708,22 +632,22 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     sub = fd["prep"].transport
     ks = [k for k in cfg.fig13_ks if k <= sub.n_directions]
     fig13 = {"object": FIG13_OBJECT, "ks": ks}
-    lighting_all, wall, failure = _try_fit(method_class("paper")(max_sources=sub.n_directions), sub, fd["b"], "paper (all sources)", log)
+    lighting_all, status = runner.fit("paper (all sources)", method_class("paper")(max_sources=sub.n_directions), sub, fd["b"])
     if lighting_all is None:
-        fig13["status"] = failure
+        fig13["status"] = status
     else:
-        norms, refit = _residual_norms_and_refit(sub, fd["b"])
+        basis = PaperBasis(sub)
         rms_photo, rms_ref = [], []
         for k in ks:
-            rec = _truncated(sub, fd["b"], lighting_all, norms, refit, k).render(fd["transport"])[fd["rows"]]
+            rec = basis.truncate(fd["b"], lighting_all, k).render(fd["transport"])[fd["rows"]]
             rms_photo.append(rms255(fd["b"], rec))
             rms_ref.append(rms255(fd["ref"][fd["rows"]], rec))
         fig13.update({"status": "ok", "rms255": rms_photo, "rms255_vs_lambertian_reference": rms_ref,
-                      "n_nonzero": int(lighting_all.n_sources), "fit_s": _fit_seconds(lighting_all)})
+                      "n_nonzero": int(lighting_all.n_sources), "fit_s": fit_seconds(lighting_all)[0]})
         paper_100 = lightings["plain"].get("paper", {}).get(FIG13_OBJECT)
         if paper_100 is not None and 100 in ks:
             # consistency: keeping 100 must reproduce the Table-4 fit of the paper method (same solver, same image)
-            rec100 = _truncated(sub, fd["b"], lighting_all, norms, refit, 100).render(fd["transport"])
+            rec100 = basis.truncate(fd["b"], lighting_all, 100).render(fd["transport"])
             fig13["check_k100_vs_table4_rms255"] = rms255(paper_100.render(fd["transport"]), rec100)
         log("[photos] fig 13 (chair2 photo): " + ", ".join(f"{k}:{r:.2f}" for k, r in zip(ks, rms_photo)))
     step("fig 13")
@@ -782,7 +706,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
         "figures": [p.name for p in figs],
     }
     step("results")
-    results["machine"] = {"cpus": _cpus(), "loadavg_start": load_start, "loadavg_end": _loadavg()}
+    results["machine"] = {"cpus": cpu_count(), "loadavg_start": load_start, "loadavg_end": loadavg()}
     results["timings_s"] = dict(step.steps)
     results["wall_s"] = time.perf_counter() - t_start
     _write_report(out, results, cfg)
@@ -946,21 +870,3 @@ def _write_report(out, results, cfg):
     write_html(out / "report.html", title, sections)
     md = "\n\n".join(f"## {h}\n\n{txt}\n\n" + "\n".join(f"![{h}]({i})" for i in imgs) for h, txt, imgs in sections)
     atomic_write(out / "report.md", lambda tmp: tmp.write_text(f"# {title}\n\n{md}\n"))
-
-
-def _loadavg():
-    import os
-
-    try:
-        return [float(x) for x in os.getloadavg()]
-    except OSError:  # pragma: no cover - not available
-        return [0.0, 0.0, 0.0]
-
-
-def _cpus():
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count()

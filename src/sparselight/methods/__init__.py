@@ -4,7 +4,7 @@ from importlib import import_module
 
 from ..errors import InputError
 
-__all__ = ["METHODS", "get_method", "method_names"]
+__all__ = ["METHODS", "COMPARISON", "comparison", "get_method", "method_class", "method_names"]
 
 # name -> "module:Class"; imported on first use so that an optional solver's import cost is paid only when used.
 METHODS = {
@@ -14,6 +14,7 @@ METHODS = {
     "haar": "sparselight.methods.haar:HaarMethod",
     "paper": "sparselight.methods.paper:PaperMethod",
     "sparse": "sparselight.methods.sparse:SparseMethod",
+    "robust": "sparselight.methods.robust:RobustMethod",
 }
 
 
@@ -43,3 +44,8 @@ COMPARISON = [
     ("Haar", "haar", {}),
     ("paper", "paper", {}),
 ]
+
+
+def comparison():
+    """What the demo and the experiments compare: the paper's `COMPARISON`, then our `sparse`."""
+    return COMPARISON + [("sparse", "sparse", {})]

@@ -59,8 +59,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..lighting import Lighting
+from ..solvers.conic import cvxpy, solve_conic
 from .base import Interval, Method, Options
-from .sdp import _cvxpy, _solve_cvxpy
 
 __all__ = ["HaarMethod", "HaarBasis", "haar_basis", "cube_texel_solid_angle"]
 
@@ -347,7 +347,7 @@ class HaarMethod(Method):
         self.solver = solver
 
     def _fit(self, transport, b):
-        cp = _cvxpy()
+        cp = cvxpy()
         d, channels = b.shape
         with self._timed("basis_s"):
             basis = haar_basis(self.n_basis, self.face_size)
@@ -374,7 +374,7 @@ class HaarMethod(Method):
                     statuses.append("optimal")
                     continue
                 q.value = Btb[:, ch] / (d * scale)
-                used, status = _solve_cvxpy(problem, self.solver, f"HaarMethod: the least-squares fit of channel {ch}")
+                used, status = solve_conic(problem, self.solver, f"HaarMethod: the least-squares fit of channel {ch}")
                 coef[ch] = np.asarray(c.value, dtype=np.float64) * scale
                 solvers.append(used)
                 statuses.append(status)

@@ -12,7 +12,6 @@ import numpy as np
 from ..errors import InputError
 from ..lighting import Lighting
 from ..solvers import l1ls_nonneg
-from ..sphere import real_sh
 from .base import Interval, Method, Options, top_k
 
 # λ = 0.01 (Sec. 6.1.2) is an absolute number, so its effect depends on the image's scale. The paper
@@ -129,13 +128,14 @@ class PaperMethod(Method):
 class PaperBasis:
     """The image-independent part of Algorithm 1 for one transport, in exact Gram form.
 
-    With H = T Y_Ω the 9 harmonic images (Y_Ω = Y(ω) Ω, N × 9), everything derives from TᵀT:
-    HᵀT = Y_Ωᵀ TᵀT, HᵀH = HᵀT Y_Ω, the residual Gram RᵀR = Tᵀ(I − P)T with P = H(HᵀH)⁻¹Hᵀ,
-    ‖R_k‖ = sqrt(diag RᵀR), and the Gram of the unit-norm residuals AᵀA (Sec. 4.2–4.3).
+    A view of the transport's `HarmonicProjection` (computed once per transport): the residual
+    norms ‖R_k‖ and the PCA of the unit-norm residuals A = [R_k/‖R_k‖] (Sec. 4.2–4.3), from which
+    the reduced problem of Eq. (7) is formed for each image.
 
     Attributes
     ----------
     transport : Transport
+    projection : HarmonicProjection
     norms : (N,) float64
         ‖R_k‖, the residual norm of each directional source image.
     eigval, eigvec : (N,), (N, N) float64
@@ -144,17 +144,9 @@ class PaperBasis:
 
     def __init__(self, transport):
         self.transport = transport
-        N = transport.n_directions
-        G = transport.gram
-        self.Y_omega = real_sh(2, transport.omega) * transport.solid_angle[:, None]
-        self.HtT = (G @ self.Y_omega).T
-        self.HtH = self.HtT @ self.Y_omega
-        RtR = G - self.HtT.T @ np.linalg.solve(self.HtH, self.HtT)
-        self.norms = np.sqrt(np.maximum(np.diag(RtR), 1e-300))
-        self.AtA = RtR / np.outer(self.norms, self.norms)
-        self.J = np.eye(N) - 1.0 / N  # centring: A − μ1ᵀ = A J
-        eigval, eigvec = np.linalg.eigh(self.J @ self.AtA @ self.J)
-        self.eigval, self.eigvec = np.clip(eigval[::-1], 0, None), eigvec[:, ::-1]
+        self.projection = transport.projection
+        self.norms = self.projection.norms
+        self.AtA, self.eigval, self.eigvec = self.projection.unit_residual_pca
         self._random = {}
 
     def auto_components(self):
@@ -162,36 +154,54 @@ class PaperBasis:
         frac = np.cumsum(self.eigval) / max(self.eigval.sum(), 1e-300)
         return int(min(np.searchsorted(frac, 0.99) + 1, self.transport.n_directions // 2))
 
-    def residual_correlation(self, b):
-        """Aᵀr for an image b (d,), r = (I − P) b: Rᵀr = Tᵀ(I − P)b, divided by ‖R_k‖. (N,)"""
-        Ttb = self.transport.adjoint(b)
-        return (Ttb - self.HtT.T @ np.linalg.solve(self.HtH, self.Y_omega.T @ Ttb)) / self.norms
-
     def pca_problem(self, b, m):
         """(A*, b*) of Eq. (7) for image b (d,) and m principal components: A* = Λ^½Vᵀ, b* = Λ^-½Vᵀ(A − μ1ᵀ)ᵀ(r − μ)."""
         lam, V = np.maximum(self.eigval[:m], 1e-300), self.eigvec[:, :m]
-        centred = self.J @ (self.residual_correlation(b) - self.AtA.mean(axis=1))  # (A − μ1ᵀ)ᵀ(r − μ)
+        corr = self.projection.residual_correlation(self.transport.adjoint(b))  # Aᵀr
+        centred = corr - self.AtA.mean(axis=1)
+        centred = centred - centred.mean()  # J (Aᵀr − AᵀA 1/N) = (A − μ1ᵀ)ᵀ(r − μ)
         return np.sqrt(lam)[:, None] * V.T, (V.T @ centred) / np.sqrt(lam)
+
+    def reduced(self, b):
+        """(A*, b*, scale, m) of Eq. (7) for image b (d,) scaled to a maximum of 1, m by the "auto" rule."""
+        m = self.auto_components()
+        scale = _PAPER_SCALE / max(float(b.max()), 1e-300)
+        A_red, b_red = self.pca_problem(b * scale, m)
+        return A_red, b_red, scale, m
 
     def random_problem(self, b, m, seed):
         """(W A, W r) for a Gaussian W (m × d) with unit-norm rows (Sec. 6.3.4), drawn from ``seed``."""
+        proj = self.projection
         if (m, seed) not in self._random:
             rng = np.random.default_rng(seed)
             W = rng.standard_normal((m, self.transport.n_pixels))
             W /= np.linalg.norm(W, axis=1, keepdims=True)
             WT = self.transport.adjoint(W.T).T  # W T, (m, N)
-            WH = WT @ self.Y_omega
-            WA = (WT - WH @ np.linalg.solve(self.HtH, self.HtT)) / self.norms  # W R, unit-norm columns
+            WH = WT @ proj.Y_omega
+            WA = (WT - WH @ proj.Minv_HtT) / self.norms  # W R, unit-norm columns
             self._random[(m, seed)] = W, WH, WA
         W, WH, WA = self._random[(m, seed)]
-        Htb = self.Y_omega.T @ self.transport.adjoint(b)
-        return WA, W @ b - WH @ np.linalg.solve(self.HtH, Htb)
+        Htb = proj.Y_omega.T @ self.transport.adjoint(b)
+        return WA, W @ b - WH @ np.linalg.solve(proj.HtH, Htb)
 
     def sh_for(self, b, s):
         """SH radiance c' = (HᵀH)⁻¹Hᵀ(b − T s) that completes sources s (N,) into the image b (DESIGN.md §2, transfer)."""
-        return np.linalg.solve(self.HtH, self.Y_omega.T @ self.transport.adjoint(b) - self.HtT @ s)
+        return self.projection.sh_for(self.transport.adjoint(b), s)
 
     def lighting(self, b, s, method="given"):
         """The gray `Lighting` of sources s (N,) on the grid plus the SH part `sh_for` gives."""
         keep = s > 0
         return Lighting(self.sh_for(b, s)[None, :], self.transport.omega[keep], s[keep][:, None], method=method)
+
+    def truncate(self, b, lighting_all, k):
+        """The paper's gray lighting keeping the k largest x_k = s_k ‖R_k‖ of a fit with all sources (Fig. 13).
+
+        ``lighting_all``'s sources on the grid, s (N,) (its channels averaged), are cut to the k
+        largest coefficients x_k of Eq. (11) and the SH part is refitted to the image b (d,).
+        """
+        w, _ = lighting_all.grid_weights(self.transport)
+        s = w.mean(axis=1)
+        keep = top_k(s * self.norms, k)
+        s_k = np.zeros_like(s)
+        s_k[keep] = s[keep]
+        return self.lighting(b, s_k, method="paper")

@@ -52,7 +52,6 @@ References
    representation", IEEE TIP 20(8), 2011, Sec. 6.1.2.
 """
 
-import warnings
 from functools import lru_cache
 from numbers import Integral, Real
 
@@ -60,6 +59,7 @@ import numpy as np
 
 from ..lighting import Lighting
 from ..sphere import fibonacci_hemisphere, real_sh, sh_count
+from ..solvers.conic import cvxpy, solve_conic
 from .base import Interval, Method, Options
 
 __all__ = ["SDPMethod", "sdp_constraint_tensor", "sdp_constraint_matrix", "domain_basis", "negative_part"]
@@ -67,10 +67,6 @@ __all__ = ["SDPMethod", "sdp_constraint_tensor", "sdp_constraint_matrix", "domai
 # Directions of the dense upper-hemisphere grid on which the negative part of every fit is measured:
 # a Fibonacci spiral with equal solid angle 2π/n each, ~1.1° apart, far finer than degree-10 detail.
 _DENSE_DIRECTIONS = 16384
-# Statuses cvxpy reports for a usable solution; anything else is a failure.
-_OK_STATUSES = ("optimal", "optimal_inaccurate")
-# SCS (first order) needs tighter settings than cvxpy's defaults to be a useful fallback.
-_SCS_SETTINGS = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 50000}
 _DOMAINS = ("hemisphere", "sphere")
 
 
@@ -206,50 +202,6 @@ def negative_part(coefficients, omega=None):
     return L.min(axis=0), fraction
 
 
-def _cvxpy():
-    try:
-        import cvxpy
-    except ImportError as exc:  # pragma: no cover - cvxpy is a declared dependency
-        raise ImportError("the 'sdp' and 'haar' methods need cvxpy with Clarabel or SCS: pip install cvxpy clarabel") from exc
-    return cvxpy
-
-
-def _solve_cvxpy(problem, solver, what):
-    """Solve a cvxpy problem with ``solver`` ("auto": Clarabel, then SCS if that fails).
-
-    Returns
-    -------
-    used, status : str
-        The solver that succeeded and the cvxpy status ("optimal" or "optimal_inaccurate").
-
-    Raises
-    ------
-    RuntimeError
-        When no solver returns a usable solution; the message names each solver tried and its outcome.
-    """
-    cp = _cvxpy()
-    names = {"clarabel": "CLARABEL", "scs": "SCS"}
-    tries = ["clarabel", "scs"] if solver == "auto" else [solver]
-    failures = []
-    for name in tries:
-        if names[name] not in cp.installed_solvers():
-            failures.append(f"{name}: not installed")
-            continue
-        kwargs = _SCS_SETTINGS if name == "scs" else {}
-        try:
-            with warnings.catch_warnings():
-                # cvxpy warns about inaccurate solutions; the status is recorded instead.
-                warnings.simplefilter("ignore", UserWarning)
-                problem.solve(solver=names[name], warm_start=False, **kwargs)  # no state from an earlier channel
-        except cp.error.SolverError as exc:
-            failures.append(f"{name}: {exc}")
-            continue
-        if problem.status in _OK_STATUSES:
-            return name, problem.status
-        failures.append(f"{name}: status {problem.status!r}")
-    raise RuntimeError(f"{what} failed: " + "; ".join(failures))
-
-
 class SDPMethod(Method):
     """Order-10 SH lighting with a semidefinite non-negativity constraint (Shirdhonkar & Jacobs 2005).
 
@@ -323,7 +275,7 @@ class SDPMethod(Method):
         self.solver = solver
 
     def _fit(self, transport, b):
-        cp = _cvxpy()
+        cp = cvxpy()
         d, channels = b.shape
         rcond = float(self.rcond)
         with self._timed("basis_s"):
@@ -357,7 +309,7 @@ class SDPMethod(Method):
                     statuses.append("optimal")
                     continue
                 q.value = Btb[:, ch] / (d * scale)
-                used, status = _solve_cvxpy(problem, self.solver, f"SDPMethod: the semidefinite program of channel {ch}")
+                used, status = solve_conic(problem, self.solver, f"SDPMethod: the semidefinite program of channel {ch}")
                 coef[ch] = S @ np.asarray(z.value, dtype=np.float64) * scale
                 solvers.append(used)
                 statuses.append(status)

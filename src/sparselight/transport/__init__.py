@@ -241,6 +241,14 @@ class Transport:
             self._cache_entry.save_gram(G)
         return readonly(G)
 
+    @cached_property
+    def projection(self):
+        """The `HarmonicProjection` of this transport's 9 harmonic images (order 2), computed once."""
+        from ..projection import HarmonicProjection
+
+        Y_omega = real_sh(2, self.omega) * self.solid_angle[:, None]  # (N, 9): H = T Y_Ω
+        return HarmonicProjection(self.gram, Y_omega, T=self.T)
+
     def adjoint(self, values):
         """Tᵀ v for pixel values v (d,) or (d, C), in float64: (N,) or (N, C).
 
