@@ -91,4 +91,4 @@ def test_bad_hyper_parameter_is_named(name):
     key = next(iter(cls._parameter_constraints))
     method = cls(**{key: "not-a-valid-value"})
     with pytest.raises(InputError, match=f"'{key}' parameter of {cls.__name__}"):
-        method._validate_params()
+        method.validate_params()

@@ -13,9 +13,6 @@ from pathlib import Path
 
 from .errors import InputError
 
-DEFAULT_DIRECTIONS = 977
-DEFAULT_SPP = 4
-
 _EPILOG = {
     "demo": "example:\n  sparselight demo --out demo_out\n  sparselight demo --out demo_out --quick",
     "recover": (
@@ -42,6 +39,8 @@ _EPILOG = {
 
 
 def _add_transport_args(p):
+    from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP
+
     p.add_argument("--directions", type=int, default=DEFAULT_DIRECTIONS, metavar="N", help=f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}, as in the paper)")
     p.add_argument("--spp", type=int, default=DEFAULT_SPP, metavar="S", help=f"sub-pixel samples, a square number (default {DEFAULT_SPP})")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
@@ -249,7 +248,7 @@ def cmd_recover(ctx):
         raise InputError(f"--param: {exc}") from None
     if a.robust:
         method = RobustMethod(method, loss=a.robust, n_iter=a.robust_iter)
-    method._validate_params()  # before the (slow) transport
+    method.validate_params()  # before the (slow) transport
     tr = ctx.transport(scene)
     eight_bit = False if a.no_clip_8bit else ("linear" if a.linear else None)
     prep = prepare_photo(tr, image, mask=a.mask, albedo_image=a.albedo, eight_bit=eight_bit)
@@ -266,7 +265,7 @@ def cmd_recover(ctx):
         ctx.say(f"λ = {chosen['lambda']:.3g} = {chosen['lambda_ratio']:.3g} λ_max ({lighting.params['lambda_rule'].split(':')[0]}{sigma})")
         ctx.summary.update(chosen)
     if lighting.n_sources:
-        strongest = _strongest_source(lighting)
+        strongest = lighting.strongest_source()
         ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
@@ -274,18 +273,6 @@ def cmd_recover(ctx):
         write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
-
-
-def _strongest_source(lighting):
-    """The source of largest mean irradiance: its direction, elevation and azimuth (DESIGN.md §1), irradiance and share of all."""
-    import numpy as np
-
-    power = lighting.irradiance.mean(axis=1)
-    k = int(np.argmax(power))
-    x, y, z = (float(v) for v in lighting.directions[k])
-    return {"direction": [x, y, z], "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
-            "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
-            "irradiance": [float(v) for v in lighting.irradiance[k]], "share": float(power[k] / power.sum())}
 
 
 def _camera_file(path):

@@ -139,6 +139,22 @@ class Lighting:
         return img[:, 0] if self.channels == 1 else img
 
     # -- environment map -------------------------------------------------------------------------------
+    def strongest_source(self):
+        """The source of largest mean irradiance, as a dict (None without sources).
+
+        Keys: ``direction`` (3,), ``elevation_deg`` and ``azimuth_deg`` (from +x toward +y,
+        DESIGN.md §1), ``irradiance`` (per channel, in the image's radiance units times sr) and ``share``, its
+        part of the summed mean irradiance of all sources.
+        """
+        if not self.n_sources:
+            return None
+        power = self.irradiance.mean(axis=1)
+        k = int(np.argmax(power))
+        x, y, z = (float(v) for v in self.directions[k])
+        return {"direction": [x, y, z], "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
+                "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
+                "irradiance": [float(v) for v in self.irradiance[k]], "share": float(power[k] / power.sum())}
+
     def to_envmap(self, width=256):
         """The lighting as an equirectangular map (W × W/2, row 0 at the zenith; DESIGN.md §1).
 

@@ -79,7 +79,7 @@ class Method:
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
         return f"{type(self).__name__}({args})"
 
-    def _validate_params(self):
+    def validate_params(self):
         for key, value in self.get_params().items():
             constraints = self._parameter_constraints.get(key, [])
             if constraints and not any(c.accepts(value) for c in constraints):
@@ -119,7 +119,7 @@ class Method:
         Lighting
             Also stored as ``self.lighting_``; seconds in ``self.timings_``.
         """
-        self._validate_params()
+        self.validate_params()
         b = self._pixels(transport, image)
         self.timings_ = {"basis_s": 0.0, "solve_s": 0.0}
         with threadpool_limits(limits=1, user_api="blas"):  # see sparselight.solvers._threads

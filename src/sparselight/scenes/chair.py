@@ -113,14 +113,7 @@ def _markers() -> np.ndarray:
 MARKERS = _markers()
 MARKERS.flags.writeable = False
 
-CAMERA = {
-    "eye": [-0.88, -1.82, 1.54],
-    "target": [0.0, 0.0, 0.43],
-    "up": [0.0, 0.0, 1.0],
-    "fov_y": 32.0,
-    "width": 128,
-    "height": 128,
-}
+CAMERA = primitives.look_at_camera(eye=[-0.88, -1.82, 1.54], target=[0.0, 0.0, 0.43], fov_y=32.0)
 
 
 def objects(n_bars: int = N_BARS_CHAIR1) -> list[tuple[str, trimesh.Trimesh, float]]:

@@ -91,23 +91,12 @@ def balls() -> trimesh.Trimesh:
     return primitives.merge([primitives.sphere(c, BALL_RADIUS, subdivisions=2) for c in MARKERS])
 
 
-CAMERA = {
-    "eye": [-1.45, -3.35, 2.30],
-    "target": [0.0, 0.0, 0.36],
-    "up": [0.0, 0.0, 1.0],
-    "fov_y": 32.0,
-    "width": 128,
-    "height": 128,
-}
+CAMERA = primitives.look_at_camera(eye=[-1.45, -3.35, 2.30], target=[0.0, 0.0, 0.36], fov_y=32.0)
 
 
 def objects() -> list[tuple[str, trimesh.Trimesh, float]]:
-    """Meshes of the scene in world coordinates (metres).
-
-    Returns
-    -------
-    list of (str, trimesh.Trimesh, float)
-        ``couch``, ``markers`` (the seven balls) and ``ground``; gray albedo 0.8 each.
+    """The scene's objects in world coordinates (metres), as `scenes.ObjectList`: ``couch``,
+    ``markers`` (the seven balls) and ``ground``; gray albedo 0.8 each.
     """
     return [("couch", couch(), 0.8), ("markers", balls(), 0.8),
             ("ground", primitives.ground(GROUND_SIZE), 0.8)]

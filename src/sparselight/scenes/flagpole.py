@@ -19,24 +19,12 @@ GROUND_SIZE = 24.0
 # The view axis is tilted 0.9° off the vertical (look-at needs up = +z not parallel to it); the
 # pole top then projects ~1 pixel from its foot, so the pole is a spot. The ground seen spans
 # ±8.6 m around the pole, more than the 6 m shadow of the top at 45° elevation in any azimuth.
-CAMERA = {
-    "eye": [0.0, -0.5, 32.0],
-    "target": [0.0, 0.0, 0.0],
-    "up": [0.0, 0.0, 1.0],
-    "fov_y": 30.0,
-    "width": 128,
-    "height": 128,
-}
+CAMERA = primitives.look_at_camera(eye=[0.0, -0.5, 32.0], target=[0.0, 0.0, 0.0], fov_y=30.0)
 
 
 def objects() -> list[tuple[str, trimesh.Trimesh, float]]:
-    """Meshes of the scene in world coordinates (metres).
-
-    Returns
-    -------
-    list of (str, trimesh.Trimesh, float)
-        ``("pole", ...)`` a closed cylinder from z = 0 to ``POLE_HEIGHT``, and the ground;
-        gray albedo 0.8 each.
+    """The scene's objects in world coordinates (metres), as `scenes.ObjectList`: ``("pole", ...)``
+    a closed cylinder from z = 0 to ``POLE_HEIGHT``, and the ground; gray albedo 0.8 each.
     """
     pole = primitives.rod([0.0, 0.0, 0.0], [0.0, 0.0, POLE_HEIGHT], POLE_RADIUS, sections=24)
     return [("pole", pole, 0.8), ("ground", primitives.ground(GROUND_SIZE), 0.8)]

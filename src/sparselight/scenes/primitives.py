@@ -20,6 +20,22 @@ __all__ = [
 ]
 
 
+
+def look_at_camera(eye, target, fov_y, size=128):
+    """A builtin scene's camera as scene-file data: a ``size`` × ``size`` look-at camera with z up.
+
+    Parameters
+    ----------
+    eye, target : (3,) sequence of float
+        Camera centre and the point it looks at, metres.
+    fov_y : float
+        Vertical field of view, degrees.
+    size : int, default=128
+        Image width and height, pixels.
+    """
+    return {"eye": list(eye), "target": list(target), "up": [0.0, 0.0, 1.0], "fov_y": float(fov_y),
+            "width": int(size), "height": int(size)}
+
 def _as_point(p, name: str) -> np.ndarray:
     """Return ``p`` as a finite float64 array of shape (3,), or raise naming ``name``."""
     a = np.asarray(p, dtype=np.float64)

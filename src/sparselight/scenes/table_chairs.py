@@ -68,24 +68,13 @@ def chairs() -> list[tuple[str, trimesh.Trimesh]]:
     ]
 
 
-CAMERA = {
-    "eye": [1.55, -2.75, 2.75],
-    "target": [0.08, 0.02, 0.30],
-    "up": [0.0, 0.0, 1.0],
-    "fov_y": 38.0,
-    "width": 128,
-    "height": 128,
-}
+CAMERA = primitives.look_at_camera(eye=[1.55, -2.75, 2.75], target=[0.08, 0.02, 0.30], fov_y=38.0)
 
 
 def objects() -> list[tuple[str, trimesh.Trimesh, float]]:
-    """Meshes of the scene in world coordinates (metres).
-
-    Returns
-    -------
-    list of (str, trimesh.Trimesh, float)
-        ``table``, ``chair_south``, ``chair_north``, ``chair_west``, ``chair_east`` and ``ground``;
-        gray albedo 0.8 each.
+    """The scene's objects in world coordinates (metres), as `scenes.ObjectList`: ``table``,
+    ``chair_south``, ``chair_north``, ``chair_west``, ``chair_east`` and ``ground``; gray albedo 0.8
+    each.
     """
     return ([("table", table(), 0.8)] + [(n, m, 0.8) for n, m in chairs()]
             + [("ground", primitives.ground(GROUND_SIZE), 0.8)])

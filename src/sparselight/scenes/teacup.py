@@ -88,24 +88,13 @@ def _plate() -> trimesh.Trimesh:
     return primitives.lathe(_PLATE_PROFILE, sections=96)
 
 
-CAMERA = {
-    "eye": [-0.14, -0.33, 0.40],
-    "target": [0.0, -0.022, 0.022],
-    "up": [0.0, 0.0, 1.0],
-    "fov_y": 31.0,
-    "width": 128,
-    "height": 128,
-}
+CAMERA = primitives.look_at_camera(eye=[-0.14, -0.33, 0.40], target=[0.0, -0.022, 0.022], fov_y=31.0)
 
 
 def objects() -> list[tuple[str, trimesh.Trimesh, float]]:
-    """Meshes of the scene in world coordinates (metres).
-
-    Returns
-    -------
-    list of (str, trimesh.Trimesh, float)
-        ``plate``, ``cup`` (body and handle, two closed shells), ``spoon`` (bowl and handle) and
-        ``ground``; gray albedo 0.8 each.
+    """The scene's objects in world coordinates (metres), as `scenes.ObjectList`: ``plate``, ``cup``
+    (body and handle, two closed shells), ``spoon`` (bowl and handle) and ``ground``; gray albedo
+    0.8 each.
     """
     cup = primitives.merge([_cup(), _handle()])
     return [
