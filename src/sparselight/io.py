@@ -1,13 +1,17 @@
-"""Files: images (EXR and Radiance .hdr linear, PNG/JPEG sRGB), JSON documents, atomic writes.
+"""Files: images (EXR, Radiance .hdr, PNG, JPEG, TIFF), JSON documents, atomic writes.
 
-Every image reader returns float32 linear radiance, (H, W) for one channel or (H, W, 3) for RGB,
-and rejects NaN, infinite and negative values with an `InputError` naming the file; `read_json`
-gives the same one-line errors for the JSON files (scene, lighting, camera, points, objects).
+`read_image` is the one image reader: EXR and .hdr are linear, float TIFF too; the integer codes of
+8- and 16-bit PNG, JPEG and TIFF are scaled by their full scale and sRGB-decoded unless told they
+are linear. It returns float32 linear radiance, (H, W) for one channel or (H, W, 3) for RGB, and
+rejects unreadable files and NaN, infinite and negative values with an `InputError` naming the
+file; `read_json` gives the same one-line errors for the JSON files (scene, lighting, camera,
+points, objects).
 """
 
 import hashlib
 import json
 import os
+import struct
 import tempfile
 from pathlib import Path
 
@@ -195,12 +199,214 @@ def read_hdr(path):
     return _validate(img.astype(np.float32), path)
 
 
+# -- photographs: PNG, JPEG, TIFF ------------------------------------------------------------------------
+#
+# Which library decodes what, and why (measured with Pillow 13, imagecodecs 2026.3, tifffile 2026.3):
+# - PNG: imagecodecs' libpng decoder. It returns every colour type at its own bit depth: 16-bit gray,
+#   gray+alpha, RGB and RGBA exactly, palettes expanded to RGB(A), 1/2/4-bit gray scaled to 0–255.
+#   Pillow, and imageio's pillow plugin with it, hand a 16-bit colour or gray+alpha PNG back as its
+#   high bytes only (uint8), which is why neither is used here.
+# - JPEG: Pillow (libjpeg-turbo): gray, YCbCr, CMYK and YCCK, and the EXIF block.
+# - TIFF: tifffile (with imagecodecs for its compressions), which reads 8/16-bit and float samples
+#   exactly, contiguous or planar; the photometric interpretation is applied here.
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_EXIF_ORIENTATION = 0x0112  # tag 274, the same in EXIF and TIFF
+# Orientation values other than 1 (row 0 at the top, column 0 at the left; TIFF 6.0, Sec. 8, tag
+# Orientation; the same tag in EXIF 2.32), by how a viewer turns the stored pixels to show them.
+_ORIENTATIONS = {
+    2: "mirrored left-right",
+    3: "rotated 180°",
+    4: "mirrored top-bottom",
+    5: "mirrored about the main diagonal",
+    6: "rotated 90° clockwise",
+    7: "mirrored about the anti-diagonal",
+    8: "rotated 90° counter-clockwise",
+}
+
+
+def _one_line(exc):
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _check_orientation(path, orientation):
+    """Refuse a photo whose Orientation tag asks a viewer to turn or mirror its pixels.
+
+    The scene's camera (K, image size, pose) fits one pixel grid, and a file does not say whether
+    the camera was calibrated on the stored pixels or on the turned ones (calibration tools differ).
+    A 90° turn swaps width and height, which the size check would catch, but 180° and the mirrors
+    keep the size, so a wrong guess would mirror the recovered light without a word; the user is
+    asked to decide instead.
+    """
+    if isinstance(orientation, int) and orientation in _ORIENTATIONS:
+        raise InputError(
+            f"{path}: its orientation tag ({orientation}) asks to show the pixels {_ORIENTATIONS[orientation]}, "
+            "and the scene's camera fits one pixel grid only: save the pixels in the orientation the camera "
+            "was calibrated in, with orientation 1 (exiftool -n -Orientation=1 keeps the stored pixels)")
+
+
+def _exif_orientation(exif):
+    """The Orientation value of a raw EXIF block (bytes, with or without the "Exif\\0\\0" prefix), or None."""
+    from PIL import Image
+
+    if not exif:
+        return None
+    parsed = Image.Exif()
+    try:
+        parsed.load(exif)
+    except Exception:  # a malformed EXIF block: viewers ignore it and show the stored pixels; so do we
+        return None
+    return parsed.get(_EXIF_ORIENTATION)
+
+
+def _png_exif(data):
+    """The payload of a PNG's eXIf chunk, or None (chunks: length, type, data, CRC; PNG 3rd ed., Sec. 5.3)."""
+    pos = len(_PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos : pos + 8])
+        if kind == b"eXIf":
+            return data[pos + 8 : pos + 8 + length]
+        if kind == b"IEND":
+            break
+        pos += 12 + length
+    return None
+
+
+def _read_png(path):
+    """A PNG's code values, (H, W) or (H, W, 3) uint8 or uint16 (alpha dropped), and their full scale."""
+    import imagecodecs
+
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if not data.startswith(_PNG_SIGNATURE):
+        raise InputError(f"{path}: not a PNG file")
+    _check_orientation(path, _exif_orientation(_png_exif(data)))
+    try:
+        codes = imagecodecs.png_decode(data)
+    except Exception as exc:  # imagecodecs.PngError and others on broken files
+        raise InputError(f"{path}: cannot read PNG: {_one_line(exc)}") from None
+    if codes.ndim == 3 and codes.shape[2] in (2, 4):  # gray+alpha, RGBA: the alpha is not used
+        codes = codes[..., :-1]
+    if codes.ndim == 3 and codes.shape[2] == 1:
+        codes = codes[..., 0]
+    return codes, np.iinfo(codes.dtype).max
+
+
+def _read_jpeg(path):
+    """A JPEG's code values, (H, W) or (H, W, 3) uint8, and their full scale (255); CMYK made RGB.
+
+    Pillow reads every CMYK JPEG with Adobe's polarity (stored values inverted, 0 = full ink), which
+    Photoshop and other print tools write together with an Adobe APP14 segment. A CMYK JPEG without
+    that segment stores plain ink amounts, so Pillow's values are inverted back before the
+    conversion. Note that libjpeg writes the APP14 segment for CMYK whatever the polarity of the
+    values given to it, so a plain-ink CMYK file from a program that does not follow Adobe's
+    convention cannot be told apart, and is read inverted, as by every Adobe-convention reader.
+    CMYK to RGB is Pillow's: R = (1 − C)(1 − K), G = (1 − M)(1 − K), B = (1 − Y)(1 − K) in 8-bit codes,
+    without the file's ICC profile.
+    """
+    from PIL import Image, ImageChops
+
+    try:
+        with Image.open(path) as im:
+            if im.format != "JPEG":
+                raise InputError(f"{path}: not a JPEG file (it holds {im.format or 'an unknown format'})")
+            _check_orientation(path, im.getexif().get(_EXIF_ORIENTATION))
+            if im.mode not in ("L", "RGB", "CMYK"):
+                raise InputError(f"{path}: unsupported JPEG mode {im.mode} (use gray, RGB or CMYK)")
+            if im.mode == "CMYK":
+                cmyk = im if "adobe" in im.info else ImageChops.invert(im)
+                return np.asarray(cmyk.convert("RGB")), 255
+            return np.asarray(im), 255
+    except InputError:
+        raise
+    except Exception as exc:  # PIL.UnidentifiedImageError, OSError (truncated data) and others
+        raise InputError(f"{path}: cannot read JPEG: {_one_line(exc)}") from None
+
+
+def _read_tiff(path):
+    """A TIFF's first image: code values and their full scale, or float samples and None.
+
+    Gray (black or white is zero), RGB and palette images, contiguous or planar; further samples
+    (alpha) are dropped; integer samples of b bits have full scale 2ᵇ − 1, float samples are linear.
+    """
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            if not len(tif.pages):
+                raise InputError(f"{path}: the TIFF holds no image")
+            page = tif.pages[0]  # the first image; later ones (thumbnails, a stack) are not read
+            _check_orientation(path, page.tags.valueof(_EXIF_ORIENTATION))
+            photometric, axes, bits, colormap = page.photometric, page.axes, page.bitspersample, page.colormap
+            kind = getattr(photometric, "name", f"photometric {photometric}")
+            values = page.asarray()
+    except InputError:
+        raise
+    except Exception as exc:  # tifffile.TiffFileError, ValueError for unknown compressions, and others
+        raise InputError(f"{path}: cannot read TIFF: {_one_line(exc)}") from None
+    if axes == "SYX":  # planar configuration 2: one plane per sample
+        values = np.moveaxis(values, 0, -1)
+    elif axes not in ("YX", "YXS"):
+        raise InputError(f"{path}: a TIFF image must be 2-D with samples; got axes {axes} and shape {values.shape}")
+    P = tifffile.PHOTOMETRIC
+    colour = {P.MINISWHITE: 1, P.MINISBLACK: 1, P.RGB: 3, P.PALETTE: 1}.get(photometric)
+    if colour is None or (values.ndim == 2 and colour == 3):
+        raise InputError(f"{path}: {kind} TIFF is not supported (use gray, RGB or palette)")
+    if values.ndim == 3:
+        values = values[..., 0] if colour == 1 else values[..., :3]
+    if values.dtype.kind == "f" and photometric != P.MINISWHITE:
+        return values, None
+    if values.dtype.kind not in "ub":
+        raise InputError(f"{path}: {values.dtype} samples in a {kind} TIFF are not supported "
+                         "(use unsigned 8- or 16-bit integers or floats)")
+    if photometric == P.PALETTE:
+        # Colormap entries are 16-bit (TIFF 6.0, Sec. 5). Pillow writes 8-bit colours as c·256, and some
+        # old writers c itself: both are read as the 8-bit colours they are (as libtiff's tools do).
+        cmap = np.asarray(colormap, dtype=np.uint16)
+        if np.all(cmap % 256 == 0):
+            return (cmap // 256).astype(np.uint8)[:, values].transpose(1, 2, 0), 255
+        if cmap.max() < 256:
+            return cmap.astype(np.uint8)[:, values].transpose(1, 2, 0), 255
+        return cmap[:, values].transpose(1, 2, 0), 65535
+    full = 2 ** int(bits) - 1
+    if photometric == P.MINISWHITE:
+        values = full - values.astype(np.uint32 if bits > 16 else np.uint16)
+    return values, full
+
+
+_PHOTO_READERS = {".png": _read_png, ".jpg": _read_jpeg, ".jpeg": _read_jpeg, ".tif": _read_tiff, ".tiff": _read_tiff}
+
+
 def read_image(path, *, srgb=True):
     """Read an image as linear float32 radiance, (H, W) or (H, W, 3).
 
-    EXR and .hdr are linear; PNG/JPEG are 8-bit (PNG also 16-bit gray) and decoded from sRGB
-    unless ``srgb`` is False; ``.npy`` holds a float array as is. A 16-bit colour or gray+alpha
-    PNG is refused with an `InputError`: Pillow can only read it as 8-bit.
+    Parameters
+    ----------
+    path : path-like
+        By extension: ``.exr`` and ``.hdr`` (Radiance RGBE) are linear; ``.npy`` holds a float array
+        as is; ``.png``, ``.jpg``/``.jpeg``, ``.tif``/``.tiff`` are photographs: 8- and 16-bit PNG
+        (gray, gray+alpha, RGB, RGBA, palette), JPEG (gray, RGB, CMYK), TIFF (gray, RGB, palette;
+        8/16-bit integer or float samples).
+    srgb : bool, default=True
+        Whether integer code values are sRGB-encoded (decoded to linear here, IEC 61966-2-1) or
+        already linear. Float TIFF samples are linear either way, as EXR.
+
+    Returns
+    -------
+    (H, W) or (H, W, 3) float32
+        Linear radiance. Integer codes c of a file of b bits per sample give c / (2ᵇ − 1) before
+        decoding (8-bit: c/255, 16-bit: c/65535); palettes become RGB, CMYK becomes RGB
+        (`_read_jpeg`), and alpha is dropped (the pixels are used as they are, as for masks).
+
+    Raises
+    ------
+    InputError
+        One line naming the file: not found, an unsupported type, broken data, NaN, infinite or
+        negative values, or an orientation tag that turns or mirrors the image (the scene's camera
+        would no longer match: `_check_orientation`).
     """
     path = Path(path)
     if not path.is_file():
@@ -218,30 +424,30 @@ def read_image(path, *, srgb=True):
         if img.ndim not in (2, 3):
             raise InputError(f"{path}: an image must have 2 or 3 dimensions; got shape {img.shape}")
         return _validate(np.asarray(img, dtype=np.float32), path)
-    if ext in (".png", ".jpg", ".jpeg"):
-        from PIL import Image, UnidentifiedImageError
-
-        try:
-            with Image.open(path) as im:
-                mode = im.mode
-                rawmode = im.tile[0][3] if im.tile else mode
-                arr = np.asarray(im)
-        except (OSError, UnidentifiedImageError) as exc:
-            raise InputError(f"{path}: cannot read image: {exc}") from None
-        if mode in ("RGB", "RGBA", "LA") and ";16" in str(rawmode):
-            # Pillow has 16-bit modes for plain gray only: colour or alpha it hands back as the
-            # high bytes (measured, Pillow 13: errors up to 1/255 of the sRGB range). Refuse.
-            raise InputError(f"{path}: 16-bit {str(rawmode).split(';')[0]} PNG, which Pillow can only read as 8-bit; save it as EXR (linear), 8-bit or 16-bit gray PNG")
-        if arr.ndim == 3:
-            arr = arr[..., :3]
-        scale = 65535.0 if arr.dtype == np.uint16 or mode.startswith("I;16") else 255.0
-        v = arr.astype(np.float32) / scale
-        return srgb_to_linear(v) if srgb else v
-    raise InputError(f"{path}: unsupported image type {ext or '(none)'} (use .exr, .hdr, .png, .jpg or .npy)")
+    if ext not in _PHOTO_READERS:
+        raise InputError(f"{path}: unsupported image type {ext or '(none)'} "
+                         "(use .exr, .hdr, .png, .jpg, .tif or .npy)")
+    values, full = _PHOTO_READERS[ext](path)
+    if full is None:
+        return _validate(np.asarray(values, dtype=np.float32), path)
+    v = values.astype(np.float32) / np.float32(full)
+    return _validate(srgb_to_linear(v) if srgb else v, path)
 
 
-def write_image(path, image):
-    """Write linear radiance: ``.exr`` as float, ``.npy`` as is, ``.png`` sRGB-encoded 8-bit (clipped to [0, 1])."""
+def write_image(path, image, *, bits=8, srgb=True):
+    """Write linear radiance: ``.exr`` as float, ``.npy`` as is, ``.png`` as integer codes.
+
+    Parameters
+    ----------
+    path : path-like
+    image : (H, W) or (H, W, 3) array_like
+        Linear radiance.
+    bits : {8, 16}, default=8
+        Bits per sample of a PNG.
+    srgb : bool, default=True
+        Whether a PNG is sRGB-encoded, else linear; its values are clipped to [0, 1] and rounded
+        to the nearest of the 2ᵇ − 1 steps (what `read_image` with the same ``srgb`` reads back).
+    """
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".exr":
@@ -253,8 +459,11 @@ def write_image(path, image):
 
         return atomic_write(path, write)
     if ext == ".png":
-        from PIL import Image
+        import imagecodecs
 
-        v = (linear_to_srgb(image) * 255.0 + 0.5).astype(np.uint8)
-        return atomic_write(path, lambda tmp: Image.fromarray(v).save(tmp, format="PNG"))
+        if bits not in (8, 16):
+            raise ValueError(f"bits must be 8 or 16; got {bits!r}")
+        v = linear_to_srgb(image) if srgb else np.clip(np.asarray(image, dtype=np.float32), 0.0, 1.0)
+        codes = (v * float(2**bits - 1) + 0.5).astype(np.uint8 if bits == 8 else np.uint16)
+        return atomic_write(path, lambda tmp: tmp.write_bytes(imagecodecs.png_encode(codes)))
     raise InputError(f"{path}: unsupported output type {ext or '(none)'} (use .exr, .png or .npy)")

@@ -1,4 +1,4 @@
-"""Real photos for fitting: known albedo, pixel masks, 8-bit clipping, robust fits (paper Sec. 6.3).
+"""Real photos for fitting: known albedo, pixel masks, 8/16-bit clipping, robust fits (paper Sec. 6.3).
 
 A photo breaks the synthetic model in three ways that this module handles:
 
@@ -14,9 +14,13 @@ A photo breaks the synthetic model in three ways that this module handles:
    the shading I/A against the transport of the same scene with albedo 1; both give the same
    lighting (tests/test_photo.py). ρ_p,c is the mean RGB albedo of the scene surfaces seen by
    pixel p's sub-pixel samples (`Transport.albedo`).
-2. **Pixels to ignore.** A user mask (nonzero = ignore) and, for 8-bit photos, clipped pixels:
-   saturated (any channel ≥ 254 in 8-bit code values) and near-black (every channel ≤ 2) pixels
-   carry no linear information. They are left out of the fit (`Transport.subset`).
+2. **Pixels to ignore.** A user mask (nonzero = ignore) and, for photos from 8- or 16-bit files,
+   clipped pixels: saturated (any channel ≥ 254 in 8-bit code values) and near-black (every
+   channel ≤ 2) pixels carry no linear information. They are left out of the fit
+   (`Transport.subset`). A 16-bit file has the same thresholds as fractions of its full scale,
+   254·257 = 65278 and 2·257 = 514 of 65535 (65535 = 255·257): the margins stand for the sensor's
+   knee below clipping and its noise floor, which do not shrink with the file's bit depth, and a
+   16-bit file of 8-bit content (codes 257 k) loses exactly the pixels its 8-bit twin loses.
 3. **Non-Lambertian pixels.** Glossy highlights on the table top and registration error along
    edges (paper Sec. 6.3.4) are outliers for a least-squares fit. `RobustMethod` wraps any method
    in iteratively reweighted least squares with a robust loss.
@@ -35,11 +39,17 @@ from .methods.base import Interval, Method, Options
 
 __all__ = ["PreparedPhoto", "prepare_photo", "load_mask", "RobustMethod", "SATURATED_CODE", "DARK_CODE"]
 
-#: 8-bit code value from which a channel counts as clipped at white (any channel ≥ 254 of 255).
+#: 8-bit code value from which a channel counts as clipped at white (any channel ≥ 254 of 255);
+#: 16-bit files: 254·257 = 65278 of 65535, the same fraction of full scale.
 SATURATED_CODE = 254
 #: 8-bit code value up to which a pixel counts as black (every channel ≤ 2 of 255): below the
-#: sensor's noise floor and JPEG's quantisation, its linear value says nothing about the light.
+#: sensor's noise floor and JPEG's quantisation, its linear value says nothing about the light;
+#: 16-bit files: 2·257 = 514 of 65535.
 DARK_CODE = 2
+# A value is on the 16-bit grid when it is within this relative distance of its grid point: 8 float32
+# ULPs (the reader's float32 division and sRGB decoding), far below the grid's relative spacing
+# (≥ 1.5e-5 in linear codes, ≥ 3.7e-5 in sRGB codes), so that float renders are not taken as 16-bit.
+_GRID16_RTOL = 8 * 2.0**-23
 #: Reasons a geometry pixel is left out, in the order they are tested (a pixel counts under the first).
 REASONS = ("mask", "saturated", "dark", "albedo")
 
@@ -118,33 +128,46 @@ def load_mask(mask, shape=None):
     return m != 0
 
 
-# -- 8-bit clipping ---------------------------------------------------------------------------------------
+# -- 8/16-bit clipping ------------------------------------------------------------------------------------
 
 
-def _eight_bit_codes(values, eight_bit):
-    """8-bit code values (n, C) int of linear values, or None when the photo is not (taken as) 8-bit.
+def _grid_codes(v, encoding, full):
+    """Code values (n, C) int64 of linear values ``v`` in a file of full scale ``full``, and whether
+    every value lies on that file's grid (as `read_image` returns it)."""
+    if encoding == "srgb":
+        codes = np.rint(linear_to_srgb(v).astype(np.float64) * full).astype(np.int64)
+        back = srgb_to_linear(codes / float(full)).astype(np.float64)
+    else:
+        codes = np.rint(np.clip(v, 0.0, 1.0) * full).astype(np.int64)
+        back = codes / float(full)
+    if full == 255:  # the 8-bit tolerances as they always were
+        tol = 1e-6 + 1e-5 * np.abs(v) if encoding == "srgb" else 1e-6
+    else:
+        tol = _GRID16_RTOL * np.abs(v)
+    return codes, bool(np.all(np.abs(back - v) <= tol))
 
-    ``eight_bit``: None detects it (values exactly on the sRGB-decoded 8-bit grid, as `read_image`
-    returns for an 8-bit PNG/JPEG; then the linear grid k/255, as ``read_image(srgb=False)`` gives);
-    True or "srgb": sRGB-encoded; "linear": linear codes k/255; False: not 8-bit.
+
+def _clip_codes(values, eight_bit):
+    """Code values (n, C) int of linear values and their full scale (255 or 65535), or None.
+
+    ``eight_bit``: None detects the file (values on the sRGB-decoded 8-bit grid, as `read_image`
+    returns for an 8-bit PNG/JPEG/TIFF; then the linear 8-bit grid k/255, as ``read_image(srgb=False)``
+    gives; then the same two 16-bit grids, k/65535), None when on none; True or "srgb": sRGB-encoded,
+    "linear": linear codes, of the 16-bit file when the values lie on its grid and not on the 8-bit
+    one, else 8-bit (rounded); False: no codes.
     """
     if eight_bit is False:
         return None
-    v = np.asarray(values, dtype=np.float64)
-    if eight_bit in (True, "srgb", None):
-        codes = np.rint(linear_to_srgb(v).astype(np.float64) * 255.0).astype(np.int64)
-        if eight_bit is not None:
-            return codes
-        back = srgb_to_linear(codes / 255.0).astype(np.float64)
-        if np.all(np.abs(back - v) <= 1e-6 + 1e-5 * np.abs(v)):
-            return codes
-    if eight_bit in ("linear", None):
-        codes = np.rint(np.clip(v, 0.0, 1.0) * 255.0).astype(np.int64)
-        if eight_bit is not None or np.all(np.abs(codes / 255.0 - v) <= 1e-6):
-            return codes
-    if eight_bit not in (None, "linear"):
+    if eight_bit not in (None, True, "srgb", "linear"):
         raise InputError(f"eight_bit must be None, True, False, 'srgb' or 'linear'; got {eight_bit!r}")
-    return None
+    v = np.asarray(values, dtype=np.float64)
+    encodings = ("srgb", "linear") if eight_bit is None else ("linear",) if eight_bit == "linear" else ("srgb",)
+    for full in (255, 65535):
+        for encoding in encodings:
+            codes, on_grid = _grid_codes(v, encoding, full)
+            if on_grid:
+                return codes, full
+    return None if eight_bit is None else (_grid_codes(v, encodings[0], 255)[0], 255)
 
 
 # -- preparing a photo ----------------------------------------------------------------------------------
@@ -162,8 +185,8 @@ class PreparedPhoto:
         Their linear values, C = 1 or 3, with the known albedo divided out.
     excluded : dict
         Geometry pixels left out, by reason, each pixel under the first that applies:
-        ``mask`` (the user mask), ``saturated`` (an 8-bit channel ≥ 254), ``dark`` (every channel
-        ≤ 2), ``albedo`` (the albedo image or the scene albedo is 0 there).
+        ``mask`` (the user mask), ``saturated`` (an 8-bit channel ≥ 254, 16-bit ≥ 65278), ``dark``
+        (every channel ≤ 2, 16-bit ≤ 514), ``albedo`` (the albedo image or the scene albedo is 0 there).
     transport : Transport
         ``full.subset(rows)``, or ``full`` itself when no pixel is excluded (so that what is
         cached with it, TᵀT and the `sparse` method's Gram data, serves the fit): fit any method
@@ -211,7 +234,7 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
         The registered scene's transport at the photo's resolution (an unweighted one).
     image : (H, W) or (H, W, 3) array_like, or path-like
         The photo as linear radiance (what `read_image` returns; a path is read with it). A uint8
-        array is taken as sRGB-encoded 8-bit code values, a uint16 one as 16-bit (no clipping test).
+        array is taken as sRGB-encoded 8-bit code values, a uint16 one as sRGB-encoded 16-bit.
     mask : (H, W) array_like or path-like, optional
         Pixels to ignore, nonzero = ignore (`load_mask`: PNG or ``.npy``).
     albedo_image : (H, W) or (H, W, 3) array_like or path-like, optional
@@ -220,9 +243,10 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
         b = I · ρ_transport / A (module docstring); a gray map applies to every channel, and a
         colour map is averaged to gray for a one-channel photo.
     eight_bit : {None, True, False, "srgb", "linear"}, default=None
-        Whether the photo came from an 8-bit file, for excluding clipped pixels: None detects it
-        from the values (exactly on the 8-bit grid); True/"srgb": sRGB-encoded 8-bit; "linear":
-        linear 8-bit (k/255); False: no automatic exclusion.
+        Whether the photo came from an 8- or 16-bit file, for excluding clipped pixels: None
+        detects it from the values (exactly on the 8-bit grid, else on the 16-bit one); True/"srgb":
+        sRGB-encoded codes; "linear": linear codes (k/255, or k/65535 when the values are exactly
+        on that grid); False: no automatic exclusion.
 
     Returns
     -------
@@ -239,9 +263,9 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
     if img.dtype == np.uint8:  # code values, sRGB-encoded as in an 8-bit PNG/JPEG
         img = srgb_to_linear(img / 255.0)
         eight_bit = True if eight_bit is None else eight_bit
-    elif img.dtype == np.uint16:
+    elif img.dtype == np.uint16:  # code values of a 16-bit file, sRGB-encoded
         img = srgb_to_linear(img / 65535.0)
-        eight_bit = False if eight_bit is None else eight_bit
+        eight_bit = True if eight_bit is None else eight_bit
     elif img.dtype.kind not in "f":
         raise InputError(f"photo must be linear float radiance or uint8/uint16 code values; got dtype {img.dtype}")
     values = transport.from_image(img, name="photo")
@@ -257,10 +281,12 @@ def prepare_photo(transport, image, *, mask=None, albedo_image=None, eight_bit=N
 
     if mask is not None:
         mark(load_mask(mask, shape).reshape(-1)[transport.pixel_index], "mask")
-    codes = _eight_bit_codes(values, eight_bit)
-    if codes is not None:
-        mark(np.any(codes >= SATURATED_CODE, axis=1), "saturated")
-        mark(np.all(codes <= DARK_CODE, axis=1), "dark")
+    clip = _clip_codes(values, eight_bit)
+    if clip is not None:
+        codes, full = clip
+        per_8bit_code = full // 255  # 1, or 257 for a 16-bit file: thresholds as fractions of full scale
+        mark(np.any(codes >= SATURATED_CODE * per_8bit_code, axis=1), "saturated")
+        mark(np.all(codes <= DARK_CODE * per_8bit_code, axis=1), "dark")
 
     b = values.copy()
     if albedo_image is not None:
