@@ -483,6 +483,17 @@ def test_16_bit_photo_excludes_pixels_at_the_scaled_thresholds(box_transport, tm
     assert prepare_photo(T, read_image(tmp_path / "p16.png") * np.float32(1.001)).n_excluded == 0
 
 
+def test_a_16_bit_mask_counts_every_nonzero_code(tmp_path, rng):
+    from sparselight.photo import load_mask
+
+    mask = rng.random((6, 8)) < 0.3
+    codes = np.zeros((6, 8, 4), np.uint16)
+    codes[..., 1] = np.where(mask, 1, 0)  # code 1 of 65535: nonzero, though its high byte is 0
+    codes[..., 3] = 65535 * (~mask)  # alpha is not used
+    _png16(tmp_path / "m16.png", codes)
+    assert np.array_equal(load_mask(tmp_path / "m16.png", (6, 8)), mask)
+
+
 def test_recover_accepts_a_16_bit_linear_png(tmp_path, capsys, monkeypatch):
     import json
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
+__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "read_image_codes", "PHOTO_EXTENSIONS", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
 
 # OpenEXR DWA compression leaves tiny negative values in dark texels of some probes
 # (shared/probes/README.md: interior.exr). Values above −1e-3 × the image maximum are taken as
@@ -378,6 +378,33 @@ def _read_tiff(path):
 
 
 _PHOTO_READERS = {".png": _read_png, ".jpg": _read_jpeg, ".jpeg": _read_jpeg, ".tif": _read_tiff, ".tiff": _read_tiff}
+#: File extensions of the photographs that `read_image_codes` reads.
+PHOTO_EXTENSIONS = tuple(_PHOTO_READERS)
+
+
+def read_image_codes(path):
+    """The stored values of a PNG, JPEG or TIFF photograph, as `read_image` reads them before scaling.
+
+    Returns
+    -------
+    values : (H, W) or (H, W, 3) ndarray
+        Integer code values (uint8 or uint16, also bool for a 1-bit TIFF), palettes expanded to
+        RGB, CMYK made RGB, alpha dropped; or the float samples of a float TIFF.
+    full_scale : int or None
+        The code of full scale, 2ᵇ − 1 for b bits per sample (255, 65535); None for float samples.
+
+    Raises
+    ------
+    InputError
+        As `read_image`; also for a file that is not one of `PHOTO_EXTENSIONS`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    ext = path.suffix.lower()
+    if ext not in _PHOTO_READERS:
+        raise InputError(f"{path}: unsupported photo type {ext or '(none)'} (use .png, .jpg or .tif)")
+    return _PHOTO_READERS[ext](path)
 
 
 def read_image(path, *, srgb=True):
@@ -427,7 +454,7 @@ def read_image(path, *, srgb=True):
     if ext not in _PHOTO_READERS:
         raise InputError(f"{path}: unsupported image type {ext or '(none)'} "
                          "(use .exr, .hdr, .png, .jpg, .tif or .npy)")
-    values, full = _PHOTO_READERS[ext](path)
+    values, full = read_image_codes(path)
     if full is None:
         return _validate(np.asarray(values, dtype=np.float32), path)
     v = values.astype(np.float32) / np.float32(full)

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import linear_to_srgb, read_image, srgb_to_linear
+from .io import PHOTO_EXTENSIONS, linear_to_srgb, read_image, read_image_codes, srgb_to_linear
 from .lighting import Lighting
 from .methods.base import Interval, Method, Options
 
@@ -84,8 +84,9 @@ def load_mask(mask, shape=None):
     Parameters
     ----------
     mask : path-like or array_like
-        A PNG/JPEG image (any channel of R, G, B nonzero = ignore; alpha is not used), a ``.npy``
-        array, or an array: (H, W), (H, W, 1) or (H, W, 3), nonzero = ignore.
+        A PNG/JPEG/TIFF image (any channel of R, G, B nonzero = ignore, palettes by their colours;
+        alpha is not used; read by `read_image_codes`), a ``.npy`` array, or an array: (H, W),
+        (H, W, 1) or (H, W, 3), nonzero = ignore.
     shape : (H, W), optional
         The photo's size, which the mask must match.
     """
@@ -101,18 +102,10 @@ def load_mask(mask, shape=None):
                 mask = np.load(path, allow_pickle=False)
             except (OSError, ValueError) as exc:
                 raise InputError(f"{path}: cannot read .npy: {exc}") from None
-        elif ext in (".png", ".jpg", ".jpeg"):
-            from PIL import Image, UnidentifiedImageError
-
-            try:
-                with Image.open(path) as im:
-                    if im.mode in ("P", "PA", "1", "LA", "RGBA", "CMYK", "YCbCr"):
-                        im = im.convert("RGB")
-                    mask = np.asarray(im)
-            except (OSError, UnidentifiedImageError) as exc:
-                raise InputError(f"{path}: cannot read mask image: {exc}") from None
+        elif ext in PHOTO_EXTENSIONS:
+            mask = read_image_codes(path)[0]
         else:
-            raise InputError(f"{path}: unsupported mask type {ext or '(none)'} (use .png or .npy)")
+            raise InputError(f"{path}: unsupported mask type {ext or '(none)'} (use .png, .tif or .npy)")
     m = np.asarray(mask)
     if m.ndim == 3 and m.shape[2] in (1, 3, 4):
         m = m[..., :3]
