@@ -364,7 +364,8 @@ def _read_tiff(path):
                          "(use unsigned 8- or 16-bit integers or floats)")
     if photometric == P.PALETTE:
         # Colormap entries are 16-bit (TIFF 6.0, Sec. 5). Pillow writes 8-bit colours as c·256, and some
-        # old writers c itself: both are read as the 8-bit colours they are (as libtiff's tools do).
+        # old writers c itself (libtiff's tools take a map of entries < 256 as 8-bit): both are read as
+        # the 8-bit colours they are.
         cmap = np.asarray(colormap, dtype=np.uint16)
         if np.all(cmap % 256 == 0):
             return (cmap // 256).astype(np.uint8)[:, values].transpose(1, 2, 0), 255
