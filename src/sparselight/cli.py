@@ -143,6 +143,8 @@ def _parser():
     p.add_argument("--out", type=Path, required=True, help="CAMERA.json to write")
     p.add_argument("--intrinsics", action="store_true", help="also refine the focal length and principal point")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="the photo's size, if not the camera's (intrinsics are scaled)")
+    p.add_argument("--click-sigma", type=float, default=1.0, metavar="PX",
+                   help="σ of the clicks' error in pixels (default 1): points off by over 3.72 σ are rejected as outliers")
     return parser
 
 
@@ -437,11 +439,13 @@ def cmd_register(ctx):
     scene = ctx.scene(a.scene)
     points3d, pixels = load_points(a.points)
     cam = scene.camera
-    reg = register_camera(points3d, pixels, cam.K, cam.width, cam.height, refine_intrinsics=a.intrinsics)
+    reg = register_camera(points3d, pixels, cam.K, cam.width, cam.height, refine_intrinsics=a.intrinsics,
+                          click_sigma_px=a.click_sigma, source=a.points)
     doc = camera_to_json(reg)
     atomic_write(a.out, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
     ctx.say(f"{scene.name}: {reg.summary()} -> {a.out}")
-    ctx.summary.update(out=str(a.out), reprojection_rms_px=reg.reprojection_rms_px, outliers=[int(i) for i in reg.outliers])
+    ctx.summary.update(out=str(a.out), reprojection_rms_px=reg.reprojection_rms_px, outliers=[int(i) for i in reg.outliers],
+                       inlier_threshold_px=reg.inlier_threshold_px)
 
 
 COMMANDS = {
