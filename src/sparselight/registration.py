@@ -62,8 +62,8 @@ _INLIER_QUANTILE = 0.999
 # The camera is refused when
 # - it rejects points and fewer than _MIN_CONSENSUS of them agree (the minimal set plus two: each
 #   rejection must be outvoted by points beyond those that fix the camera), or not more than half;
-# - the RMS of its inliers' residuals exceeds _MAX_RMS_FACTOR·σ (honest clicks give σ·sqrt(2 − 2p/n)
-#   with p parameters; Σ‖r‖²/σ² above 4n is a χ² tail of about 1e-3 for every n ≥ 4).
+# - the RMS of its inliers' residuals exceeds _MAX_RMS_FACTOR·σ (honest clicks give about σ·sqrt(2 − p/n)
+#   with p parameters, as E Σ‖r‖² = (2n − p)σ²; Σ‖r‖²/σ² above 4n is a χ²(2n − p) tail below 1e-3 for n ≥ 4).
 _MIN_CONSENSUS = {False: MIN_POINTS + 2, True: MIN_POINTS_INTRINSICS + 2}
 _MAX_RMS_FACTOR = 2.0
 # Minimal sets: every one when there are at most this many, else this many drawn at random. With the
