@@ -198,10 +198,10 @@ def test_points_file_and_camera_file_round_trip(chair, tmp_path):
     "content, message",
     [
         ("{not json", "not valid JSON"),
-        ('{"points": []}', "expected an object"),
-        ('{"pairs": {}}', "'pairs' must be a list"),
-        ('{"pairs": [[[0, 0, 0], [1, 2]], [[0, 0], [1, 2]]]}', "pair 1 must be"),
-        ('{"pairs": [[[0, 0, 0], [1, "a"]]]}', "pair 0 must be"),
+        ('{"points": []}', "unknown key 'points'; allowed keys: pairs"),
+        ('{"pairs": {}}', "pairs: expected a list"),
+        ('{"pairs": [[[0, 0, 0], [1, 2]], [[0, 0], [1, 2]]]}', r"pairs\[1\]\[0\]: expected at least 3 items"),
+        ('{"pairs": [[[0, 0, 0], [1, "a"]]]}', r"pairs\[0\]\[1\]\[1\]: expected a number"),
         ('{"pairs": [], "K": 1}', "unknown key 'K'"),
     ],
 )

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .schema import MAX_IMAGE_SIDE, intrinsics_problem, load, look_at_problem, rotation_problem, validate
 
 __all__ = ["Camera"]
 
@@ -52,13 +53,12 @@ class Camera:
         object.__setattr__(self, "t", _as_array(self.t, (3,), "t"))
         for name in ("width", "height"):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 1 <= v <= 8192:
-                raise InputError(f"camera {name} must be an integer in [1, 8192]; got {v!r}")
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 1 <= v <= MAX_IMAGE_SIDE:
+                raise InputError(f"camera {name} must be an integer in [1, {MAX_IMAGE_SIDE}]; got {v!r}")
             object.__setattr__(self, name, int(v))
-        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
-            raise InputError("camera R must be a rotation matrix (orthonormal, det +1)")
-        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-            raise InputError(f"camera focal lengths must be positive; got fx={self.K[0, 0]}, fy={self.K[1, 1]}")
+        for name, problem in (("R", rotation_problem(self.R)), ("K", intrinsics_problem(self.K))):
+            if problem:
+                raise InputError(f"camera {name}: {problem}")
 
     @classmethod
     def look_at(cls, eye, target, up=(0.0, 0.0, 1.0), fov_y=40.0, width=128, height=128):
@@ -69,13 +69,11 @@ class Camera:
         fov_y = float(fov_y)
         if not 0.0 < fov_y < 180.0:
             raise InputError(f"camera fov_y must be in (0, 180) degrees; got {fov_y}")
-        forward = target - eye
-        if np.linalg.norm(forward) < 1e-12:
-            raise InputError("camera eye and target coincide")
-        forward /= np.linalg.norm(forward)
+        problem = look_at_problem(eye, target, up)
+        if problem:
+            raise InputError(f"camera: {problem[1]}")
+        forward = (target - eye) / np.linalg.norm(target - eye)
         right = np.cross(forward, up)
-        if np.linalg.norm(right) < 1e-9:
-            raise InputError("camera up is parallel to the viewing direction")
         right /= np.linalg.norm(right)
         down = np.cross(forward, right)
         R = np.stack([right, down, forward])
@@ -84,31 +82,24 @@ class Camera:
         return cls(K=K, R=R, t=-R @ eye, width=width, height=height)
 
     @classmethod
-    def from_dict(cls, d):
-        """Camera from a scene file's ``camera`` entry: look-at keys or ``K``/``R``/``t`` (DESIGN.md §5)."""
-        if not isinstance(d, dict):
-            raise InputError(f"camera must be an object; got {type(d).__name__}")
-        size = {"width", "height"}
-        look_keys = {"eye", "target", "up", "fov_y"} | size
-        matrix_keys = {"K", "R", "t", "reprojection_rms_px"} | size
-        keys = set(d)
-        if "K" in keys:
-            unknown = keys - matrix_keys
-            if unknown:
-                raise InputError(f"camera: unknown key {sorted(unknown)[0]!r} (expected {sorted(matrix_keys)})")
-            missing = ({"K", "R", "t"} | size) - keys
-            if missing:
-                raise InputError(f"camera: missing key {sorted(missing)[0]!r}")
-            return cls(K=d["K"], R=d["R"], t=d["t"], width=d["width"], height=d["height"])
-        unknown = keys - look_keys
-        if unknown:
-            raise InputError(f"camera: unknown key {sorted(unknown)[0]!r} (expected {sorted(look_keys)} or K, R, t)")
-        missing = {"eye", "target"} - keys
-        if missing:
-            raise InputError(f"camera: missing key {sorted(missing)[0]!r}")
-        return cls.look_at(
-            d["eye"], d["target"], d.get("up", (0, 0, 1)), d.get("fov_y", 40.0), d.get("width", 128), d.get("height", 128)
-        )
+    def from_dict(cls, d, source="camera"):
+        """Camera from a scene file's ``camera`` entry or a camera file: look-at keys or ``K``/``R``/``t``.
+
+        Validated by `sparselight.schema` (DESIGN.md §5); errors name ``source`` and the key.
+        """
+        return cls.from_spec(validate("camera", d, source))
+
+    @classmethod
+    def load(cls, path):
+        """Camera from a camera file (``sparselight register --out``, or either form of a scene camera)."""
+        return cls.from_spec(load("camera", path))
+
+    @classmethod
+    def from_spec(cls, spec):
+        """Camera from a validated `schema.LookAtCamera` or `schema.MatrixCamera`."""
+        if hasattr(spec, "K"):
+            return cls(K=spec.K, R=spec.R, t=spec.t, width=spec.width, height=spec.height)
+        return cls.look_at(spec.eye, spec.target, spec.up, spec.fov_y, spec.width, spec.height)
 
     def to_dict(self):
         """The camera in the ``K``/``R``/``t`` form of a scene file."""

@@ -33,6 +33,7 @@ _EPILOG = {
     "cache": "examples:\n  sparselight cache info\n  sparselight cache clear",
     "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out",
     "register": "example:\n  sparselight register chair1 points.json --out camera.json",
+    "schema": "example:\n  sparselight schema scene > scene.schema.json",
     "insert": (
         "example:\n  sparselight recover teacup teacup.exr --out light.json\n"
         "  sparselight insert teacup teacup.exr --lighting light.json --objects ball.json --out teacup_ball.exr\n"
@@ -143,6 +144,9 @@ def _parser():
     p.add_argument("--out", type=Path, required=True, help="CAMERA.json to write")
     p.add_argument("--intrinsics", action="store_true", help="also refine the focal length and principal point")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="the photo's size, if not the camera's (intrinsics are scaled)")
+
+    p = add("schema", "print the JSON Schema of an input file (for editors and validators; copies in docs/schemas)")
+    p.add_argument("kind", choices=["scene", "objects", "lighting", "camera", "points"])
     return parser
 
 
@@ -289,13 +293,8 @@ def _strongest_source(lighting):
 
 def _camera_file(path):
     from .camera import Camera
-    from .io import read_json
 
-    doc = read_json(path, "camera file")
-    try:
-        return Camera.from_dict(doc)
-    except InputError as exc:
-        raise InputError(f"{path}: {exc}") from None
+    return Camera.load(path)
 
 
 def cmd_render(ctx):
@@ -444,6 +443,12 @@ def cmd_register(ctx):
     ctx.summary.update(out=str(a.out), reprojection_rms_px=reg.reprojection_rms_px, outliers=[int(i) for i in reg.outliers])
 
 
+def cmd_schema(ctx):
+    from .schema import json_schema
+
+    print(json.dumps(json_schema(ctx.args.kind), indent=2, ensure_ascii=False))
+
+
 COMMANDS = {
     "demo": cmd_demo,
     "recover": cmd_recover,
@@ -455,6 +460,7 @@ COMMANDS = {
     "cache": cmd_cache,
     "experiment": cmd_experiment,
     "register": cmd_register,
+    "schema": cmd_schema,
 }
 
 

@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import atomic_write, read_json
+from .io import atomic_write
+from .schema import LIGHTING_FORMAT, load, validate
 from .sphere import direction_to_equirect, equirect_directions, equirect_solid_angle, real_sh, sh_count
 
 __all__ = ["Lighting", "FORMAT"]
 
-FORMAT = "sparselight.lighting/1"
+FORMAT = LIGHTING_FORMAT
 _SAME_DIRECTION = 1e-9  # 1 − cos of the angle under which a source counts as sitting on a grid direction
 
 
@@ -182,20 +183,16 @@ class Lighting:
 
     @classmethod
     def from_dict(cls, doc, source="lighting"):
-        """Parse the lighting-file format (DESIGN.md §5); errors name ``source``."""
-        try:
-            if doc.get("format") != FORMAT:
-                raise ValueError(f"format must be {FORMAT!r}; got {doc.get('format')!r}")
-            channels = int(doc["channels"])
-            coeffs = np.asarray(doc["sh"]["coefficients"], dtype=np.float64).reshape(channels, -1)
-            if coeffs.shape[1] != sh_count(int(doc["sh"]["order"])) and coeffs.size:
-                raise ValueError("sh order and number of coefficients disagree")
-            srcs = doc["sources"]
-            dirs = np.asarray([s["direction"] for s in srcs], dtype=np.float64).reshape(-1, 3)
-            irr = np.asarray([s["irradiance"] for s in srcs], dtype=np.float64).reshape(len(srcs), channels)
-            return cls(coeffs, dirs, irr, str(doc.get("method", "given")), dict(doc.get("params", {})), dict(doc.get("timings", {})))
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{source}: not a valid lighting file: {exc}") from None
+        """Parse the lighting-file format (DESIGN.md §5, `sparselight.schema.LightingFile`); errors name ``source``."""
+        return cls._from_spec(validate("lighting", doc, source))
+
+    @classmethod
+    def _from_spec(cls, spec):
+        channels = spec.channels
+        coeffs = np.asarray(spec.sh.coefficients, dtype=np.float64).reshape(channels, -1)
+        dirs = np.asarray([s.direction for s in spec.sources], dtype=np.float64).reshape(-1, 3)
+        irr = np.asarray([s.irradiance for s in spec.sources], dtype=np.float64).reshape(len(spec.sources), channels)
+        return cls(coeffs, dirs, irr, spec.method, dict(spec.params), dict(spec.timings))
 
     def save(self, path):
         """Write the lighting file atomically."""
@@ -204,8 +201,5 @@ class Lighting:
 
     @classmethod
     def load(cls, path):
-        path = Path(path)
-        doc = read_json(path, "lighting file")
-        if not isinstance(doc, dict):
-            raise InputError(f"{path}: a lighting file must hold a JSON object")
-        return cls.from_dict(doc, str(path))
+        """Read and validate a lighting file; errors name the file and the key."""
+        return cls._from_spec(load("lighting", path))

@@ -18,9 +18,7 @@ Files:
   "reprojection_rms_px": e}``, which `Camera.from_dict` (and so a scene file's ``camera``) accepts.
 """
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -28,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from .camera import Camera
 from .errors import InputError
-from .io import read_json
+from .schema import load
 
 __all__ = ["Registration", "register_camera", "load_points", "camera_to_json"]
 
@@ -614,28 +612,9 @@ def load_points(path):
     InputError
         Naming the file (and the pair) when it is missing, not JSON, or malformed.
     """
-    path = Path(path)
-    doc = read_json(path, "points file")
-    if not isinstance(doc, dict) or "pairs" not in doc:
-        raise InputError(f'{path}: expected an object {{"pairs": [[[x, y, z], [u, v]], ...]}}')
-    unknown = set(doc) - {"pairs"}
-    if unknown:
-        raise InputError(f"{path}: unknown key {sorted(unknown)[0]!r} (expected 'pairs')")
-    pairs = doc["pairs"]
-    if not isinstance(pairs, list):
-        raise InputError(f"{path}: 'pairs' must be a list of [[x, y, z], [u, v]]; got {type(pairs).__name__}")
-    X, x = [], []
-    for i, pair in enumerate(pairs):
-        ok = isinstance(pair, list) and len(pair) == 2 and isinstance(pair[0], list) and isinstance(pair[1], list)
-        ok = ok and len(pair[0]) == 3 and len(pair[1]) == 2
-        ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair[0] + pair[1])
-        if not ok:
-            raise InputError(f"{path}: pair {i} must be [[x, y, z], [u, v]] with numbers; got {json.dumps(pair)[:80]}")
-        if not all(np.isfinite(v) for v in pair[0] + pair[1]):
-            raise InputError(f"{path}: pair {i} has a non-finite value")
-        X.append(pair[0])
-        x.append(pair[1])
-    return np.array(X, dtype=np.float64).reshape(-1, 3), np.array(x, dtype=np.float64).reshape(-1, 2)
+    pairs = load("points", path).pairs  # validated by sparselight.schema.PointsFile
+    X = np.array([p[0] for p in pairs], dtype=np.float64).reshape(-1, 3)
+    return X, np.array([p[1] for p in pairs], dtype=np.float64).reshape(-1, 2)
 
 
 def camera_to_json(registration):

@@ -24,11 +24,11 @@ import trimesh
 from .camera import Camera
 from .errors import InputError
 from .io import read_json
+from .schema import MAX_IMAGE_SIDE, load, validate
 
 __all__ = ["SceneObject", "Scene", "load_scene", "load_objects", "builtin_scene", "builtin_scene_names"]
 
-_OBJECT_KEYS = {"mesh", "builtin", "albedo", "translate", "rotate_deg", "scale", "size", "name"}
-_SCENE_KEYS = {"camera", "objects", "name"}
+_DEFAULT_ALBEDO = 0.8  # a scene-file object without "albedo" (DESIGN.md §5)
 
 
 def _albedo(value, where):
@@ -184,37 +184,21 @@ def builtin_scene(name, width=None, height=None):
     if name not in BUILTIN_SCENES:
         raise InputError(f"unknown builtin scene {name!r}; choose one of {', '.join(sorted(BUILTIN_SCENES))}")
     spec = BUILTIN_SCENES[name]
-    objects = [SceneObject(n, m, _albedo(a, f"builtin {name}")) for n, m, a in spec.objects()]
-    scene = Scene(objects, Camera.from_dict(spec.camera), name)
-    if width or height:
-        scene = scene.resized(width or scene.camera.width, height or scene.camera.height)
-    return scene
+    objects = [SceneObject(n, m, a) for n, m, a in spec.objects()]
+    return _resized(Scene(objects, Camera.from_dict(spec.camera, f"builtin {name}"), name), width, height)
 
 
-def _numbers(entry, key, shapes, where, what):
-    """entry[key] as a finite float array of one of ``shapes``, else an InputError saying ``what``."""
-    try:
-        a = np.asarray(entry[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a.shape not in shapes or not np.all(np.isfinite(a)):
-        raise InputError(f"{where}: {key!r} must be {what}; got {entry[key]!r}")
-    return a
-
-
-def _transform(mesh, entry, where):
+def _transform(mesh, entry):
+    """The mesh scaled, rotated (x, y, z about the world axes) and translated as a validated entry says."""
     mesh = mesh.copy()
-    if "scale" in entry:
-        s = _numbers(entry, "scale", [(), (3,)], where, "a positive number or 3 positive numbers")
-        if np.any(s <= 0):
-            raise InputError(f"{where}: 'scale' must be a positive number or 3 positive numbers; got {entry['scale']!r}")
+    if entry.scale is not None:
+        s = np.asarray(entry.scale, dtype=np.float64)
         mesh.apply_transform(np.diag(np.append(np.broadcast_to(s, (3,)), 1.0)))
-    if "rotate_deg" in entry:
-        r = _numbers(entry, "rotate_deg", [(3,)], where, "3 numbers (x, y, z)")
-        for axis, angle in zip(np.eye(3), np.radians(r)):
+    if entry.rotate_deg is not None:
+        for axis, angle in zip(np.eye(3), np.radians(np.asarray(entry.rotate_deg, dtype=np.float64))):
             mesh.apply_transform(trimesh.transformations.rotation_matrix(angle, axis))
-    if "translate" in entry:
-        mesh.apply_translation(_numbers(entry, "translate", [(3,)], where, "3 numbers"))
+    if entry.translate is not None:
+        mesh.apply_translation(np.asarray(entry.translate, dtype=np.float64))
     return mesh
 
 
@@ -232,64 +216,35 @@ def _load_mesh(path, where):
 
 
 def _objects_from_entry(entry, index, base, source):
+    """SceneObjects of one validated `schema.SceneObjectEntry` (a builtin scene gives several)."""
     where = f"{source}: objects[{index}]"
-    if not isinstance(entry, dict):
-        raise InputError(f"{where} must be an object; got {type(entry).__name__}")
-    unknown = set(entry) - _OBJECT_KEYS
-    if unknown:
-        raise InputError(f"{where}: unknown key {sorted(unknown)[0]!r} (allowed: {', '.join(sorted(_OBJECT_KEYS))})")
-    if ("mesh" in entry) == ("builtin" in entry):
-        raise InputError(f"{where}: give exactly one of 'mesh' or 'builtin'")
-    albedo = _albedo(entry.get("albedo", 0.8), where)
-    if "mesh" in entry:
-        if not isinstance(entry["mesh"], str):
-            raise InputError(f"{where}: 'mesh' must be a path string; got {entry['mesh']!r}")
-        mesh = _load_mesh(base / entry["mesh"], where)
-        name = entry.get("name", Path(entry["mesh"]).stem)
-        return [SceneObject(str(name), _transform(mesh, entry, where), albedo)]
+    albedo = _albedo(_DEFAULT_ALBEDO if entry.albedo is None else entry.albedo, where)
+    if entry.mesh is not None:
+        mesh = _load_mesh(base / entry.mesh, where)
+        name = Path(entry.mesh).stem if entry.name is None else entry.name
+        return [SceneObject(name, _transform(mesh, entry), albedo)]
     from .scenes import BUILTIN_OBJECTS, BUILTIN_SCENES
 
-    kind = entry["builtin"]
+    kind = entry.builtin
     if kind in BUILTIN_OBJECTS:
-        kwargs = {}
-        if "size" in entry:
-            size = entry["size"]
-            if not isinstance(size, (int, float)) or isinstance(size, bool) or not size > 0:
-                raise InputError(f"{where}: 'size' must be a positive number; got {size!r}")
-            kwargs["size"] = float(size)
-        mesh = BUILTIN_OBJECTS[kind](**kwargs)
-        return [SceneObject(str(entry.get("name", kind)), _transform(mesh, entry, where), albedo)]
-    if kind in BUILTIN_SCENES:
-        if "size" in entry:
-            raise InputError(f"{where}: 'size' applies to builtin objects, not to the scene {kind!r}")
-        given = "albedo" in entry
-        return [
-            SceneObject(n, _transform(m, entry, where), albedo if given else _albedo(a, where))
-            for n, m, a in BUILTIN_SCENES[kind].objects()
-        ]
-    choices = ", ".join(sorted(BUILTIN_OBJECTS) + sorted(BUILTIN_SCENES))
-    raise InputError(f"{where}: unknown builtin {kind!r}; choose one of {choices}")
+        mesh = BUILTIN_OBJECTS[kind](**({} if entry.size is None else {"size": entry.size}))
+        return [SceneObject(kind if entry.name is None else entry.name, _transform(mesh, entry), albedo)]
+    return [
+        SceneObject(n, _transform(m, entry), _albedo(a, where) if entry.albedo is None else albedo)
+        for n, m, a in BUILTIN_SCENES[kind].objects()
+    ]
 
 
 def scene_from_dict(doc, base=Path("."), source="scene"):
-    """A Scene from a parsed scene file; ``base`` resolves relative mesh paths, ``source`` names it in errors."""
-    if not isinstance(doc, dict):
-        raise InputError(f"{source}: a scene file must hold a JSON object")
-    unknown = set(doc) - _SCENE_KEYS
-    if unknown:
-        raise InputError(f"{source}: unknown key {sorted(unknown)[0]!r} (allowed: {', '.join(sorted(_SCENE_KEYS))})")
-    if "camera" not in doc or "objects" not in doc:
-        raise InputError(f"{source}: a scene file needs 'camera' and 'objects'")
-    if not isinstance(doc["objects"], list) or not doc["objects"]:
-        raise InputError(f"{source}: 'objects' must be a non-empty list")
-    try:
-        camera = Camera.from_dict(doc["camera"])
-    except InputError as exc:
-        raise InputError(f"{source}: {exc}") from None
+    """A Scene from a parsed scene file (`sparselight.schema.SceneFile`).
+
+    ``base`` resolves relative mesh paths, ``source`` names the file in errors.
+    """
+    spec = validate("scene", doc, source)
     objects = []
-    for i, entry in enumerate(doc["objects"]):
+    for i, entry in enumerate(spec.objects):
         objects.extend(_objects_from_entry(entry, i, base, source))
-    return Scene(objects, camera, str(doc.get("name", Path(source).stem)))
+    return Scene(objects, Camera.from_spec(spec.camera), Path(source).stem if spec.name is None else spec.name)
 
 
 def load_objects(path):
@@ -299,13 +254,23 @@ def load_objects(path):
     the virtual objects of `sparselight.insertion.insert_objects`.
     """
     path = Path(path)
-    doc = read_json(path, "objects file")
-    if not isinstance(doc, dict) or set(doc) != {"objects"} or not isinstance(doc["objects"], list) or not doc["objects"]:
-        raise InputError(f"{path}: an objects file must hold {{\"objects\": [...]}}, a non-empty list of scene-file objects")
+    spec = load("objects", path)
     objects = []
-    for i, entry in enumerate(doc["objects"]):
+    for i, entry in enumerate(spec.objects):
         objects.extend(_objects_from_entry(entry, i, path.parent, str(path)))
     return objects
+
+
+def _resized(scene, width, height):
+    """The scene at width × height pixels (None keeps the camera's), or an InputError naming the size."""
+    if width is None and height is None:
+        return scene
+    width = scene.camera.width if width is None else width
+    height = scene.camera.height if height is None else height
+    for v in (width, height):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 1 <= v <= MAX_IMAGE_SIDE:
+            raise InputError(f"image size {width}x{height}: width and height must be integers in [1, {MAX_IMAGE_SIDE}]")
+    return scene.resized(int(width), int(height))
 
 
 def load_scene(spec, width=None, height=None):
@@ -325,7 +290,4 @@ def load_scene(spec, width=None, height=None):
     path = Path(spec)
     if not path.is_file() and path.suffix.lower() != ".json":
         raise InputError(f"{spec}: neither a scene file nor a builtin scene ({', '.join(sorted(BUILTIN_SCENES))})")
-    scene = scene_from_dict(read_json(path, "scene file"), path.parent, str(path))
-    if width or height:
-        scene = scene.resized(width or scene.camera.width, height or scene.camera.height)
-    return scene
+    return _resized(scene_from_dict(read_json(path, "scene file"), path.parent, str(path)), width, height)
