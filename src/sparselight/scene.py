@@ -220,7 +220,7 @@ def _objects_from_entry(entry, index, base, source):
     where = f"{source}: objects[{index}]"
     albedo = _albedo(_DEFAULT_ALBEDO if entry.albedo is None else entry.albedo, where)
     if entry.mesh is not None:
-        mesh = _load_mesh(base / entry.mesh, where)
+        mesh = _load_mesh(base / entry.mesh, f"{where}.mesh")
         name = Path(entry.mesh).stem if entry.name is None else entry.name
         return [SceneObject(name, _transform(mesh, entry), albedo)]
     from .scenes import BUILTIN_OBJECTS, BUILTIN_SCENES

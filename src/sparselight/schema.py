@@ -262,7 +262,8 @@ class SceneObjectEntry(_Strict):
     """
 
     mesh: Annotated[str, Field(min_length=1, description="mesh file (OBJ, PLY, STL, ...), relative to this file")] = None
-    builtin: Annotated[str, Field(description="a builtin object or a whole builtin scene",
+    builtin: Annotated[str, Field(description="a builtin object or a whole builtin scene (a name that is both "
+                                              "means the object)",
                                   json_schema_extra=_builtin_enum)] = None
     name: str = None
     albedo: _Albedo = None
@@ -369,8 +370,8 @@ class LightingFile(_Strict):
         if len(rows) != self.channels:
             raise _Problem(f"expected {self.channels} lists (one per channel); got {len(rows)}", "sh", "coefficients")
         for c, row in enumerate(rows):
-            if len(row) != n and any(rows):
-                raise _Problem(f"expected (L+1)² = {n} coefficients for order {self.sh.order}; got {len(row)}",
+            if len(row) != n:
+                raise _Problem(f"expected (L+1)² = {n} coefficients for sh.order {self.sh.order}; got {len(row)}",
                                "sh", "coefficients", c)
         for k, source in enumerate(self.sources):
             if len(source.irradiance) != self.channels:
@@ -441,7 +442,7 @@ def _describe(error):
         return (), f"expected {_TYPE_WORDS[kind]}; got {_shown(error['input'])}"
     if kind in _BOUNDS:
         bound = next(iter(ctx.values()))
-        return (), f"expected a number {_BOUNDS[kind]} {bound:g}; got {_shown(error['input'])}"
+        return (), f"expected a value {_BOUNDS[kind]} {bound:g}; got {_shown(error['input'])}"
     if kind == "too_short":
         n = ctx["min_length"]
         what = "a non-empty list" if n == 1 else f"at least {n} items"
