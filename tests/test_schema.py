@@ -22,7 +22,8 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "schemas"
 LOOK = {"eye": [6, -6, 5], "target": [0, 0, 0.5], "up": [0, 0, 1], "fov_y": 40, "width": 32, "height": 24}
 LIGHT = {"format": "sparselight.lighting/1", "method": "sparse", "channels": 1,
          "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
-         "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]}], "params": {"lam": 0.1}, "timings": {"solve_s": 0.2}}
+         "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]}],
+         "params": {"lam": 0.1}, "timings": {"solve_s": 0.2}}
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,8 @@ def test_schema_command_prints_the_schema(kind):
 
 def test_published_schemas_agree_with_the_loader_on_examples():
     jsonschema = pytest.importorskip("jsonschema")  # the 'test' extra installs it
-    good = {"camera": LOOK, "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.4, 0.6]}, {"builtin": "ground", "size": 5}]}
+    good = {"camera": LOOK,
+            "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.4, 0.6]}, {"builtin": "ground", "size": 5}]}
     bad = [{**good, "camera": {**LOOK, "fov_y": True}}, {**good, "objects": [{"builtin": ["ground"]}]},
            {**good, "objects": [{"mesh": "bench.obj", "albdo": 0.5}]}, {**good, "camera": {**LOOK, "width": 0}}]
     validator = jsonschema.Draft202012Validator(json.loads((DOCS / "scene.json").read_text()))
@@ -73,59 +75,81 @@ def test_published_schemas_agree_with_the_loader_on_examples():
     assert list(light.iter_errors({**LIGHT, "channels": 2}))
 
 
+def _cam(**changes):
+    """A scene file whose look-at camera has ``changes``."""
+    return {"camera": {**LOOK, **changes}, "objects": [{"builtin": "ground"}]}
+
+
+def _obj(**entry):
+    """A scene file with one object entry (a builtin ground unless ``entry`` says otherwise)."""
+    return {"camera": LOOK, "objects": [{"builtin": "ground", **entry}]}
+
+
+def _mat(**changes):
+    """A camera file in K/R/t form with ``changes``."""
+    return {"K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]], "R": np.eye(3).tolist(), "t": [0, 0, 5],
+            "width": 32, "height": 24, **changes}
+
+
+def _src(direction, irradiance):
+    return {**LIGHT, "sources": [{"direction": direction, "irradiance": irradiance}]}
+
+
 @pytest.mark.parametrize(
     "kind, doc, expected",
     [
         # the cases of issue 17 that ended in a traceback or were accepted
-        ("scene", {"camera": {**LOOK, "fov_y": "40"}, "objects": [{"builtin": "ground"}]}, 'camera.fov_y: expected a number; got "40"'),
-        ("scene", {"camera": {**LOOK, "width": None}, "objects": [{"builtin": "ground"}]}, "camera.width: expected an integer; got null"),
-        ("scene", {"camera": {**LOOK, "height": [24]}, "objects": [{"builtin": "ground"}]}, "camera.height: expected an integer; got [24]"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground"}, {"builtin": ["teacup"]}]}, "objects[1].builtin: expected a string"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": {"a": 1}}]}, "objects[0].builtin: expected a string"),
-        ("scene", {"camera": {**LOOK, "fov_y": True}, "objects": [{"builtin": "ground"}]}, "camera.fov_y: expected a number; got true"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "albedo": True}]}, "objects[0].albedo: expected a number or 3 numbers in [0, 1]; got true"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "size": 1e308}]}, "objects[0].size: expected a value <= 1e+06; got 1e+308"),
+        ("scene", _cam(fov_y="40"), 'camera.fov_y: expected a number; got "40"'),
+        ("scene", _cam(width=None), "camera.width: expected an integer; got null"),
+        ("scene", _cam(height=[24]), "camera.height: expected an integer; got [24]"),
+        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground"}, {"builtin": ["teacup"]}]},
+         "objects[1].builtin: expected a string"),
+        ("scene", _obj(builtin={"a": 1}), "objects[0].builtin: expected a string"),
+        ("scene", _cam(fov_y=True), "camera.fov_y: expected a number; got true"),
+        ("scene", _obj(albedo=True), "objects[0].albedo: expected a number or 3 numbers in [0, 1]; got true"),
+        ("scene", _obj(size=1e308), "objects[0].size: expected a value <= 1e+06; got 1e+308"),
         # unknown keys, with the nearest valid name
-        ("scene", {"camera": {**LOOK, "fovy": 40}, "objects": [{"builtin": "ground"}]}, "camera: unknown key 'fovy'; did you mean 'fov_y'?"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "albdo": 0.5}]}, "objects[0]: unknown key 'albdo'; did you mean 'albedo'?"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "grund"}]}, "objects[0].builtin: unknown builtin 'grund'; did you mean 'ground'?"),
-        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiant": [1.0]}]}, "sources[0]: unknown key 'irradiant'; did you mean 'irradiance'?"),
+        ("scene", _cam(fovy=40), "camera: unknown key 'fovy'; did you mean 'fov_y'?"),
+        ("scene", _obj(albdo=0.5), "objects[0]: unknown key 'albdo'; did you mean 'albedo'?"),
+        ("scene", _obj(builtin="grund"), "objects[0].builtin: unknown builtin 'grund'; did you mean 'ground'?"),
+        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiant": [1.0]}]},
+         "sources[0]: unknown key 'irradiant'; did you mean 'irradiance'?"),
         ("points", {"pair": []}, "unknown key 'pair'; did you mean 'pairs'?"),
         # ranges, shapes and relations
-        ("scene", {"camera": {**LOOK, "fov_y": 180}, "objects": [{"builtin": "ground"}]}, "camera.fov_y: expected a value < 180; got 180"),
-        ("scene", {"camera": {**LOOK, "width": 8193}, "objects": [{"builtin": "ground"}]}, "camera.width: expected a value <= 8192; got 8193"),
-        ("scene", {"camera": {**LOOK, "width": 32.0}, "objects": [{"builtin": "ground"}]}, "camera.width: expected an integer; got 32.0"),
-        ("scene", {"camera": {**LOOK, "up": [-12, 12, -9]}, "objects": [{"builtin": "ground"}]}, "camera.up: up is parallel"),
-        ("scene", {"camera": {**LOOK, "target": [6, -6, 5]}, "objects": [{"builtin": "ground"}]}, "camera.target: eye and target coincide"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "albedo": [0.5, 1.5, 0.5]}]}, "objects[0].albedo[1]: expected a value <= 1; got 1.5"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "scale": [1, 0, 1]}]}, "objects[0].scale[1]: expected a value > 0; got 0"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "sphere", "size": 2}]}, "objects[0].size: 'size' applies to ground only"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "mesh": "bench.obj"}]}, "objects[0]: give exactly one of 'mesh' or 'builtin'"),
+        ("scene", _cam(fov_y=180), "camera.fov_y: expected a value < 180; got 180"),
+        ("scene", _cam(width=8193), "camera.width: expected a value <= 8192; got 8193"),
+        ("scene", _cam(width=32.0), "camera.width: expected an integer; got 32.0"),
+        ("scene", _cam(up=[-12, 12, -9]), "camera.up: up is parallel"),
+        ("scene", _cam(target=[6, -6, 5]), "camera.target: eye and target coincide"),
+        ("scene", _obj(albedo=[0.5, 1.5, 0.5]), "objects[0].albedo[1]: expected a value <= 1; got 1.5"),
+        ("scene", _obj(scale=[1, 0, 1]), "objects[0].scale[1]: expected a value >= 1e-06; got 0"),
+        ("scene", _obj(builtin="sphere", size=2), "objects[0].size: 'size' applies to ground only"),
+        ("scene", _obj(mesh="bench.obj"), "objects[0]: give exactly one of 'mesh' or 'builtin'"),
         ("scene", {"camera": LOOK, "objects": [{"mesh": ""}]}, "objects[0].mesh: expected a non-empty string"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "translate": [0, 0, float("nan")]}]}, "objects[0].translate[2]: expected a finite number; got NaN"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground", "rotate_deg": [0, 0, 720]}]}, "objects[0].rotate_deg[2]: expected a value <= 360"),
+        ("scene", _obj(translate=[0, 0, float("nan")]), "objects[0].translate[2]: expected a finite number; got NaN"),
+        ("scene", _obj(rotate_deg=[0, 0, 720]), "objects[0].rotate_deg[2]: expected a value <= 360"),
         ("scene", {"camera": LOOK}, "missing key 'objects'"),
         ("scene", [LOOK], "expected an object; got"),
-        ("camera", {"K": [[50, 0, 16], [0, -50, 12], [0, 0, 1]], "R": np.eye(3).tolist(), "t": [0, 0, 5], "width": 32, "height": 24},
+        ("camera", _mat(K=[[50, 0, 16], [0, -50, 12], [0, 0, 1]]),
          "K: expected positive focal lengths; got fx=50, fy=-50"),
-        ("camera", {"K": [[50, 1, 16], [0, 50, 12], [0, 0, 1]], "R": np.eye(3).tolist(), "t": [0, 0, 5], "width": 32, "height": 24},
-         "K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]"),
-        ("camera", {"K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]], "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1.001]], "t": [0, 0, 5], "width": 32, "height": 24},
+        ("camera", _mat(K=[[50, 1, 16], [0, 50, 12], [0, 0, 1]]), "K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]"),
+        ("camera", _mat(R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.001]]),
          "R: expected a rotation matrix (orthonormal within 1e-06, det +1)"),
-        ("camera", {"K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]], "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "t": [0, 0, 5], "width": 32, "height": 24},
-         "R: expected a rotation matrix"),
-        ("camera", {"K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]], "R": np.eye(3).tolist(), "t": [0, 0, 5], "width": 32}, "missing key 'height'"),
+        ("camera", _mat(R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]), "R: expected a rotation matrix"),
+        ("camera", {k: v for k, v in _mat().items() if k != "height"}, "missing key 'height'"),
         ("camera", 5, "expected an object: {eye, target, up, fov_y, width, height} or {K, R, t, width, height}; got 5"),
         ("lighting", {**LIGHT, "format": "sparselight.lighting/2"}, "format: expected 'sparselight.lighting/1'"),
         ("lighting", {**LIGHT, "channels": 2}, "channels: expected 1 or 3; got 2"),
         ("lighting", {**LIGHT, "channels": True}, "channels: expected an integer; got true"),
-        ("lighting", {**LIGHT, "sh": {"order": 2, "coefficients": [[0.5, 0.1, 0.2, -0.1]]}}, "sh.coefficients[0]: expected (L+1)² = 9 coefficients for sh.order 2; got 4"),
+        ("lighting", {**LIGHT, "sh": {"order": 2, "coefficients": [[0.5, 0.1, 0.2, -0.1]]}},
+         "sh.coefficients[0]: expected (L+1)² = 9 coefficients for sh.order 2; got 4"),
         ("lighting", {**LIGHT, "channels": 3}, "sh.coefficients: expected 3 lists (one per channel); got 1"),
-        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 0.9], "irradiance": [1.0]}]}, "sources[0].direction: expected a unit vector"),
-        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiance": [-1.0]}]}, "sources[0].irradiance[0]: expected a value >= 0; got -1.0"),
-        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiance": [1.0, 1.0, 1.0]}]}, "sources[0].irradiance: expected 1 values (channels); got 3"),
+        ("lighting", _src([0, 0, 0.9], [1.0]), "sources[0].direction: expected a unit vector"),
+        ("lighting", _src([0, 0, 1], [-1.0]), "sources[0].irradiance[0]: expected a value >= 0; got -1.0"),
+        ("lighting", _src([0, 0, 1], [1.0, 1.0, 1.0]), "sources[0].irradiance: expected 1 values (channels); got 3"),
         ("lighting", {**LIGHT, "timings": {"solve_s": -1}}, "timings.solve_s: expected a value >= 0"),
-        ("points", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1, True]]]}, "pairs[1][1][1]: expected a number; got true"),
+        ("points", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1, True]]]},
+         "pairs[1][1][1]: expected a number; got true"),
         ("points", {"pairs": [[[0, 0, 0], [1, 2], [3, 4]]]}, "pairs[0]: expected at most 2 items; got 3"),
         ("objects", {"objects": []}, "objects: expected a non-empty list; got 0"),
     ],
@@ -168,11 +192,13 @@ def test_image_size_override_is_checked_not_dropped():
 
 def test_loaders_name_their_file(folder):
     cases = [
-        (load_scene, "scene.json", {"camera": LOOK, "objects": [{"mesh": "bench.obj", "scale": "x"}]}, "objects[0].scale"),
+        (load_scene, "scene.json", {"camera": LOOK, "objects": [{"mesh": "bench.obj", "scale": "x"}]},
+         "objects[0].scale"),
         (load_objects, "objects.json", {"objects": [{"mesh": "bench.obj"}], "camera": LOOK}, "unknown key 'camera'"),
         (Lighting.load, "light.json", {**LIGHT, "sh": None}, "sh: expected an object; got null"),
         (Camera.load, "camera.json", {**LOOK, "eye": [1, 2]}, "eye: expected at least 3 items; got 2"),
-        (load_points, "points.json", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1]]]}, "pairs[1][1]: expected at least 2"),
+        (load_points, "points.json", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1]]]},
+         "pairs[1][1]: expected at least 2"),
     ]
     for loader, name, doc, expected in cases:
         path = _write(folder, name, doc)
@@ -196,8 +222,8 @@ def test_builtin_scenes_load_identically_through_a_scene_file(name, tmp_path):
 def test_a_scene_file_loads_as_the_scene_built_in_code(folder):
     """Every key of a scene file against the same scene assembled from trimesh and Camera calls."""
     doc = {"name": "mixed", "camera": {**LOOK, "fov_y": 35},
-           "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.5, 0.9], "translate": [1, 2, 0.25], "rotate_deg": [10, 20, 30],
-                        "scale": [1, 2, 0.5], "name": "b"},
+           "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.5, 0.9], "translate": [1, 2, 0.25],
+                        "rotate_deg": [10, 20, 30], "scale": [1, 2, 0.5], "name": "b"},
                        {"builtin": "ground", "size": 7.5, "albedo": 0.3},
                        {"builtin": "teacup", "scale": 3}]}
     loaded = load_scene(_write(folder, "mixed.json", doc))

@@ -22,7 +22,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Union
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import (
@@ -41,7 +41,7 @@ from pydantic import (
 from .errors import InputError
 from .io import read_json
 
-__all__ = ["MODELS", "validate", "load", "json_schema", "LIGHTING_FORMAT", "MAX_IMAGE_SIDE", "ROTATION_TOL"]
+__all__ = ["LIGHTING_FORMAT", "MAX_IMAGE_SIDE", "MODELS", "ROTATION_TOL", "json_schema", "load", "validate"]
 
 LIGHTING_FORMAT = "sparselight.lighting/1"
 
@@ -57,8 +57,10 @@ MAX_IMAGE_SIDE = 8192
 COORD_MAX = 1e6
 #: Largest |t| entry: t = −R·eye, so |t| ≤ √3 · COORD_MAX for any look-at camera within COORD_MAX.
 TRANSLATION_MAX = 2e6
-#: Largest ``size`` and ``scale`` (factor or length in scene units), for the reason of COORD_MAX.
-LENGTH_MAX = 1e6
+#: Range of ``size`` and ``scale`` (a length in scene units or a factor): a millionth to a million
+#: converts meshes in mm, m or km either way; far outside, float32 geometry collapses to zero-area
+#: triangles (which the transport would silently miss) or overflows (COORD_MAX).
+LENGTH_MIN, LENGTH_MAX = 1e-6, 1e6
 #: Largest |rotate_deg| angle: one full turn either way; more is a unit or typing mistake.
 ANGLE_MAX = 360.0
 #: Largest |K| entry, pixels: f = 1e12 px sees 5e-7° across 8192 px; rays divide by fx and fy.
@@ -116,7 +118,7 @@ def _vector(item, n, description):
 _Coord = _number("world coordinate, scene units", ge=-COORD_MAX, le=COORD_MAX)
 _Point = _vector(_Coord, 3, "a point (x, y, z), scene units")
 _Side = Annotated[int, Field(ge=1, le=MAX_IMAGE_SIDE, description=f"pixels, an integer in [1, {MAX_IMAGE_SIDE}]")]
-_Length = _number("positive, scene units", gt=0, le=LENGTH_MAX)
+_Length = _number(f"scene units or a factor, in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]", ge=LENGTH_MIN, le=LENGTH_MAX)
 _Unit = _number("unit-vector component", ge=-2, le=2)
 
 
@@ -134,8 +136,8 @@ def _tagged(*members, error):
             return "<K, R, t>" if "K" in value else "<look-at>"
         return None
 
-    tagged = tuple(Annotated[m, Tag(t)] for m, t in members)
-    return Annotated[Union[tagged], Discriminator(pick, custom_error_type="wrong_type", custom_error_message=error)]
+    first, second = (Annotated[m, Tag(t)] for m, t in members)
+    return Annotated[first | second, Discriminator(pick, custom_error_type="wrong_type", custom_error_message=error)]
 
 
 _TAGS = {"<number>", "<list>", "<K, R, t>", "<look-at>"}
@@ -147,7 +149,7 @@ _Albedo = _tagged(
 )
 _Scale = _tagged(
     (_Length, "<number>"), (_vector(_Length, 3, "per-axis factors"), "<list>"),
-    error=f"expected a positive number or 3 positive numbers (at most {LENGTH_MAX:g})",
+    error=f"expected a number or 3 numbers in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]",
 )
 
 
@@ -254,6 +256,11 @@ def _builtin_enum(schema):
     schema["enum"] = _builtin_names()
 
 
+_MeshPath = Annotated[str, Field(min_length=1, description="mesh file (OBJ, PLY, STL, ...), relative to this file")]
+_Builtin = Annotated[str, Field(description="a builtin object or a whole builtin scene (a name that is both means "
+                                            "the object)", json_schema_extra=_builtin_enum)]
+
+
 class SceneObjectEntry(_Strict):
     """One entry of ``objects``: a mesh file or a builtin, its albedo and placement.
 
@@ -261,10 +268,8 @@ class SceneObjectEntry(_Strict):
     then ``translate``. ``size`` applies only to the builtin objects that take it (``ground``).
     """
 
-    mesh: Annotated[str, Field(min_length=1, description="mesh file (OBJ, PLY, STL, ...), relative to this file")] = None
-    builtin: Annotated[str, Field(description="a builtin object or a whole builtin scene (a name that is both "
-                                              "means the object)",
-                                  json_schema_extra=_builtin_enum)] = None
+    mesh: _MeshPath = None
+    builtin: _Builtin = None
     name: str = None
     albedo: _Albedo = None
     translate: _Point = None
@@ -385,8 +390,9 @@ def _as_tuple(value):
     return tuple(value) if isinstance(value, list) else value
 
 
+_Pixel = _vector(_number("pixels", ge=-COORD_MAX, le=COORD_MAX), 2, "pixel (u, v) = (column, row), centres at +½")
 _Pair = Annotated[
-    tuple[_Point, _vector(_number("pixels", ge=-COORD_MAX, le=COORD_MAX), 2, "pixel (u, v) = (column, row), centres at +½")],
+    tuple[_Point, _Pixel],
     BeforeValidator(_as_tuple),
     Field(description="[[x, y, z], [u, v]]: a world point and the pixel where it appears"),
 ]
@@ -398,7 +404,8 @@ class PointsFile(_Strict):
     pairs: list[_Pair]
 
 
-MODELS = {"scene": SceneFile, "objects": ObjectsFile, "lighting": LightingFile, "camera": CameraFile, "points": PointsFile}
+MODELS = {"scene": SceneFile, "objects": ObjectsFile, "lighting": LightingFile, "camera": CameraFile,
+          "points": PointsFile}
 
 
 # -- errors --------------------------------------------------------------------------------------------
