@@ -9,7 +9,8 @@ A scene file is JSON (DESIGN.md §5); mesh paths are relative to the file::
 
 Per object, optional ``translate`` (3,), ``rotate_deg`` (x, y, z, applied in that order about the
 world axes, before the translation) and ``scale`` (a number or (3,)). ``builtin`` names a procedural
-object (``ground``) or a whole builtin scene, whose objects are all added.
+object (``ground``) or a whole builtin scene, whose objects are all added. The format is declared
+once, in `sparselight.schema` (``sparselight schema scene``); the loaders here build from its models.
 """
 
 import hashlib
