@@ -11,6 +11,7 @@ with real orthonormal SH Y_j (`sparselight.sphere`) in radiance units and source
 
 import json
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,25 @@ __all__ = ["Lighting", "FORMAT"]
 
 FORMAT = LIGHTING_FORMAT
 _SAME_DIRECTION = 1e-9  # 1 − cos of the angle under which a source counts as sitting on a grid direction
+# The dense hemisphere on which the SH part is integrated and checked (DESIGN.md §9): the upper half
+# of a 512 × 256 equirectangular map, texels of 0.7°, far finer than order-2 (or order-10) detail.
+_DENSE_WIDTH = 512
+# Sources within this angle of the dominant direction count as the light it points at (DESIGN.md §9).
+_DOMINANT_CONE_DEG = 5.0
+
+
+@lru_cache(maxsize=4)
+def _dense_hemisphere(order):
+    """Texel centres (M, 3), solid angles (M,) and SH values (M, (order+1)²) of the upper half of the dense map."""
+    height = _DENSE_WIDTH // 2
+    dirs = equirect_directions(_DENSE_WIDTH, height).reshape(-1, 3)
+    solid_angle = np.repeat(equirect_solid_angle(_DENSE_WIDTH, height), _DENSE_WIDTH)
+    upper = dirs[:, 2] > 0
+    dirs, solid_angle = dirs[upper], solid_angle[upper]
+    Y = real_sh(order, dirs)
+    for a in (dirs, solid_angle, Y):
+        a.setflags(write=False)
+    return dirs, solid_angle, Y
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,6 +175,58 @@ class Lighting:
         return {"direction": [x, y, z], "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
                 "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
                 "irradiance": [float(v) for v in self.irradiance[k]], "share": float(power[k] / power.sum())}
+
+    def min_radiance(self):
+        """The least radiance (C,) of the SH part on the upper hemisphere (dense map, DESIGN.md §9).
+
+        Sources are deltas of irradiance ≥ 0 and cannot lower it; a negative value means the
+        lighting is not physical there (an SH fit that rings below zero). 0 without an SH part.
+        """
+        if not self.sh.shape[1]:
+            return np.zeros(self.channels)
+        _, _, Y = _dense_hemisphere(self.sh_order)
+        return (Y @ self.sh.T).min(axis=0)
+
+    def dominant_direction(self):
+        """Where the light comes from: the irradiance-weighted mean direction of the whole lighting.
+
+        d = ∫_{H⁺} L(ω) ω dω / ‖·‖ over the total gray radiance L (mean of the channels): the SH part
+        integrated on the dense hemisphere, each source adding E_k ω_k (DESIGN.md §9). For a single
+        directional light it is that light's direction, whatever the geometry it was recovered on.
+
+        Returns
+        -------
+        dict or None
+            ``direction`` (3,), ``elevation_deg``, ``azimuth_deg`` (from +x toward +y), ``share``:
+            the fraction of the horizontal irradiance ∫ L(ω) cos θ dω (θ from the zenith) carried
+            by the sources within 5° of d, and ``source``: the strongest of those sources
+            (direction, irradiance), or None when no source lies that close. None when the
+            lighting's mean direction vanishes (no light, or light symmetric about the horizon).
+        """
+        moment = np.zeros(3)
+        flux = 0.0
+        if self.sh.shape[1]:
+            dirs, solid_angle, Y = _dense_hemisphere(self.sh_order)
+            L = (Y @ self.sh.T).mean(axis=1) * solid_angle  # gray radiance × dω per texel
+            moment += L @ dirs
+            flux += float(L @ dirs[:, 2])
+        up = self.directions[:, 2] > 0
+        E = self.irradiance.mean(axis=1) * up
+        moment += E @ self.directions
+        flux += float(E @ np.where(up, self.directions[:, 2], 0.0))
+        norm = float(np.linalg.norm(moment))
+        if not norm > 0:
+            return None
+        d = moment / norm
+        near = up & (self.directions @ d >= np.cos(np.radians(_DOMINANT_CONE_DEG)))
+        share = float(E[near] @ self.directions[near, 2]) / flux if flux > 0 else 0.0
+        source = None
+        if np.any(near):
+            k = int(np.flatnonzero(near)[np.argmax(E[near])])
+            source = {"direction": [float(v) for v in self.directions[k]],
+                      "irradiance": [float(v) for v in self.irradiance[k]]}
+        return {"direction": [float(v) for v in d], "elevation_deg": float(np.degrees(np.arcsin(np.clip(d[2], -1.0, 1.0)))),
+                "azimuth_deg": float(np.degrees(np.arctan2(d[1], d[0])) % 360.0), "share": share, "source": source}
 
     def to_envmap(self, width=256):
         """The lighting as an equirectangular map (W × W/2, row 0 at the zenith; DESIGN.md §1).
