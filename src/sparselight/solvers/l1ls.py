@@ -3,8 +3,8 @@
 This is a numpy/scipy reimplementation of ``l1_ls_nonneg`` (Kim, Koh, Lustig, Boyd & Gorinevsky,
 2007), the solver Mei, Ling & Jacobs (TIP 2011, Sec. 5) use for their Eq. (11). The algorithm,
 its defaults and its stopping rule follow ``paper/l1_ls_notes.md`` ("the notes"; comments cite
-its step numbers). Two deliberate changes, neither of which changes the iterates beyond the
-Newton system's solve tolerance:
+its step numbers). Deliberate changes, none of which changes the iterates beyond the Newton
+system's solve tolerance and round-off:
 
 - The Jacobi preconditioner uses the true diagonal of 2AᵀA (the original assumes unit-norm
   columns, diag = 2, wrong for a PCA-reduced A).
@@ -17,6 +17,10 @@ Newton system's solve tolerance:
   by a few CG steps (`_NewtonSystem`), which halves the cost again (measured, one core: l1_ls
   0.9 s with PCG, 0.14–0.18 s with a float64 factor, 0.11 s mixed precision; same Newton steps and
   result). ``newton_solver="pcg"`` runs the original truncated-Newton path.
+- The line search evaluates the change of the barrier function directly, not as a difference of
+  two of its values (which cancels below its round-off in the last Newton steps of a tight
+  solve), and a solve whose gap stops decreasing at its round-off floor ends "stalled" with that
+  floor instead of running on to ``max_newton`` (see `l1ls_nonneg`, Notes).
 """
 
 from __future__ import annotations
@@ -53,6 +57,13 @@ _DIRECT_MAX = 4000
 _REFINE_RTOL = 1e-12
 _REFINE_MAX_ITER = 10
 _REFINE_SWITCH_ITER = 5
+# The Woodbury form's Newton directions are corrected by their residual in the n × n system
+# (`_NewtonSystem.solve`) at most this often per Newton step; each correction costs about as much
+# as one Newton step's matrix-vector products, and one is usually enough.
+_CORRECT_MAX = 3
+# A solve whose relative duality gap has not halved in this many Newton steps (normally it halves
+# every one or two, as t doubles) and is below its round-off floor (`_gap_floor`) ends "stalled".
+_STALL_STEPS = 10
 _NEWTON_SOLVERS = ("auto", "cholesky", "pcg")
 
 
@@ -65,10 +76,14 @@ class L1LSResult:
     x : (n,) float64 ndarray
         The iterate at exit. Strictly positive (an interior point) unless the problem was
         recognised as having the optimum x = 0 (λ ≥ λ_max), in which case it is exactly zero.
-    status : {"solved", "failed", "max_iter"}
-        "solved": the relative duality gap fell below ``tol``. "failed": the backtracking line
-        search found no acceptable step in 100 tries. "max_iter": ``max_newton`` Newton steps were
-        taken without reaching ``tol``. Only "solved" certifies the gap.
+    status : {"solved", "stalled", "failed", "max_iter"}
+        "solved": the relative duality gap fell below ``tol``. "stalled": it did not, but stopped
+        decreasing (no halving in 10 Newton steps, or no step the line search could accept) at
+        or below ``gap_floor``, the round-off floor of the problem: ``tol`` was tighter than
+        float64 arithmetic can certify here, and ``x`` is as good as it gets. "failed": the
+        backtracking line search found no acceptable step in 100 tries, above that floor.
+        "max_iter": ``max_newton`` Newton steps were taken without reaching ``tol``. Only
+        "solved" certifies the gap ``tol``; every status certifies the final ``gap``.
     n_newton : int
         Number of Newton steps taken.
     n_pcg : int
@@ -82,13 +97,22 @@ class L1LSResult:
         ``"pcg_iter"`` and ``"pcg_flag"`` (0 converged, 1 hit ``max_pcg``, 4 breakdown; -1 if no
         step followed or the step was solved by Cholesky); with ``newton_solver="cholesky"`` also
         ``"refine_iter"`` (CG iterations on the float32 factor, −1 where the float64 factor was
-        used instead).
+        used instead) and ``"n_correct"`` (corrections of the direction by its residual,
+        `_NewtonSystem`).
     newton_solver : {"cholesky", "pcg"}
         How the Newton systems were solved.
     n_refine : int
         "cholesky": total CG iterations that refined the float32 factor's solutions.
     n_float64 : int
         "cholesky": Newton steps whose system was factorised in float64 instead (the fallback).
+    n_correct : int
+        "cholesky": total corrections of Newton directions by their residual in the n × n system.
+    gap_floor : float
+        Unless "solved": the estimated round-off floor of the relative duality gap at ``x``,
+        eps Σx max_i 2(|A|ᵀ(|A|x + |y|))_i / |dual| (see `l1ls_nonneg`, Notes); ``nan`` if
+        "solved" (not computed).
+    message : str
+        One line saying how the solve ended and, unless "solved", why ``tol`` was not reached.
     """
 
     x: np.ndarray
@@ -100,6 +124,9 @@ class L1LSResult:
     newton_solver: str = "pcg"
     n_refine: int = 0
     n_float64: int = 0
+    n_correct: int = 0
+    gap_floor: float = math.nan
+    message: str = ""
 
     @property
     def solved(self) -> bool:
@@ -209,7 +236,7 @@ def _pcg(hess_mv, b, x0, precondition, rtol, max_iter):
 
 
 class _NewtonSystem:
-    """Exact solves of the Newton system (2AᵀA + diag(d1)) Δx = rhs, d1 > 0 (n,), for a fixed A (m, n).
+    """Solves of the Newton system (2AᵀA + diag(d1)) Δx = rhs, d1 > 0 (n,), for a fixed A (m, n).
 
     For m < n by the Woodbury identity: with u = rhs / d1 and B = A D^-½ (D = diag(d1)),
     Δx = u − 2 D⁻¹Aᵀ w with (I + 2 B Bᵀ) w = A u, an m × m system. Otherwise the n × n
@@ -227,47 +254,102 @@ class _NewtonSystem:
     non-positive pivot) or CG needs more steps than the float32 factor saves (a sun's source
     does this on some images at the default tolerance); from then on, since the barrier path
     only grows more ill-conditioned, the systems are factorised in float64.
+
+    The Woodbury form cancels: where x_i is large, u_i = rhs_i t x_i² and 2 D⁻¹Aᵀw are both far
+    larger than their difference Δx_i (by ~10⁹ at the end of a solve to a relative gap of
+    1e-8), so an accurate w still gives a Δx whose own residual can be far from small (measured:
+    Δx 2e-3 off, and Newton steps that stop converging, where the n × n system, Jacobi-scaled,
+    has condition number 2e3). `solve` therefore checks the residual of Δx in the n × n system
+    and corrects Δx by solves of that residual with the same factor (iterative refinement)
+    until it meets the relative tolerance the caller gives, l1_ls's own PCG tolerance.
     """
 
     def __init__(self, A, gram):
         self.A = A
-        m, n = A.shape
-        self.woodbury = m < n
-        self.float64 = False  # set once the float32 factor stops paying (`_refined`)
-        if self.woodbury:
+        self.gram = gram
+        self.float64 = False  # set once the float32 factor stops paying (`_Factor`)
+        if A.shape[0] < A.shape[1]:
+            self.woodbury = True
             self.A32 = A.astype(np.float32)
             self.A32_sq = self.A32 * self.A32
             self.buf = np.empty_like(self.A32)
         else:
-            self.gram = gram
-            self.gram32 = gram.astype(np.float32)
-            self.diag_gram = np.diag(gram).copy()
+            self._use_hessian()
 
-    def solve(self, d1, rhs):
-        """(Δx (n,), CG iterations; −1 when the system was factorised in float64)."""
-        if not self.woodbury:
-            def op(v):
-                return 2.0 * (self.gram @ v) + d1 * v
+    def _use_hessian(self):
+        """Solve by the n × n Hessian from now on (its own mixed-precision state, from float32)."""
+        if self.gram is None:
+            self.gram = self.A.T @ self.A
+        self.woodbury = False
+        self.float64 = False
+        self.gram32 = self.gram.astype(np.float32)
+        self.diag_gram = np.diag(self.gram).copy()
 
-            def scaled32():
-                s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
-                s32 = s.astype(np.float32)
-                M32 = 2.0 * self.gram32
-                M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
-                M32 *= s32[:, None]
-                M32 *= s32[None, :]
-                return M32, s
+    def solve(self, d1, rhs, rtol=0.0):
+        """Δx for (2AᵀA + diag(d1)) Δx = rhs.
 
-            def exact64():
-                H = 2.0 * self.gram
-                H[np.diag_indices_from(H)] += d1
-                return H
+        Parameters
+        ----------
+        d1 : (n,) float64 ndarray
+            Positive diagonal (the barrier's Hessian 1 / (t x²)).
+        rhs : (n,) float64 ndarray
+        rtol : float
+            Woodbury form only: Δx is corrected (at most _CORRECT_MAX times, and only while each
+            correction at least halves the residual) until ‖rhs − HΔx‖ ≤ rtol ‖rhs‖.
 
-            return self._solve(scaled32, exact64, op, rhs)
+        Returns
+        -------
+        dx : (n,) float64 ndarray
+        Adx : (m,) float64 ndarray or None
+            A Δx where it was formed (the Woodbury form's residual check), else None.
+        n_iter : int
+            CG iterations on the float32 factor; −1 when the float64 factor was used.
+        n_correct : int
+            Corrections of Δx by its residual in the n × n system.
+        """
+        if self.woodbury:
+            try:
+                solved = self._solve_woodbury(d1, rhs, rtol)
+            except np.linalg.LinAlgError:
+                solved = None
+            if solved is not None:
+                return solved
+            # The Woodbury matrix's condition number ~ 2 t x² ‖a‖² has outgrown float64: its
+            # factor fails, or gives directions that no correction brings to ``rtol`` (measured:
+            # 100% off at a relative gap of 6e-11). The Jacobi-scaled n × n Hessian stays well
+            # conditioned (there, 2e3), so this and every later system is solved by it.
+            self._use_hessian()
+        return self._solve_hessian(d1, rhs)
+
+    def _solve_hessian(self, d1, rhs):
+        """`solve` by the n × n Hessian 2 AᵀA + diag(d1)."""
+
+        def op(v):
+            return 2.0 * (self.gram @ v) + d1 * v
+
+        def scaled32():
+            s = 1.0 / np.sqrt(2.0 * self.diag_gram + d1)
+            s32 = s.astype(np.float32)
+            M32 = 2.0 * self.gram32
+            M32[np.diag_indices_from(M32)] += d1.astype(np.float32)
+            M32 *= s32[:, None]
+            M32 *= s32[None, :]
+            return M32, s
+
+        def exact64():
+            H = 2.0 * self.gram
+            H[np.diag_indices_from(H)] += d1
+            return H
+
+        factor = _Factor(self, scaled32, exact64, op)
+        dx = factor.solve(rhs)
+        return dx, None, factor.n_iter, 0
+
+    def _solve_woodbury(self, d1, rhs, rtol):
+        """`solve` by the m × m Woodbury form, corrected in the n × n system; None where the
+        corrections stall above ``rtol``, LinAlgError where the float64 factorisation fails."""
         A = self.A
         inv_d = 1.0 / d1
-        u = inv_d * rhs
-        b = A @ u
 
         def op(v):
             return v + 2.0 * (A @ (inv_d * (A.T @ v)))
@@ -288,47 +370,81 @@ class _NewtonSystem:
             M[np.diag_indices_from(M)] += 1.0
             return M
 
-        w, n_iter = self._solve(scaled32, exact64, op, b)
-        return u - inv_d * (2.0 * (A.T @ w)), n_iter
+        factor = _Factor(self, scaled32, exact64, op)
 
-    def _solve(self, scaled32, exact64, op, b):
-        """op(x) = b for the SPD system whose Jacobi-scaled float32 lower triangle and scaling are
-        ``scaled32()`` -> (M32, s) and whose float64 matrix is ``exact64()``: by CG preconditioned
-        with the float32 factor (`_refined`), or by a float64 Cholesky factor once that has stopped
-        paying. Returns (x, CG iterations; −1 for the float64 factor).
-        """
-        if not self.float64:
-            x, n_iter = self._refined(*scaled32(), op, b)
-            if x is not None:
-                return x, n_iter
-        return _cholesky_solve(exact64(), b), -1
+        def woodbury(r):
+            u = inv_d * r
+            return u - inv_d * (2.0 * (A.T @ factor.solve(A @ u)))
 
-    def _refined(self, M32, s, op, b):
-        """Solve op(x) = b (the exact SPD operator, float64) by CG preconditioned with the float32
-        Cholesky factor of M32, the lower triangle of S M S (S = diag(s)).
+        def residual(v):
+            Av = A @ v
+            res = rhs - (2.0 * (A.T @ Av) + d1 * v)
+            return Av, res, float(np.linalg.norm(res))
 
-        Returns (x, CG iterations), or (None, −1) when the factor fails or CG does not reach
-        _REFINE_RTOL in _REFINE_MAX_ITER iterations. Sets ``float64`` (later systems are
-        factorised in float64) then, and when CG needed more than _REFINE_SWITCH_ITER.
-        """
-        factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
-        if info == 0:
-            def precondition(r):
-                z, _ = scipy.linalg.lapack.spotrs(factor, (s * r).astype(np.float32), lower=1)
-                return s * z
+        dx = woodbury(rhs)
+        Adx, res, res_norm = residual(dx)
+        target = rtol * float(np.linalg.norm(rhs))
+        n_correct = 0
+        while res_norm > target:
+            if n_correct == _CORRECT_MAX:
+                break
+            n_correct += 1
+            new_dx = dx + woodbury(res)
+            new_Adx, new_res, new_norm = residual(new_dx)
+            if not new_norm < 0.5 * res_norm:
+                return None  # corrections stall: the factor is too inaccurate for this system
+            dx, Adx, res, res_norm = new_dx, new_Adx, new_res, new_norm
+        return dx, Adx, factor.n_iter, n_correct
 
-            x, n_iter, flag = _pcg(op, b, precondition(b), precondition, _REFINE_RTOL, _REFINE_MAX_ITER)
+
+class _Factor:
+    """Solves of one SPD system op(x) = b of `_NewtonSystem` with one factorisation.
+
+    By CG on the exact float64 operator ``op``, preconditioned with the float32 Cholesky factor
+    of ``scaled32()`` -> (M32, s), the lower triangle of S M S (S = diag(s)); or, once that has
+    stopped paying, by the float64 Cholesky factor of ``exact64()`` (its lower triangle). The
+    float32 factor stops paying, for this and every later system of ``system``
+    (``system.float64`` is set), when spotrf fails, CG does not reach _REFINE_RTOL in
+    _REFINE_MAX_ITER iterations, or it needed more than _REFINE_SWITCH_ITER.
+
+    Attributes
+    ----------
+    n_iter : int
+        CG iterations so far over all solves; −1 once the float64 factor was used.
+    """
+
+    def __init__(self, system, scaled32, exact64, op):
+        self.system, self.exact64, self.op = system, exact64, op
+        self.factor32 = self.factor64 = None
+        self.n_iter = 0
+        if not system.float64:
+            M32, self.s = scaled32()
+            factor, info = scipy.linalg.lapack.spotrf(M32, lower=1, clean=0, overwrite_a=1)
+            if info == 0:
+                self.factor32 = factor
+            else:
+                system.float64 = True
+
+    def _precondition(self, r):
+        z, _ = scipy.linalg.lapack.spotrs(self.factor32, (self.s * r).astype(np.float32), lower=1)
+        return self.s * z
+
+    def solve(self, b):
+        """x with op(x) = b (float64, (k,)), k the order of the system."""
+        if self.factor64 is None and self.factor32 is not None:
+            z0 = self._precondition(b)
+            x, n_iter, flag = _pcg(self.op, b, z0, self._precondition, _REFINE_RTOL, _REFINE_MAX_ITER)
             if flag == 0:
-                self.float64 = n_iter > _REFINE_SWITCH_ITER
-                return x, n_iter
-        self.float64 = True
-        return None, -1
-
-
-def _cholesky_solve(M, b):
-    """M⁻¹ b for M symmetric positive definite (its lower triangle is read), in float64."""
-    factor = scipy.linalg.cho_factor(M, lower=True, overwrite_a=True, check_finite=False)
-    return scipy.linalg.cho_solve(factor, b, check_finite=False)
+                self.n_iter += n_iter
+                if n_iter > _REFINE_SWITCH_ITER:
+                    self.system.float64 = True
+                return x
+            self.system.float64 = True
+        if self.factor64 is None:
+            self.factor64 = scipy.linalg.cho_factor(self.exact64(), lower=True, overwrite_a=True,
+                                                    check_finite=False)
+            self.n_iter = -1
+        return scipy.linalg.cho_solve(self.factor64, b, check_finite=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -370,7 +486,9 @@ def l1ls_nonneg(
     max_pcg : int, default=5000
         Maximum number of PCG iterations per Newton step.
     eta : float, default=1e-3
-        PCG tolerance factor: relative tolerance min(0.1, η·gap / min(1, ‖g‖)).
+        Newton-direction tolerance factor: relative residual min(0.1, η·gap / min(1, ‖g‖)),
+        where PCG stops ("pcg") and which corrections of the Woodbury form's direction reach
+        ("cholesky", m < n).
     x0 : (n,) array_like of float, optional
         Strictly positive starting point. Default ``ones(n)``.
     gram : (n, n) array_like of float, optional
@@ -385,13 +503,15 @@ def l1ls_nonneg(
         factorisation per Newton step (of the m × m Woodbury form when m < n; in float32,
         refined to float64 accuracy by CG, `_NewtonSystem`); "auto",
         "cholesky" when min(m, n) ≤ 4000, else "pcg". Both take the same Newton steps up to the
-        PCG tolerance and stop by the same duality-gap rule.
+        PCG tolerance and round-off, and stop by the same duality-gap rule.
 
     Returns
     -------
     L1LSResult
-        ``x`` (n,), ``status``, ``n_newton``, ``n_pcg``, final relative ``gap`` and ``history``.
-        A status other than "solved" is reported, never raised: check ``result.status``.
+        ``x`` (n,), ``status``, ``message``, ``n_newton``, ``n_pcg``, final relative ``gap``,
+        ``gap_floor`` and ``history``. A status other than "solved" is reported, never raised:
+        check ``result.status`` ("stalled": ``tol`` is below what float64 can certify for this
+        problem, ``gap`` is as small as it gets).
 
     Raises
     ------
@@ -420,9 +540,19 @@ def l1ls_nonneg(
     no iteration. A backtracking line search (α = 0.01, β = 0.5, at most 100 steps) keeps x > 0.
 
     Changes to the MATLAB original besides the preconditioner and the Cholesky option: the line
-    search evaluates trial residuals as z + s·AΔx (one product with A per Newton step rather than
-    one per trial step); the residual itself is recomputed as Ax − y at the start of every Newton
-    step.
+    search evaluates φ_t(x + sΔx) − φ_t(x) = 2s zᵀAΔx + s²‖AΔx‖² + λsΣΔx − (1/t)Σ log(1 + sΔx/x)
+    (one product with A per Newton step rather than one per trial step, and no cancellation: as
+    the difference of two values of φ_t ≈ ‖Ax − y‖² it is lost in their round-off once Newton's
+    decrease falls below eps φ_t, and the search then fails short of a tight tolerance, the
+    failure of issue 17); the residual is recomputed as Ax − y at the start of every Newton step.
+
+    Round-off floor. The dual bound needs g = 2Aᵀ(Ax − y) + λ ≥ 0; float64 evaluates g_i only to
+    within δ_i ≈ eps·2(|A|ᵀ(|A|x + |y|))_i, and an error δ in min g scales the dual point by
+    1 − δ/λ, lowering the bound by ≈ δ Σx (as 2xᵀAᵀ(Ax − y) ≈ −λΣx at the optimum). So no relative
+    gap much below ``gap_floor`` = eps Σx max_i 2(|A|ᵀ(|A|x + |y|))_i / |dual| can be certified
+    (measured on seven random problems, floors 1e-14 to 1e-6: both Newton solvers stop improving
+    at 1–5% of it). A solve whose gap has not halved in 10 Newton steps and is at or below that
+    floor, or whose line search fails there, ends "stalled".
 
     References
     ----------
@@ -502,7 +632,9 @@ def l1ls_nonneg(
     n_pcg_total = 0
     n_refine_total = 0
     n_float64 = 0
-    refine_iter = -1
+    n_correct_total = 0
+    abs_A = None  # |A|, for the round-off floor of the gap (`_gap_floor`), formed when needed
+    gap_floor = math.nan
     n_newton = 0
     status = "max_iter"
     rel_gap = math.inf
@@ -534,6 +666,15 @@ def l1ls_nonneg(
         if k == max_newton:
             status = "max_iter"
             break
+        # No halving of the gap in _STALL_STEPS Newton steps, at its round-off floor: stop.
+        if k >= _STALL_STEPS:
+            gaps = [h["rel_gap"] for h in history]
+            if min(gaps[-_STALL_STEPS:]) > 0.5 * min(gaps[:-_STALL_STEPS]):
+                abs_A = np.abs(A) if abs_A is None else abs_A
+                gap_floor = _gap_floor(abs_A, y, x, dual_best)
+                if rel_gap <= gap_floor:
+                    status = "stalled"
+                    break
 
         # Notes step 4: barrier update, μ = 2, only after a long enough step.
         if step >= _STEP_FOR_T_UPDATE and gap > 0.0:
@@ -543,15 +684,17 @@ def l1ls_nonneg(
         inv_x = 1.0 / x
         d1 = inv_x * inv_x / t
         grad = 2.0 * Atz + lam - inv_x / t
+        norm_g = float(np.linalg.norm(grad))
+        pcg_rtol = min(_PCG_MAX_RTOL, eta * gap / min(1.0, norm_g))
+        Adx = None
         if newton_solver == "cholesky":
-            dx, refine_iter = newton_system.solve(d1, -grad)
+            dx, Adx, refine_iter, n_correct = newton_system.solve(d1, -grad, pcg_rtol)
             pcg_iter, pcg_flag = 0, -1
             n_refine_total += max(refine_iter, 0)
             n_float64 += refine_iter < 0
+            n_correct_total += n_correct
         else:
             inv_precond = 1.0 / (diag_ata2 + d1)
-            norm_g = float(np.linalg.norm(grad))
-            pcg_rtol = min(_PCG_MAX_RTOL, eta * gap / min(1.0, norm_g))
             if k != 0 and pcg_iter == 0:
                 pcg_rtol *= 0.1
             if gram is None:
@@ -563,25 +706,29 @@ def l1ls_nonneg(
             dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, lambda r: inv_precond * r, pcg_rtol, max_pcg)
             n_pcg_total += pcg_iter
 
-        # Notes step 6: backtracking line search on φ_t (α = 0.01, β = 0.5).
-        phi = float(z @ z) + lam * float(x.sum()) - float(np.log(x).sum()) / t
+        # Notes step 6: backtracking line search on φ_t (α = 0.01, β = 0.5), on the change
+        # φ_t(x + sΔx) − φ_t(x) = 2s zᵀAΔx + s²‖AΔx‖² + λsΣΔx − (1/t)Σ log(1 + sΔx/x) itself:
+        # as a difference of two values of φ_t it cancels, and the last Newton steps decrease φ_t
+        # by less than its round-off (the search would fail at a point not yet centred enough).
         gdx = float(grad @ dx)
-        Adx = A @ dx
+        if Adx is None:
+            Adx = A @ dx
+        zAdx, AdxAdx, sum_dx = float(z @ Adx), float(Adx @ Adx), float(dx.sum())
+        dx_rel = dx * inv_x
         s = 1.0
         accepted = False
         for _ in range(_LS_MAX_ITER):
             new_x = x + s * dx
             if float(new_x.min()) > 0.0:
-                new_z = z + s * Adx
-                new_phi = (float(new_z @ new_z) + lam * float(new_x.sum())
-                           - float(np.log(new_x).sum()) / t)
-                if new_phi - phi <= _LS_ALPHA * s * gdx:
+                dphi = (s * (2.0 * zAdx + lam * sum_dx) + s * s * AdxAdx
+                        - float(np.log1p(s * dx_rel).sum()) / t)
+                if dphi <= _LS_ALPHA * s * gdx:
                     accepted = True
                     break
             s *= _LS_BETA
         entry.update(t=t, pcg_iter=pcg_iter, pcg_flag=pcg_flag, step=s if accepted else 0.0)
         if newton_solver == "cholesky":
-            entry["refine_iter"] = refine_iter
+            entry.update(refine_iter=refine_iter, n_correct=n_correct)
         if not accepted:
             status = "failed"
             break
@@ -589,9 +736,51 @@ def l1ls_nonneg(
         step = s
         x = new_x
 
+    if status == "solved":
+        message = f"relative duality gap {rel_gap:.3g} < tol {tol:g} after {n_newton} Newton steps"
+    else:
+        gap_floor = _gap_floor(np.abs(A) if abs_A is None else abs_A, y, x, dual_best)
+        if status == "failed" and rel_gap <= gap_floor:
+            status = "stalled"
+        floor = f"its round-off floor for this problem is about {gap_floor:.2g}"
+        if status == "stalled":
+            message = (f"relative duality gap stalled at {rel_gap:.3g} > tol {tol:g} after {n_newton} Newton "
+                       f"steps, at its round-off floor (about {gap_floor:.2g} for this problem): x is as "
+                       "close to optimal as float64 can certify")
+        elif status == "failed":
+            message = (f"line search found no decrease in {_LS_MAX_ITER} steps at relative duality gap "
+                       f"{rel_gap:.3g} > tol {tol:g} after {n_newton} Newton steps; {floor}")
+        else:
+            message = (f"max_newton={max_newton} Newton steps taken, relative duality gap {rel_gap:.3g} "
+                       f"> tol {tol:g}; {floor}")
     return L1LSResult(x=x, status=status, n_newton=n_newton, n_pcg=n_pcg_total, gap=rel_gap,
                       history=history, newton_solver=newton_solver, n_refine=n_refine_total,
-                      n_float64=n_float64)
+                      n_float64=n_float64, n_correct=n_correct_total, gap_floor=gap_floor,
+                      message=message)
+
+
+def _gap_floor(abs_A, y, x, dual):
+    """Relative duality gap below which float64 arithmetic cannot certify x (`l1ls_nonneg` Notes).
+
+    Parameters
+    ----------
+    abs_A : (m, n) float64 ndarray
+        |A|, elementwise.
+    y : (m,) float64 ndarray
+    x : (n,) float64 ndarray
+        Current iterate, x > 0.
+    dual : float
+        Current dual bound.
+
+    Returns
+    -------
+    float
+        eps Σx max_i 2 (|A|ᵀ(|A| x + |y|))_i / |dual| (``inf`` if the dual bound is 0).
+    """
+    if dual == 0.0:
+        return math.inf
+    delta = 2.0 * float((abs_A.T @ (abs_A @ x + np.abs(y))).max())
+    return float(np.finfo(np.float64).eps) * float(x.sum()) * delta / abs(dual)
 
 
 def kkt_violation(A, y, lam, x) -> float:
