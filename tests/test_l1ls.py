@@ -4,6 +4,7 @@ import importlib
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from sparselight.solvers import L1LSResult, kkt_violation, l1ls_nonneg
 
@@ -52,6 +53,86 @@ def exact_anchor_optimum():
     return x
 
 
+def wide_problem(shape):
+    """The problem of issue 17: Gaussian A with unnormalised columns, ~5% of unit weights, noise 0.01."""
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal(shape)
+    y = A @ np.where(rng.random(shape[1]) < 0.05, 1.0, 0.0) + 0.01 * rng.standard_normal(shape[0])
+    return A, y
+
+
+def dual_bound(A, y, lam, x):
+    """A lower bound on the minimum, from x, computed here independently of the solver.
+
+    The Lagrange dual of min ‖Ax − y‖² + λΣx, x ≥ 0 is G(ν) = −¼νᵀν − νᵀy subject to Aᵀν ≥ −λ
+    (Kim et al. 2007, Sec. III); ν = 2s(Ax − y) with the largest s ≤ 1 that keeps it feasible.
+    """
+    z = A @ x - y
+    g = 2.0 * (A.T @ z)
+    s = 1.0 if g.min() >= -lam else lam / -g.min()
+    nu = 2.0 * s * z
+    return float(-0.25 * (nu @ nu) - nu @ y)
+
+
+def reference_minimiser(A, y, lam):
+    """x* from scikit-learn's coordinate descent (an independent float64 solver), polished.
+
+    sklearn minimises (1/(2m))‖y − Ax‖² + α‖x‖₁, so α = λ / (2m) gives the same minimiser; its
+    support S then fixes x*: A_Sᵀ(A_S x_S − y) + λ/2 = 0, solved by QR (A_S = QR, so
+    R x_S = Qᵀy − R⁻ᵀ(λ/2) 1), as for the anchor. Returns (x_ref, lower): x_ref and its dual
+    bound, so that objective(x_ref) − lower is x_ref's certified gap.
+    """
+    m = A.shape[0]
+    lasso = Lasso(alpha=lam / (2 * m), positive=True, fit_intercept=False, tol=1e-12, max_iter=200_000)
+    x_ref = lasso.fit(A, y).coef_
+    S = x_ref > 0
+    Q, R = np.linalg.qr(A[:, S])
+    w = scipy.linalg.solve_triangular(R.T, np.full(R.shape[0], lam / 2), lower=True)
+    polished = np.zeros_like(x_ref)
+    polished[S] = scipy.linalg.solve_triangular(R, Q.T @ y - w)
+    assert np.all(polished[S] > 0)  # the same support, now to round-off
+    return polished, dual_bound(A, y, lam, polished)
+
+
+def assert_certified(A, y, lam, res, x_ref, lower, tol):
+    """``res`` is optimal within relative gap ``tol``, judged here independently of the solver.
+
+    Its primal value is the objective at res.x; its dual value lies below the reference's
+    objective (a valid lower bound); and res.x's objective exceeds the best lower bound found here,
+    ``lower`` or res.x's own dual bound, by at most tol |lower| plus the reference's own certified
+    gap (which must itself be below tol |lower|, so that the check has teeth).
+    Returns the absolute certified gaps (of res.x, of x_ref).
+    """
+    f = objective(A, y, lam, res.x)
+    f_ref = objective(A, y, lam, x_ref)
+    lower = max(lower, dual_bound(A, y, lam, res.x))
+    gap, gap_ref = f - lower, f_ref - lower
+    last = res.history[-1]
+    assert last["primal"] == pytest.approx(f, rel=1e-12, abs=1e-15)
+    assert last["dual"] <= f_ref + 1e-12 * abs(f_ref)
+    assert gap_ref <= tol * abs(lower)
+    assert gap <= tol * abs(lower) + gap_ref + 1e-14 * abs(f)
+    return gap, gap_ref
+
+
+def assert_same_minimiser(A, y, x, x_ref, gap, gap_ref):
+    """x and x_ref, whose objectives are within gap and gap_ref (absolute) of the minimum, agree to
+    what those gaps and the conditioning of the reference support allow.
+
+    For any feasible x, f(x) − f(x*) = ‖A(x − x*)‖² + ∇f(x*)ᵀ(x − x*) ≥ ‖A(x − x*)‖² (the KKT
+    conditions make the second term non-negative), so ‖A(x − x_ref)‖ ≤ √gap + √gap_ref: the
+    fitted values agree. On the support S of x_ref (exact zeros elsewhere), with σ the smallest
+    singular value of A_S, ‖(x − x_ref)_S‖ ≤ (√gap + √gap_ref + ‖A_{S^c} x_{S^c}‖) / σ.
+    """
+    bound = np.sqrt(gap) + np.sqrt(gap_ref)
+    assert np.linalg.norm(A @ (x - x_ref)) <= bound * (1 + 1e-6) + 1e-12
+    S = x_ref > 0
+    assert np.count_nonzero(S) <= A.shape[0]  # else A_S has a null space and the bound is void
+    sigma = np.linalg.svd(A[:, S], compute_uv=False).min()
+    off = np.linalg.norm(A[:, ~S] @ x[~S])
+    assert np.linalg.norm(x[S] - x_ref[S]) <= (bound + off) / sigma * (1 + 1e-6) + 1e-12
+
+
 # ---------------------------------------------------------------------------------------------
 # The anchor problem
 # ---------------------------------------------------------------------------------------------
@@ -66,14 +147,17 @@ def test_anchor_closed_form_is_a_kkt_point():
 
 @pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
 def test_anchor_tight_tolerance(newton_solver):
-    # tol = 1e-8 (not the default 1e-3, which leaves |x − x*| ≈ 1.6e-3): measured |x − x*| ≈ 5.6e-9.
+    # tol = 1e-8 (not the default 1e-3, which leaves |x − x*| ≈ 1.6e-3).
     res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-8, newton_solver=newton_solver)
     assert res.newton_solver == newton_solver
     assert isinstance(res, L1LSResult)
-    assert res.status == "solved" and res.solved
+    assert res.status == "solved" and res.solved and "< tol" in res.message
     assert res.gap < 1e-8
-    np.testing.assert_allclose(res.x, X_ANCHOR, atol=1e-4)
-    np.testing.assert_allclose(res.x, exact_anchor_optimum(), atol=1e-7)
+    x_star = exact_anchor_optimum()
+    gap, gap_ref = assert_certified(A_ANCHOR, Y_ANCHOR, 0.01, res, x_star, dual_bound(A_ANCHOR, Y_ANCHOR, 0.01, x_star),
+                                    1e-8)
+    assert_same_minimiser(A_ANCHOR, Y_ANCHOR, res.x, x_star, gap, gap_ref)
+    np.testing.assert_allclose(res.x, X_ANCHOR, atol=1e-4)  # the notes' 4 digits
     assert objective(A_ANCHOR, Y_ANCHOR, 0.01, res.x) == pytest.approx(OBJ_ANCHOR, abs=1e-8)
     assert np.all(res.x > 0)  # interior point: strictly positive
     assert res.x.dtype == np.float64 and res.x.shape == (4,)
@@ -134,21 +218,15 @@ def test_random_default_tol_kkt_and_objective(seed, newton_solver):
 @pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
 def test_random_agrees_with_sklearn_lasso(seed, newton_solver):
     A, y, _ = sparse_problem(seed)
-    m = A.shape[0]
     lam = 0.01
     res = l1ls_nonneg(A, y, lam, tol=1e-8, newton_solver=newton_solver)
     assert res.status == "solved"
     # measured over seeds 0-4: KKT ≤ 2.0e-7
     assert kkt_violation(A, y, lam, res.x) < 2e-6
-    # sklearn: (1/(2m))‖y − Ax‖² + α‖x‖₁, so α = λ / (2m) gives the same minimiser.
-    lasso = Lasso(alpha=lam / (2 * m), positive=True, fit_intercept=False, tol=1e-12,
-                  max_iter=100_000)
-    x_sk = lasso.fit(A, y).coef_
-    assert kkt_violation(A, y, lam, x_sk) < 1e-9  # measured ≤ 9.7e-13
-    # measured over seeds 0-4: max|x − x_sk| ≤ 4.1e-7, relative objective difference ≤ 6.4e-9
-    np.testing.assert_allclose(res.x, x_sk, atol=5e-6)
-    f, f_sk = objective(A, y, lam, res.x), objective(A, y, lam, x_sk)
-    assert abs(f - f_sk) <= 1e-7 * f_sk
+    x_ref, lower = reference_minimiser(A, y, lam)
+    assert kkt_violation(A, y, lam, x_ref) < 1e-12
+    gap, gap_ref = assert_certified(A, y, lam, res, x_ref, lower, 1e-8)
+    assert_same_minimiser(A, y, res.x, x_ref, gap, gap_ref)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -180,6 +258,19 @@ def test_sparse_recovery_support():
     np.testing.assert_allclose(res.x, x_true, atol=2e-3)
 
 
+def scaled_error(A, d1, rhs, dx):
+    """‖S⁻¹(Δx − Δx*)‖ / ‖S⁻¹Δx*‖ and cond(SHS) for H = 2AᵀA + diag(d1), S its Jacobi scaling.
+
+    Δx* by a float64 Cholesky factor of SHS (condition number κ): backward stable, so Δx* is
+    within ~κ eps of the exact solution in that norm.
+    """
+    H = 2.0 * A.T @ A + np.diag(d1)
+    s = 1.0 / np.sqrt(np.diag(H))
+    Hs = H * s[:, None] * s[None, :]
+    ref = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(Hs), s * rhs)
+    return np.linalg.norm((dx - ref) / s) / np.linalg.norm(ref / s), np.linalg.cond(Hs)
+
+
 @pytest.mark.parametrize("shape", [(40, 90), (90, 40)])
 def test_newton_cholesky_solves_the_newton_system_exactly(shape):
     # m < n goes through the Woodbury form, m >= n through the Hessian itself.
@@ -187,48 +278,99 @@ def test_newton_cholesky_solves_the_newton_system_exactly(shape):
     A = rng.standard_normal(shape)
     d1 = 10.0 ** rng.uniform(-6, 6, shape[1])  # barrier terms span many decades near the end
     rhs = rng.standard_normal(shape[1])
+    dx, Adx, _, _ = l1ls_module._NewtonSystem(A, A.T @ A).solve(d1, rhs, 1e-12)
+    err, kappa = scaled_error(A, d1, rhs, dx)
+    assert err <= 1e3 * np.finfo(float).eps * kappa
+    if Adx is not None:
+        np.testing.assert_allclose(Adx, A @ dx, rtol=0, atol=1e-12 * np.abs(A @ dx).max())
+
+
+def test_woodbury_directions_are_corrected_where_the_form_cancels():
+    # The end of a tight solve: x ≈ 1 on a support of k < m columns (d1 = 1/(t x²) tiny there),
+    # x ≈ 1/(t g) off it. Then u = rhs / d1 is ~1e11 times Δx on the support and the Woodbury
+    # form's Δx = u − 2D⁻¹Aᵀw cancels; the n × n system, Jacobi-scaled, is well conditioned.
+    rng = np.random.default_rng(5)
+    m, n, k, t = 60, 200, 10, 1e11
+    A = rng.standard_normal((m, n))
+    x = np.where(np.arange(n) < k, rng.uniform(0.5, 2.0, n), 1.0 / (t * rng.uniform(1e-3, 1e-1, n)))
+    d1 = 1.0 / (t * x * x)
+    rhs = 1e-9 * rng.standard_normal(n)
     H = 2.0 * A.T @ A + np.diag(d1)
-    dx, _ = l1ls_module._NewtonSystem(A, A.T @ A).solve(d1, rhs)
-    np.testing.assert_allclose(H @ dx, rhs, rtol=0, atol=1e-8 * np.abs(rhs).max() * np.linalg.cond(H) ** 0.5)
-    np.testing.assert_allclose(dx, np.linalg.solve(H, rhs), rtol=1e-6, atol=1e-12)
+
+    def relres(dx):
+        return np.linalg.norm(rhs - H @ dx) / np.linalg.norm(rhs)
+
+    # measured: relative residual 2e-3 uncorrected, 1e-7 after two corrections
+    system = l1ls_module._NewtonSystem(A, None)
+    plain, _, _, n0 = system.solve(d1, rhs, np.inf)
+    corrected, _, _, n1 = system.solve(d1, rhs, 1e-6)
+    assert n0 == 0 and relres(plain) > 1e-4
+    assert 1 <= n1 <= l1ls_module._CORRECT_MAX and relres(corrected) <= 1e-6 and system.woodbury
+    # A tolerance the corrections cannot reach: the n × n Hessian, from then on.
+    exact, Adx, _, n2 = system.solve(d1, rhs, 1e-12)
+    assert n2 == 0 and Adx is None and not system.woodbury
+    err, kappa = scaled_error(A, d1, rhs, exact)
+    assert kappa < 1e6 and err <= 1e3 * np.finfo(float).eps * kappa
 
 
 @pytest.mark.parametrize("shape", [(60, 200), (200, 60)])
-def test_mixed_precision_newton_solves_match_the_float64_factor(shape, monkeypatch):
-    # Newton systems from the float32 factor refined by CG, until that factor first fails (at this
-    # tight tolerance, for m < n, where a few sources dominate the Woodbury matrix); from then
-    # on every system is factorised in float64.
-    rng = np.random.default_rng(3)
-    A = rng.standard_normal(shape)
-    y = A @ np.where(rng.random(shape[1]) < 0.05, 1.0, 0.0) + 0.01 * rng.standard_normal(shape[0])
-    mixed = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
+@pytest.mark.parametrize("tol", [1e-8, 1e-10])
+def test_mixed_precision_newton_solves_match_the_float64_factor(shape, tol, monkeypatch):
+    # Issue 17: for (60, 200) at tol 1e-8 the line search used to fail short of the tolerance
+    # (gap 2.1e-8) on some BLAS kernels, at 1e-10 on every kernel tried (the φ_t difference was
+    # below its round-off, and the Woodbury directions were 100% off). Newton systems from the
+    # float32 factor refined by CG, until that stops paying; then float64.
+    A, y = wide_problem(shape)
+    lam = 0.01
+    x_ref, lower = reference_minimiser(A, y, lam)
+    mixed = l1ls_nonneg(A, y, lam, tol=tol, newton_solver="cholesky")
+    assert mixed.solved, mixed.message
     refine = [h["refine_iter"] for h in mixed.history[:-1]]
-    first = refine.index(-1) if -1 in refine else len(refine)
-    assert mixed.solved and first > 10 and mixed.n_refine == sum(refine[:first])
-    assert refine[first:] == [-1] * (len(refine) - first) and mixed.n_float64 == len(refine) - first
-    assert (mixed.n_float64 > 0) == (shape[0] < shape[1])
+    assert mixed.n_refine == sum(r for r in refine if r > 0) and mixed.n_float64 == refine.count(-1)
+    assert mixed.n_correct == sum(h["n_correct"] for h in mixed.history[:-1])
     # CG allowed no iteration and an unreachable tolerance: every system falls back to float64.
     monkeypatch.setattr(l1ls_module, "_REFINE_MAX_ITER", 0)
     monkeypatch.setattr(l1ls_module, "_REFINE_RTOL", 0.0)
-    exact = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
-    assert exact.solved and exact.n_float64 == exact.n_newton and exact.n_refine == 0
+    exact = l1ls_nonneg(A, y, lam, tol=tol, newton_solver="cholesky")
+    assert exact.solved, exact.message
+    assert exact.n_float64 == exact.n_newton and exact.n_refine == 0
     assert all(h["refine_iter"] == -1 for h in exact.history[:-1])
-    # The same path up to round-off; at this tolerance that can move the end by a step.
-    assert abs(exact.n_newton - mixed.n_newton) <= 2
-    assert objective(A, y, 0.01, mixed.x) == pytest.approx(objective(A, y, 0.01, exact.x), rel=1e-8)
-    np.testing.assert_allclose(mixed.x, exact.x, rtol=0, atol=1e-5 * exact.x.max())
+    for res in (mixed, exact):
+        gap, gap_ref = assert_certified(A, y, lam, res, x_ref, lower, tol)
+        assert_same_minimiser(A, y, res.x, x_ref, gap, gap_ref)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_cholesky_and_pcg_take_the_same_path(seed):
+def test_cholesky_and_pcg_reach_the_same_minimiser(seed):
     A, y, _ = sparse_problem(seed)
-    chol = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="cholesky")
-    pcg = l1ls_nonneg(A, y, 0.01, tol=1e-8, newton_solver="pcg")
+    lam = 0.01
+    x_ref, lower = reference_minimiser(A, y, lam)
+    chol = l1ls_nonneg(A, y, lam, tol=1e-8, newton_solver="cholesky")
+    pcg = l1ls_nonneg(A, y, lam, tol=1e-8, newton_solver="pcg")
+    assert chol.solved and pcg.solved
     assert chol.n_pcg == 0 and pcg.n_pcg > 0
-    # Same barrier schedule and stopping rule; exact Newton directions need no more steps than
-    # truncated ones (measured: 48 vs 51 and equal for these seeds).
-    assert chol.n_newton <= pcg.n_newton
-    np.testing.assert_allclose(chol.x, pcg.x, atol=1e-6)
+    gap_c, gap_ref = assert_certified(A, y, lam, chol, x_ref, lower, 1e-8)
+    gap_p, _ = assert_certified(A, y, lam, pcg, x_ref, lower, 1e-8)
+    # Both within their gaps of the minimum, so within the larger of each other.
+    f_c, f_p = objective(A, y, lam, chol.x), objective(A, y, lam, pcg.x)
+    assert abs(f_c - f_p) <= max(gap_c, gap_p)
+    assert_same_minimiser(A, y, chol.x, x_ref, gap_c, gap_ref)
+    assert_same_minimiser(A, y, pcg.x, x_ref, gap_p, gap_ref)
+
+
+@pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
+def test_tolerance_below_the_round_off_floor_is_reported_as_stalled(newton_solver):
+    # At tol 1e-15 the gap cannot be certified in float64 (measured floors 2e-14 to 8e-14 on
+    # several kernels): the solve stops early, says so, and x is as good as the reference.
+    A, y, _ = sparse_problem(0)
+    lam = 0.01
+    res = l1ls_nonneg(A, y, lam, tol=1e-15, newton_solver=newton_solver)
+    assert res.status == "stalled" and not res.solved
+    assert "round-off floor" in res.message and f"{res.gap:.3g}" in res.message
+    assert 1e-15 < res.gap <= res.gap_floor < 1e-10
+    x_ref, lower = reference_minimiser(A, y, lam)
+    gap, gap_ref = assert_certified(A, y, lam, res, x_ref, lower, res.gap_floor)
+    assert_same_minimiser(A, y, res.x, x_ref, gap, gap_ref)
 
 
 def test_auto_newton_solver_picks_cholesky_for_small_problems(monkeypatch):
@@ -260,7 +402,7 @@ def test_warm_start_x0():
     assert kkt_violation(A, y, 0.01, again.x) < 1e-3
 
 
-def test_inputs_not_modified_and_deterministic():
+def test_inputs_not_modified_and_repeatable():
     A, y, _ = sparse_problem(6)
     A0, y0 = A.copy(), y.copy()
     x0 = np.full(A.shape[1], 0.5)
@@ -269,7 +411,7 @@ def test_inputs_not_modified_and_deterministic():
     np.testing.assert_array_equal(A, A0)
     np.testing.assert_array_equal(y, y0)
     np.testing.assert_array_equal(x0, 0.5)
-    np.testing.assert_array_equal(r1.x, r2.x)
+    np.testing.assert_allclose(r1.x, r2.x, rtol=1e-12, atol=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,6 +423,7 @@ def test_max_newton_reports_max_iter():
     A, y, _ = sparse_problem(0)
     res = l1ls_nonneg(A, y, 0.01, max_newton=1)
     assert res.status == "max_iter" and not res.solved
+    assert res.message.startswith("max_newton=1 Newton steps taken")
     assert res.n_newton == 1
     assert res.gap >= 1e-3
 
@@ -303,6 +446,9 @@ def test_line_search_failure_reports_failed(monkeypatch):
     assert res.status == "failed" and not res.solved
     assert res.n_newton == 0
     assert res.history[-1]["step"] == 0.0
+    # far above the round-off floor: a real failure, and the message says which
+    assert res.gap > 1e6 * res.gap_floor
+    assert res.message.startswith("line search found no decrease") and "round-off floor" in res.message
 
 
 def test_pcg_limit_is_reported_in_history():

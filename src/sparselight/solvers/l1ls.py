@@ -294,8 +294,9 @@ class _NewtonSystem:
             Positive diagonal (the barrier's Hessian 1 / (t x²)).
         rhs : (n,) float64 ndarray
         rtol : float
-            Woodbury form only: Δx is corrected (at most _CORRECT_MAX times, and only while each
-            correction at least halves the residual) until ‖rhs − HΔx‖ ≤ rtol ‖rhs‖.
+            Woodbury form only: Δx is corrected until ‖rhs − HΔx‖ ≤ rtol ‖rhs‖; where that takes
+            more than _CORRECT_MAX corrections, or one does not halve the residual, this system
+            and all later ones are solved by the n × n Hessian instead.
 
         Returns
         -------
@@ -315,9 +316,9 @@ class _NewtonSystem:
             if solved is not None:
                 return solved
             # The Woodbury matrix's condition number ~ 2 t x² ‖a‖² has outgrown float64: its
-            # factor fails, or gives directions that no correction brings to ``rtol`` (measured:
-            # 100% off at a relative gap of 6e-11). The Jacobi-scaled n × n Hessian stays well
-            # conditioned (there, 2e3), so this and every later system is solved by it.
+            # factor fails, or gives directions that a few corrections do not bring to ``rtol``
+            # (measured: 100% off at a relative gap of 6e-11). The Jacobi-scaled n × n Hessian
+            # stays well conditioned (there, 2e3), so this and every later system is solved by it.
             self._use_hessian()
         return self._solve_hessian(d1, rhs)
 
@@ -346,8 +347,9 @@ class _NewtonSystem:
         return dx, None, factor.n_iter, 0
 
     def _solve_woodbury(self, d1, rhs, rtol):
-        """`solve` by the m × m Woodbury form, corrected in the n × n system; None where the
-        corrections stall above ``rtol``, LinAlgError where the float64 factorisation fails."""
+        """`solve` by the m × m Woodbury form, corrected in the n × n system; None where
+        _CORRECT_MAX corrections do not reach ``rtol`` or one of them does not halve the residual,
+        LinAlgError where the float64 factorisation fails."""
         A = self.A
         inv_d = 1.0 / d1
 
@@ -387,13 +389,13 @@ class _NewtonSystem:
         n_correct = 0
         while res_norm > target:
             if n_correct == _CORRECT_MAX:
-                break
+                return None  # the factor is too inaccurate for this system
             n_correct += 1
-            new_dx = dx + woodbury(res)
-            new_Adx, new_res, new_norm = residual(new_dx)
+            dx = dx + woodbury(res)
+            Adx, res, new_norm = residual(dx)
             if not new_norm < 0.5 * res_norm:
-                return None  # corrections stall: the factor is too inaccurate for this system
-            dx, Adx, res, res_norm = new_dx, new_Adx, new_res, new_norm
+                return None  # corrections stall: likewise
+            res_norm = new_norm
         return dx, Adx, factor.n_iter, n_correct
 
 
