@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from sparselight.solvers import L1LSResult, kkt_violation, l1ls_nonneg
-
 # Imported once here, so that their import time (seconds on a loaded machine) is not charged to
 # one test. cvxpy is optional for sparselight (DESIGN: imported lazily), so its test may skip.
 from sklearn.linear_model import Lasso
+
+from sparselight.solvers import L1LSResult, kkt_violation, l1ls_nonneg
 
 try:
     import cvxpy as cp
@@ -154,8 +154,8 @@ def test_anchor_tight_tolerance(newton_solver):
     assert res.status == "solved" and res.solved and "< tol" in res.message
     assert res.gap < 1e-8
     x_star = exact_anchor_optimum()
-    gap, gap_ref = assert_certified(A_ANCHOR, Y_ANCHOR, 0.01, res, x_star, dual_bound(A_ANCHOR, Y_ANCHOR, 0.01, x_star),
-                                    1e-8)
+    lower = dual_bound(A_ANCHOR, Y_ANCHOR, 0.01, x_star)
+    gap, gap_ref = assert_certified(A_ANCHOR, Y_ANCHOR, 0.01, res, x_star, lower, 1e-8)
     assert_same_minimiser(A_ANCHOR, Y_ANCHOR, res.x, x_star, gap, gap_ref)
     np.testing.assert_allclose(res.x, X_ANCHOR, atol=1e-4)  # the notes' 4 digits
     assert objective(A_ANCHOR, Y_ANCHOR, 0.01, res.x) == pytest.approx(OBJ_ANCHOR, abs=1e-8)
@@ -287,8 +287,9 @@ def test_newton_cholesky_solves_the_newton_system_exactly(shape):
 
 def test_woodbury_directions_are_corrected_where_the_form_cancels():
     # The end of a tight solve: x ≈ 1 on a support of k < m columns (d1 = 1/(t x²) tiny there),
-    # x ≈ 1/(t g) off it. Then u = rhs / d1 is ~1e11 times Δx on the support and the Woodbury
-    # form's Δx = u − 2D⁻¹Aᵀw cancels; the n × n system, Jacobi-scaled, is well conditioned.
+    # x ≈ 1/(t g) off it. Then u = rhs / d1 = rhs t x² is orders of magnitude larger than Δx on
+    # the support and the Woodbury form's Δx = u − 2D⁻¹Aᵀw cancels; the n × n system,
+    # Jacobi-scaled, is well conditioned.
     rng = np.random.default_rng(5)
     m, n, k, t = 60, 200, 10, 1e11
     A = rng.standard_normal((m, n))
@@ -317,9 +318,9 @@ def test_woodbury_directions_are_corrected_where_the_form_cancels():
 @pytest.mark.parametrize("tol", [1e-8, 1e-10])
 def test_mixed_precision_newton_solves_match_the_float64_factor(shape, tol, monkeypatch):
     # Issue 17: for (60, 200) at tol 1e-8 the line search used to fail short of the tolerance
-    # (gap 2.1e-8) on some BLAS kernels, at 1e-10 on every kernel tried (the φ_t difference was
-    # below its round-off, and the Woodbury directions were 100% off). Newton systems from the
-    # float32 factor refined by CG, until that stops paying; then float64.
+    # (gap 2.1e-8) on some BLAS kernels (Haswell), at 1e-10 on every kernel tried (Haswell,
+    # Sandybridge, Prescott): the decrease of φ_t it tested was below φ_t's round-off. Newton
+    # systems from the float32 factor refined by CG, until that stops paying; then float64.
     A, y = wide_problem(shape)
     lam = 0.01
     x_ref, lower = reference_minimiser(A, y, lam)
@@ -360,8 +361,8 @@ def test_cholesky_and_pcg_reach_the_same_minimiser(seed):
 
 @pytest.mark.parametrize("newton_solver", ["cholesky", "pcg"])
 def test_tolerance_below_the_round_off_floor_is_reported_as_stalled(newton_solver):
-    # At tol 1e-15 the gap cannot be certified in float64 (measured floors 2e-14 to 8e-14 on
-    # several kernels): the solve stops early, says so, and x is as good as the reference.
+    # At tol 1e-15 the gap cannot be certified in float64 (measured: both solvers stop at 4e-14 to
+    # 8e-14 on three kernels): the solve stops early, says so, and x is as good as the reference.
     A, y, _ = sparse_problem(0)
     lam = 0.01
     res = l1ls_nonneg(A, y, lam, tol=1e-15, newton_solver=newton_solver)

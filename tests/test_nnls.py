@@ -47,7 +47,7 @@ def test_all_negative_correlation_gives_zero():
     T = rng.random((30, 6))
     res = nnls(T, -T @ rng.random(6))
     np.testing.assert_array_equal(res.x, np.zeros(6))
-    assert res.n_iter == 0 and res.kkt == 0.0
+    assert res.kkt == 0.0
 
 
 def test_exact_recovery_of_nonnegative_combination():

@@ -256,12 +256,14 @@ class _NewtonSystem:
     only grows more ill-conditioned, the systems are factorised in float64.
 
     The Woodbury form cancels: where x_i is large, u_i = rhs_i t x_i² and 2 D⁻¹Aᵀw are both far
-    larger than their difference Δx_i (by ~10⁹ at the end of a solve to a relative gap of
-    1e-8), so an accurate w still gives a Δx whose own residual can be far from small (measured:
-    Δx 2e-3 off, and Newton steps that stop converging, where the n × n system, Jacobi-scaled,
-    has condition number 2e3). `solve` therefore checks the residual of Δx in the n × n system
-    and corrects Δx by solves of that residual with the same factor (iterative refinement)
-    until it meets the relative tolerance the caller gives, l1_ls's own PCG tolerance.
+    larger than their difference Δx_i (‖u‖ / ‖Δx‖ ≈ 6·10⁶ at the end of a solve to a relative
+    gap of 1e-8, growing with t), so an accurate w still gives a Δx whose own residual can be far
+    from small (measured there: Δx 2e-3 off, and Newton steps that stop converging, where the
+    n × n system, Jacobi-scaled, has condition number 2e3). `solve` therefore checks the residual
+    of Δx in the n × n system and corrects Δx by solves of that residual with the same factor
+    (iterative refinement) until it meets the relative tolerance the caller gives, l1_ls's own
+    PCG tolerance; where a few corrections do not, the n × n Hessian is factorised instead, for
+    this and every later system.
     """
 
     def __init__(self, A, gram):
@@ -403,11 +405,10 @@ class _Factor:
     """Solves of one SPD system op(x) = b of `_NewtonSystem` with one factorisation.
 
     By CG on the exact float64 operator ``op``, preconditioned with the float32 Cholesky factor
-    of ``scaled32()`` -> (M32, s), the lower triangle of S M S (S = diag(s)); or, once that has
-    stopped paying, by the float64 Cholesky factor of ``exact64()`` (its lower triangle). The
-    float32 factor stops paying, for this and every later system of ``system``
-    (``system.float64`` is set), when spotrf fails, CG does not reach _REFINE_RTOL in
-    _REFINE_MAX_ITER iterations, or it needed more than _REFINE_SWITCH_ITER.
+    of ``scaled32()`` -> (M32, s), the lower triangle of S M S (S = diag(s)); or by the float64
+    Cholesky factor of ``exact64()`` (its lower triangle): for this system once spotrf fails or
+    CG does not reach _REFINE_RTOL in _REFINE_MAX_ITER iterations, and then, or when CG needed
+    more than _REFINE_SWITCH_ITER, for every later system of ``system`` (``system.float64``).
 
     Attributes
     ----------
@@ -550,11 +551,12 @@ def l1ls_nonneg(
 
     Round-off floor. The dual bound needs g = 2Aᵀ(Ax − y) + λ ≥ 0; float64 evaluates g_i only to
     within δ_i ≈ eps·2(|A|ᵀ(|A|x + |y|))_i, and an error δ in min g scales the dual point by
-    1 − δ/λ, lowering the bound by ≈ δ Σx (as 2xᵀAᵀ(Ax − y) ≈ −λΣx at the optimum). So no relative
-    gap much below ``gap_floor`` = eps Σx max_i 2(|A|ᵀ(|A|x + |y|))_i / |dual| can be certified
-    (measured on seven random problems, floors 1e-14 to 1e-6: both Newton solvers stop improving
-    at 1–5% of it). A solve whose gap has not halved in 10 Newton steps and is at or below that
-    floor, or whose line search fails there, ends "stalled".
+    1 − δ/λ, lowering the bound by ≈ δ Σx (as 2xᵀAᵀ(Ax − y) ≈ −λΣx at the optimum). ``gap_floor``
+    = eps Σx max_i 2(|A|ᵀ(|A|x + |y|))_i / |dual| bounds this effect on the relative gap as if
+    all round-off errors added up (measured on seven random problems, floors 1e-14 to 1e-6: both
+    Newton solvers stop improving at 1–5% of it, where a polished independent solution's own
+    certificate stops too). A solve whose gap has not halved in 10 Newton steps and is at or
+    below that floor, or whose line search fails there, ends "stalled".
 
     References
     ----------
