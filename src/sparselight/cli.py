@@ -275,6 +275,13 @@ def cmd_recover(ctx):
         ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
+    dominant = lighting.dominant_direction()
+    if dominant is not None:
+        held = (f"; {dominant['share']:.0%} of the horizontal irradiance in the sources within 5° of it"
+                if dominant["source"] is not None else "; no source within 5° of it")
+        ctx.say(f"dominant direction of the whole lighting: elevation {dominant['elevation_deg']:.1f}°, "
+                f"azimuth {dominant['azimuth_deg']:.1f}°{held}")
+    ctx.summary["dominant_direction"] = dominant
     if a.render:
         write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,

@@ -73,9 +73,10 @@ class Lighting:
     timings: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        sh = np.atleast_2d(np.asarray(self.sh, dtype=np.float64))
-        d = np.asarray(self.directions, dtype=np.float64).reshape(-1, 3)
-        e = np.asarray(self.irradiance, dtype=np.float64)
+        # Own copies: the arrays are frozen below, and the caller's must stay writable.
+        sh = np.atleast_2d(np.array(self.sh, dtype=np.float64))
+        d = np.array(self.directions, dtype=np.float64).reshape(-1, 3)
+        e = np.array(self.irradiance, dtype=np.float64)
         e = e.reshape(len(d), -1) if e.size or len(d) else np.zeros((0, sh.shape[0]))
         if sh.size == 0:
             sh = np.zeros((e.shape[1], 0))
