@@ -14,7 +14,7 @@ from sparselight.plot import plot_observability
 from sparselight.solvers.active_set import solve_nonneg_lasso_gram
 from sparselight.metrics import rms255
 from sparselight.scene import Scene, SceneObject
-from sparselight.sphere import real_sh
+from sparselight.sphere import nonnegative_sh_lobes, real_sh
 from sparselight.transport import build_transport
 
 
@@ -126,24 +126,28 @@ def test_noise_rule_is_the_scaled_lasso_fixed_point(box_transport):
 
 
 def test_selection_satisfies_kkt(box_transport, grid_sources, fitted):
-    """Recompute the luminance lasso's optimality conditions at λ from scratch (pixel space)."""
+    """Recompute the selection's optimality conditions at λ from scratch, in pixel space.
+
+    The luminance y is fitted by the sources T s (s ≥ 0, penalised by dλ Σ s) and the smooth part
+    H g a (a ≥ 0 on the non-negative lobes, unpenalised): min ½‖y − T s − H g a‖² + dλ Σ s.
+    """
     method, _ = fitted
     T = box_transport.T.astype(np.float64)
     H = T @ (real_sh(2, box_transport.omega) * box_transport.solid_angle[:, None])
+    D = np.hstack([T, H @ nonnegative_sh_lobes()])
     y = grid_sources[2].mean(axis=1) / 1.0  # gray box: chroma 1
-    d = len(y)
-    proj = lambda v: v - H @ np.linalg.lstsq(H, v, rcond=None)[0]  # noqa: E731  (I − P) v
-    R = proj(T)
-    # Lasso solution on the support: re-solve it independently and check the KKT conditions.
-    Q, q = R.T @ R, R.T @ proj(y)
-    x, kkt = solve_nonneg_lasso_gram(Q, q, d * method.lambda_)
+    d, N = len(y), box_transport.n_directions
+    penalty = d * method.lambda_ * (np.arange(D.shape[1]) < N)
+    Q, q = D.T @ D, D.T @ y - penalty
+    x, kkt = solve_nonneg_lasso_gram(Q, q, 0.0)
     assert kkt < 1e-8
-    grad = Q @ x - q + d * method.lambda_  # gradient of ½‖(I−P)(y − Tx)‖² + dλ Σx
+    grad = Q @ x - q  # gradient of the objective above
     scale = np.abs(q).max()
     assert np.all(x >= 0)
     assert np.all(grad >= -1e-8 * scale)  # ≥ 0 at x = 0
     assert np.all(np.abs(grad[x > 0]) < 1e-8 * scale)  # = 0 where x > 0
-    assert np.array_equal(np.flatnonzero(x > 1e-12 * x.max()), np.sort(method.support_))
+    sources = x[:N]
+    assert np.array_equal(np.flatnonzero(sources > 1e-9 * sources.max()), np.sort(method.support_))
     assert method.kkt_ < 1e-7
 
 
@@ -232,5 +236,8 @@ def test_fixed_lambda_ratio_skips_cross_validation(box_transport, grid_sources, 
     assert fixed.cv_path_.shape == (0, 3)
     assert np.array_equal(fixed.support_, method.support_)
     assert np.allclose(again.render(box_transport), lighting.render(box_transport))
-    none = SparseMethod(refine=False, lambda_ratio=1.0).fit(box_transport, grid_sources[2])
-    assert none.n_sources == 0 and none.params["lambda_rule"].startswith("fixed")
+    top = SparseMethod(refine=False, lambda_ratio=1.0)
+    none = top.fit(box_transport, grid_sources[2])
+    # λ_max: the free-SH selection takes no source; the cone keeps only what smooth light cannot explain.
+    assert none.params["lambda_rule"].startswith("fixed") and top.lambda_ == pytest.approx(none.params["lambda_max"])
+    assert none.n_sources <= len(method.support_)

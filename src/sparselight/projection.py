@@ -23,6 +23,7 @@ from functools import cached_property
 import numpy as np
 
 from ._arrays import readonly
+from .sphere import nonnegative_sh_lobes
 
 __all__ = ["HarmonicProjection", "Fold"]
 
@@ -182,6 +183,31 @@ class HarmonicProjection:
         ev, U = np.linalg.eigh(self.G)
         keep = ev > _SPAN_RTOL * ev.max()
         return readonly(U[:, keep]), readonly(ev[keep])
+
+    @cached_property
+    def nonnegative_lobes(self):
+        """The cone of non-negative order-2 radiance (`sphere.nonnegative_sh_lobes`) as images, in Gram form.
+
+        Lobe j of SH coefficients g_j has the image H g_j = T w_j with w_j = Y_Ω g_j, so its Gram
+        products with the sources and with the other lobes follow from TᵀT.
+
+        Returns
+        -------
+        g : (9, J) float64
+            The lobes' SH coefficients.
+        W : (N, J) float64
+            Y_Ω g: each lobe as weights on the grid's source images.
+        Q : (N + J, N + J) float64
+            The Gram matrix of the N source images followed by the J lobe images:
+            [[TᵀT, TᵀT W], [Wᵀ TᵀT, Wᵀ TᵀT W]].
+        """
+        if self.G is None:
+            raise ValueError("nonnegative_lobes needs the transport's projection (HarmonicProjection(..., T=...))")
+        g = nonnegative_sh_lobes()
+        W = self.Y_omega @ g
+        GW = self.G @ W
+        Q = np.block([[self.G, GW], [GW.T, W.T @ GW]])
+        return g, readonly(W), readonly(0.5 * (Q + Q.T))
 
     def span_weights(self, u):
         """x minimising ‖T x − v‖ over all real x (N,), from u = Tᵀv (N,): the least-squares image T x.

@@ -91,7 +91,8 @@ class SparseMethod(Method):
     lambda_ : float
         The chosen λ, in the units of the luminance objective below.
     lambda_ratio_ : float
-        λ / λ_max (the path's coordinate; 1 means no sources).
+        λ / λ_max (the path's coordinate): λ_max is the smallest λ at which the free-SH selection
+        (Notes, step 1) takes no source.
     noise_sigma_ : float or None
         σ̂, the noise level the scaled lasso settled on (RMS per pixel of the luminance residual,
         in image units; ``lambda_rule="noise"``), else None.
@@ -199,7 +200,7 @@ class SparseMethod(Method):
             fold = fold_layout(transport, K, self.block_fraction, self.random_state) if K else None
             if K:
                 full.split(fold)  # the folds' Gram data, computed once per transport and layout
-        Y_omega = full.Y_omega
+            g, W, Q_cone = full.nonnegative_lobes  # computed once per transport
         with self._timed("solve_s"):
             y = b.mean(axis=1)  # luminance of the albedo-corrected channels
             # One pass over T: Tᵀb per channel and Tᵀ(y on fold f) per fold.
@@ -234,16 +235,27 @@ class SparseMethod(Method):
             else:
                 ratio, self.noise_sigma_, kkt = scaled_lasso(solver, at, full, y, u_y, q_y, lam_max)
             self.cv_path_ = readonly(np.column_stack([ratios[: len(path)], np.asarray(path).reshape(-1, 2)]))
-            on = solver.z > 0
-            order = np.argsort(solver.fac.indices[on])
-            S = solver.fac.indices[on][order]
-            s = np.zeros((len(S), C))
+            # The lighting at that λ, with the smooth part in the cone of non-negative radiance
+            # (class Notes, step 3), warm-started on the support of the free-SH selection.
+            J = W.shape[1]
+            q_cone = np.vstack([Utb, W.T @ Utb])
+            penalised = np.concatenate([np.ones(N), np.zeros(J)])  # sources pay λ, the smooth part does not
+            cone = ActiveSet(Q_cone, np.column_stack([q_cone.mean(axis=1), penalised, q_cone]))
+            cone.start(solver.support)
+            kkt = max(kkt, cone.solve(at(ratio)))
+            on = cone.z > 0
+            order = np.argsort(cone.fac.indices[on])
+            idx = cone.fac.indices[on][order]
+            z = np.zeros((len(idx), C))
             for c in range(C):
-                z, kkt_c = solver.refit(np.eye(2 + C)[2 + c], check=True)
-                s[:, c] = np.maximum(z[on][order], 0.0)
+                z_c, kkt_c = cone.refit(np.eye(2 + C)[2 + c], check=True)
+                z[:, c] = np.maximum(z_c[on][order], 0.0)
                 kkt = max(kkt, kkt_c)
+            is_source = idx < N
+            S, s = idx[is_source], z[is_source]
+            lobes = np.zeros((J, C))
+            lobes[idx[~is_source] - N] = z[~is_source]
             self.support_ = S
-            sh = full.sh_fit(Y_omega.T @ Utb, S, s).T  # (C, 9)
             obs = full.observability
         self.lambda_ = lam_max * ratio
         self.lambda_ratio_ = ratio
@@ -254,10 +266,11 @@ class SparseMethod(Method):
         self.n_traces_ = 0
         if self.refine and len(S) and self.refine_sources and self.max_traces:
             with self._timed("refine_s"):
-                directions, s, sh, source_obs, refined, kkt_r, self.n_traces_ = refine(
-                    transport, b, Utb, S, s, refine_sources=self.refine_sources, max_traces=self.max_traces,
+                directions, s, lobes, source_obs, refined, kkt_r, self.n_traces_ = refine(
+                    transport, b, Utb, S, s, lobes, refine_sources=self.refine_sources, max_traces=self.max_traces,
                     merge_radius=self.merge_radius)
             kkt = max(kkt, kkt_r)
+        sh = (g @ lobes).T  # (C, 9): non-negative radiance on the whole sphere
         keep = np.any(s > 0, axis=1)
         directions, s, source_obs = directions[keep], s[keep], source_obs[keep]
         order = np.argsort(-s.mean(axis=1), kind="stable")
@@ -275,6 +288,7 @@ class SparseMethod(Method):
             "noise_sigma": self.noise_sigma_,
             "cv_path": [[float(v) for v in row] for row in self.cv_path_],
             "n_support": int(len(S)),
+            "n_lobes": int(np.sum(np.any(lobes > 0, axis=1))),
             "n_sources": int(len(s)),
             "kkt_violation": float(kkt),
             "refined": refined,

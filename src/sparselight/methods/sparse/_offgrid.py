@@ -9,7 +9,6 @@ image is fitted better. Every product is exact Gram form over grid columns and t
 """
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from ...solvers.active_set import nnls_columns
 
@@ -21,7 +20,7 @@ _SEARCH_STOP = 1.0 / 32.0
 _SEARCH_SHRINK = 0.5
 
 
-def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius):
+def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_radius):
     """Move the strongest lights off the grid (`SparseMethod` Notes, step 4).
 
     Parameters
@@ -36,6 +35,8 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
         Grid indices of the selected sources.
     s : (k, C) float64
         Their irradiances (the refit).
+    lobes : (J, C) float64
+        The coefficients ≥ 0 of the smooth part on `HarmonicProjection.nonnegative_lobes`.
     refine_sources, max_traces, merge_radius
         As `SparseMethod`'s parameters.
 
@@ -43,7 +44,8 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
     -------
     directions : (k', 3) float64
     irradiance : (k', C) float64
-    sh : (C, 9) float64
+    lobes : (J, C) float64
+        The smooth part, refitted with the sources.
     observability : (k',) float64
         ‖(I − P) B_k‖ of each source's image over the grid's largest.
     refined : list of dict
@@ -54,10 +56,9 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
         Source images ray traced.
     """
     H = transport.harmonic_images(2)  # (d, 9) pixel form, for the search objective
-    M_pix = cho_factor(H.T @ H, lower=True)
     spacing = float(np.sqrt(np.mean(transport.solid_angle)))  # rad, grid spacing
     cols = _Columns(transport, b, Utb, S)
-    E = s.copy()
+    E, A = s.copy(), np.array(lobes, dtype=np.float64)
     budget, n_traces_total = int(max_traces), 0
     done = np.zeros(len(cols), dtype=bool)
     refined, kkt = [], 0.0
@@ -70,16 +71,14 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
         cos = np.clip(cols.directions @ cols.directions[i], -1.0, 1.0)
         members = np.flatnonzero((np.arccos(cos) <= merge_radius * spacing) & (lum > 0) & ~done)
         start = _normalise(lum[members] @ cols.directions[members])
-        # The image left to the refined light (+ SH): b minus every other source.
-        r = b - cols.render_all(E) + cols.render(members, E[members])
-        Mi_Hr = cho_solve(M_pix, H.T @ r)
+        # The image left to the refined light: b minus every other source and the smooth part.
+        r = b - cols.render_all(E) + cols.render(members, E[members]) - H @ (cols.g @ A)
 
-        def objective(omegas, r=r, Mi_Hr=Mi_Hr):
+        def objective(omegas, r=r):
             t = transport.source_images(omegas).astype(np.float64)  # (d, n)
-            Ht = H.T @ t
-            tt = np.einsum("pn,pn->n", t, t) - np.einsum("jn,jn->n", Ht, cho_solve(M_pix, Ht))
-            tr = t.T @ r - Ht.T @ Mi_Hr  # (n, C): ⟨(I − P)t, (I − P)r⟩
-            gain = np.sum(np.maximum(tr, 0.0) ** 2, axis=1) / np.where(tt > 0, tt, np.inf)
+            tt = np.einsum("pn,pn->n", t, t)
+            # The fit's gain from one source of the best irradiance ≥ 0 per channel at each ω.
+            gain = np.sum(np.maximum(t.T @ r, 0.0) ** 2, axis=1) / np.where(tt > 0, tt, np.inf)
             return -gain, t
 
         omega, image, n_traces = pattern_search(start, objective, 0.5 * spacing, _SEARCH_STOP * spacing, budget)
@@ -94,21 +93,30 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
         same = members[np.arccos(np.clip(cols.directions[members] @ omega, -1.0, 1.0)) < 0.5 * spacing]
         E_try[same] = 0.0
         # Refit the sources near the light (within twice the merge radius, the new one
-        # included, warm-started) with all others fixed, in exact Gram form.
+        # included) and the smooth part, warm-started, with all other sources fixed, in exact
+        # Gram form; the variables are the columns idx followed by the lobes.
         idx = np.flatnonzero((E_before.mean(axis=1) > 0) | (np.arange(len(cols)) == k_new))
         Q, q = cols.problem(idx)
         near = np.arccos(np.clip(cols.directions[idx] @ omega, -1.0, 1.0)) <= 2.0 * merge_radius * spacing
         near &= ~np.isin(idx, same)
         far = ~near & ~np.isin(idx, same)
-        E_loc, kkt_i = nnls_columns(Q[np.ix_(near, near)], q[near] - Q[np.ix_(near, far)] @ E_try[idx[far]], x0=E_try[idx[near]])
+        free = np.concatenate([near, np.ones(len(A), dtype=bool)])
+        fixed = np.concatenate([far, np.zeros(len(A), dtype=bool)])
+        X_try = np.vstack([E_try[idx], A])
+        X_loc, kkt_i = nnls_columns(Q[np.ix_(free, free)], q[free] - Q[np.ix_(free, fixed)] @ X_try[fixed], x0=X_try[free])
         kkt = max(kkt, kkt_i)
-        E_after = E_try.copy()
-        E_after[idx[near]] = E_loc
-        obj_before = _objective(Q, q, E_before[idx])
-        obj = _objective(Q, q, E_after[idx])
+        X_after = X_try.copy()
+        X_after[free] = X_loc
+        obj_before = _objective(Q, q, np.vstack([E_before[idx], A]))
+        obj = _objective(Q, q, X_after)
         # Keep the move only if the whole image is fitted better than on the grid.
         accepted = obj < obj_before
-        E = E_after if accepted else E_before
+        if accepted:
+            E = E_try
+            E[idx] = X_after[: len(idx)]
+            A = X_after[len(idx):]
+        else:
+            E = E_before
         refined.append({
             "accepted": bool(accepted),
             "residual_reduction": float((obj_before - obj) / max(abs(obj_before), 1e-300)),
@@ -125,17 +133,16 @@ def refine(transport, b, Utb, S, s, *, refine_sources, max_traces, merge_radius)
         # The moves were kept on local refits; one global refit (warm-started) lets every
         # other source adapt to the new shadows. NNLS: it can only lower the residual.
         Q, q = cols.problem(active)
-        E_act, kkt_g = nnls_columns(Q, q, x0=E[active])
+        X, kkt_g = nnls_columns(Q, q, x0=np.vstack([E[active], A]))
         kkt = max(kkt, kkt_g)
         E[:] = 0.0
-        E[active] = E_act
+        E[active], A = X[: len(active)], X[len(active):]
         active = np.flatnonzero(E.mean(axis=1) > 0)
-    BtB, HtB, _ = cols.gram(active)
-    sh = np.linalg.solve(cols.projection.HtH, cols.projection.Y_omega.T @ Utb - HtB @ E[active]).T
+    BtB, HtB, _, _ = cols.gram(active)
     # ‖(I − P) B_k‖² per source, over the largest on the grid (`observability`).
     res2 = np.maximum(np.diag(BtB) - np.einsum("jk,jk->k", HtB, np.linalg.solve(cols.projection.HtH, HtB)), 0.0)
     obs = np.sqrt(res2) / max(float(np.sqrt(cols.projection.residual_sq).max()), 1e-300)
-    return cols.directions[active], E[active], sh, obs, refined, kkt, n_traces_total
+    return cols.directions[active], E[active], A, obs, refined, kkt, n_traces_total
 
 
 class _Columns:
@@ -144,6 +151,7 @@ class _Columns:
     def __init__(self, transport, b, Utb, S):
         self.transport = transport
         self.projection = transport.projection
+        self.g, self.W, self.Q_lobes = self.projection.nonnegative_lobes
         self.b = b
         self.Utb = Utb  # Tᵀb (N, C)
         self.directions = transport.omega[S].copy()
@@ -181,7 +189,7 @@ class _Columns:
         return out
 
     def gram(self, idx):
-        """BᵀB (k, k), HᵀB (9, k) and Bᵀb (k, C) for the columns idx, exact (grid parts from TᵀT)."""
+        """BᵀB (k, k), HᵀB (9, k), Bᵀb (k, C) and TᵀB (N, k) for the columns idx, exact (grid parts from TᵀT)."""
         idx = np.asarray(idx, dtype=int)
         g = self.grid[idx]
         on = g >= 0
@@ -201,17 +209,23 @@ class _Columns:
         Btb[on] = self.Utb[g[on]]
         for n in off:
             Btb[n] = self.traced[idx[n]][0] @ self.b
-        return BtB, self.projection.Y_omega.T @ TtB, Btb
+        return BtB, self.projection.Y_omega.T @ TtB, Btb, TtB
 
     def problem(self, idx):
-        """Q = Bᵀ(I − P)B (k, k) and q = Bᵀ(I − P)b (k, C) for the columns idx (exact Gram form)."""
-        BtB, HtB, Btb = self.gram(idx)
-        Mi_HtB = np.linalg.solve(self.projection.HtH, HtB)
-        return BtB - HtB.T @ Mi_HtB, Btb - Mi_HtB.T @ (self.projection.Y_omega.T @ self.Utb)
+        """The fit by the columns idx and the smooth part's lobes, exact Gram form: Q (k+J, k+J), q (k+J, C).
+
+        The lobes' images are T W (`HarmonicProjection.nonnegative_lobes`): their products with a
+        column B are (TᵀB)ᵀW, with each other WᵀTᵀTW.
+        """
+        BtB, _, Btb, TtB = self.gram(idx)
+        N = self.transport.n_directions
+        BtL = TtB.T @ self.W  # (k, J)
+        Q = np.block([[BtB, BtL], [BtL.T, self.Q_lobes[N:, N:]]])
+        return 0.5 * (Q + Q.T), np.vstack([Btb, self.W.T @ self.Utb])
 
 
 def _objective(Q, q, E):
-    """Σ_c ½ e_cᵀ Q e_c − q_cᵀ e_c = ½ Σ_c ‖(I − P)(b_c − B e_c)‖² − const."""
+    """Σ_c ½ e_cᵀ Q e_c − q_cᵀ e_c = ½ Σ_c ‖b_c − B e_c‖² − const, for the columns B of `_Columns.problem`."""
     return float(0.5 * np.einsum("kc,kc->", E, Q @ E) - np.einsum("kc,kc->", q, E))
 
 
