@@ -15,9 +15,9 @@ from sparselight.camera import Camera
 from sparselight.envmap import envmap_to_weights
 from sparselight.errors import InputError
 from sparselight.lighting import Lighting
-from sparselight.scene import Scene, SceneObject
+from sparselight.scene import Scene, SceneObject, builtin_scene
 from sparselight.sphere import equirect_directions, equirect_solid_angle, real_sh
-from sparselight.transport import build_transport
+from sparselight.transport import build_transport, object_coverage
 
 mitsuba = pytest.mark.mitsuba
 
@@ -66,9 +66,10 @@ def test_mitsuba_direction_is_the_direction_light_travels():
     np.testing.assert_array_equal(ref.mitsuba_direction(omega[0]), -omega[0])
 
 
-def test_sensor_to_world_maps_opencv_axes():
+def test_sensor_maps_opencv_axes():
     cam = Camera.look_at([1.0, -3.0, 2.0], [0.0, 0.0, 0.5], fov_y=35, width=40, height=30)
-    M, params = ref.mitsuba_sensor_to_world(cam)
+    plugin, M, params = ref.mitsuba_sensor(cam)
+    assert plugin == "perspective"
     np.testing.assert_allclose(M[:3, 3], cam.center)
     # Mitsuba camera +z is our forward, +y our up (−y_cv), +x our left (−x_cv).
     np.testing.assert_allclose(M[:3, 2], cam.R[2], atol=1e-12)
@@ -78,12 +79,27 @@ def test_sensor_to_world_maps_opencv_axes():
     assert params["principal_point_offset_x"] == 0.0 and params["principal_point_offset_y"] == 0.0
 
 
-def test_sensor_refuses_non_square_pixels():
-    cam = Camera.look_at([1.0, -3.0, 2.0], [0.0, 0.0, 0.5])
-    K = cam.K.copy()
-    K[0, 0] *= 1.1
-    with pytest.raises(InputError, match="square pixels"):
-        ref.mitsuba_sensor_to_world(Camera(K, cam.R, cam.t, cam.width, cam.height))
+def _k_camera(base, ratio=1.0, offset=(0.0, 0.0)):
+    """``base`` with f_x scaled by ``ratio`` and the principal point moved by ``offset`` pixels."""
+    K = base.K.copy()
+    K[0, 0] *= ratio
+    K[0, 2] += offset[0]
+    K[1, 2] += offset[1]
+    return Camera(K, base.R, base.t, base.width, base.height)
+
+
+def test_sensor_for_non_square_pixels_is_the_pinhole_plugin():
+    """f_x ≠ f_y (the issue's calibrated camera: 3772.08 vs 3759.01) goes to the K pinhole, OpenCV axes."""
+    base = Camera.look_at([1.0, -3.0, 2.0], [0.0, 0.0, 0.5], width=4000, height=3000)
+    K = np.array([[3772.08, 0.0, 2011.3], [0.0, 3759.01, 1490.7], [0.0, 0.0, 1.0]])
+    cam = Camera(K, base.R, base.t, 4000, 3000)
+    plugin, M, params = ref.mitsuba_sensor(cam)
+    assert plugin == ref.PINHOLE_SENSOR
+    np.testing.assert_allclose(M[:3, :3], cam.R.T, atol=1e-15)
+    np.testing.assert_allclose(M[:3, 3], cam.center)
+    np.testing.assert_array_equal(M[3], [0, 0, 0, 1])
+    assert params == {"fx": 3772.08, "fy": 3759.01, "cx": 2011.3, "cy": 1490.7}
+    assert ref.mitsuba_sensor(_k_camera(base, 1 + 1e-7))[0] == "perspective"  # square within 1e-6
 
 
 def _sphere_quadrature(n):
@@ -169,20 +185,66 @@ def test_probe_rejects_a_broken_variant(variant):
 
 
 @mitsuba
+@pytest.mark.parametrize("ratio", [1.0, 1.01, 1.2])
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (3.0, -2.0)])
-def test_camera_agreement_positions(variant, offset):
-    """Mitsuba's mean hit position in each pixel projects (with our Camera) onto that pixel's centre."""
+def test_camera_agreement_positions(variant, offset, ratio):
+    """Mitsuba's mean hit position in each pixel projects (with our Camera) onto that pixel's centre.
+
+    ``ratio`` = f_x / f_y: 1 is Mitsuba's ``perspective`` sensor, else the K pinhole plugin.
+    """
     base = Camera.look_at([0.5, -2.0, 3.0], [0.0, 0.0, 0.0], fov_y=40, width=40, height=24)
-    K = base.K.copy()
-    K[0, 2] += offset[0]  # an off-centre principal point
-    K[1, 2] += offset[1]
-    cam = Camera(K, base.R, base.t, base.width, base.height)
+    cam = _k_camera(base, ratio, offset)  # an off-centre principal point, non-square pixels
     positions = ref.render_mitsuba_positions(_plane_scene(camera=cam), spp=256)
     uv, depth = cam.project(positions.reshape(-1, 3))
     rows, cols = np.mgrid[: cam.height, : cam.width]
     err = uv - np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], axis=1)
     assert np.all(depth > 0)
-    assert np.abs(err).max() < 0.15  # measured max 0.07 px (256 random samples per pixel)
+    # measured max 0.07 px with either sensor (256 random samples per pixel); the square sensor on
+    # the ratio-1.01 camera would be off by up to 0.2 px at the image's edge, on the 1.2 one by 4 px
+    assert np.abs(err).max() < 0.15
+
+
+def _interior(coverage):
+    """(H, W) bool: pixels whose 3 × 3 neighbourhood is wholly covered or wholly empty (away from edges)."""
+    def everywhere(m):
+        pad = np.pad(m, 1, mode="edge")
+        return np.all([pad[i : i + m.shape[0], j : j + m.shape[1]] for i in range(3) for j in range(3)], axis=0)
+
+    return everywhere(coverage == 1) | everywhere(coverage == 0)
+
+
+@mitsuba
+@pytest.mark.parametrize("ratio", [1.01, 1.2])
+def test_non_square_camera_agrees_with_the_transport(variant, ratio):
+    """A builtin scene through a K camera with f_x = ratio · f_y and an off-centre principal point:
+    Mitsuba and our transport give the same image of a directional light and the same geometry mask."""
+    teacup = builtin_scene("teacup", width=48, height=40)
+    cam = _k_camera(teacup.camera, ratio, (3.3, -2.1))
+    scene = teacup.with_camera(cam)
+    omega = np.array([0.45, -0.3, 0.84]) / np.linalg.norm([0.45, -0.3, 0.84])
+    transport = build_transport(scene, omega=omega[None], spp=16, cache=False)
+    ours = Lighting(np.zeros((1, 0)), omega[None], np.array([[2.0]])).render(transport)
+    image = ref.render_mitsuba(scene, sources=[(omega, 2.0)], spp=256).mean(axis=2)
+    mitsuba_px = image.ravel()[transport.pixel_index]
+    # measured RMS 2.73 (1.01) and 2.79 (1.2), the anti-aliasing floor of 4 × 4 strata (2.38 with
+    # square pixels, 2.77 at 1024 spp); the square-pixel camera f_x = f_y instead: 6.3 and 49.7
+    assert _rms255(ours, mitsuba_px, slice(None)) < 4.0
+    assert mitsuba_px.mean() == pytest.approx(ours.mean(), rel=3e-3)  # measured 2e-4
+
+    # The silhouettes, on the objects without the ground plane: the alpha of Mitsuba's path
+    # integrator (box filter) is the share of samples that hit geometry.
+    objects = Scene([o for o in teacup.objects if o.name != "ground"], cam, "teacup-objects")
+    doc = ref.mitsuba_scene_dict(objects, spp=256)
+    doc["sensor"]["film"]["pixel_format"] = "rgba"
+    alpha = ref._render_dict(doc, 256, 0)[..., 3]
+    coverage = object_coverage(objects, 16).sum(axis=2)
+    interior = _interior(coverage)
+    assert interior.sum() > 0.75 * interior.size
+    np.testing.assert_array_equal(alpha[interior], coverage[interior])  # 0 or 1 exactly, pixel by pixel
+    mask = build_transport(objects, omega=omega[None], spp=16, cache=False).mask
+    np.testing.assert_array_equal((alpha > 0)[interior], mask[interior])
+    # along the edges: measured RMS 0.0085 (1.01) and 0.0090 (1.2); f_x = f_y instead: 0.026 and 0.25
+    assert np.sqrt(np.mean((alpha - coverage) ** 2)) < 0.015
 
 
 @mitsuba

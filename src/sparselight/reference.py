@@ -7,16 +7,24 @@ checked (DESIGN.md §6). This module translates our conventions (DESIGN.md §1) 
 - **Geometry.** Each object becomes a triangle mesh with flat face normals (no vertex normals) and a
   ``twosided`` ``diffuse`` BSDF of the object's RGB albedo, as our transport shades with the
   geometric normal turned toward the camera.
-- **Camera** (`mitsuba_sensor_to_world`). Mitsuba's camera space looks down +z with +y up and +x to
-  the *left* (image columns grow toward −x, rows toward −y), OpenCV's looks down +z with +y down and
-  +x right: the two differ by diag(−1, −1, 1). So ``to_world = [Rᵀ·diag(−1, −1, 1) | c]`` for our
-  world-to-camera R and camera centre c. The vertical field of view comes from f_y
-  (``fov_axis: 'y'``); an off-centre principal point is ``principal_point_offset_x = −(c_x − W/2)/W``
-  and ``principal_point_offset_y = −(c_y − H/2)/H``. Non-square pixels and skew are not
-  representable by Mitsuba's ``perspective`` sensor and are refused.
+- **Camera** (`mitsuba_sensor`). Mitsuba's camera space looks down +z with +y up and +x to the
+  *left* (image columns grow toward −x, rows toward −y), OpenCV's looks down +z with +y down and +x
+  right: the two differ by diag(−1, −1, 1). With square pixels (f_x = f_y) the camera is Mitsuba's
+  own ``perspective`` sensor with ``to_world = [Rᵀ·diag(−1, −1, 1) | c]`` for our world-to-camera R
+  and camera centre c, the vertical field of view from f_y (``fov_axis: 'y'``) and an off-centre
+  principal point as ``principal_point_offset_x = −(c_x − W/2)/W``, ``principal_point_offset_y =
+  −(c_y − H/2)/H``. Calibrated cameras have f_x ≠ f_y (by 0.3 % for f_x = 3772.08, f_y = 3759.01),
+  which that sensor cannot represent: its pixels are square by construction and it refuses a scale
+  in ``to_world`` ("Scale factors in the camera-to-world transformation are not allowed!", Mitsuba
+  3.9). Such a camera is the Python sensor plugin ``sparselight_pinhole`` registered here, which
+  traces the ray of film position (u, v) along Rᵀ·((u − c_x)/f_x, (v − c_y)/f_y, 1) from c — the
+  inverse of K, as `Camera.rays`, written in Dr.Jit — with the same near/far clipping as
+  ``perspective``. In the LLVM variants it is traced once per render into the kernel and costs
+  nothing; in ``scalar_rgb`` it is called per sample from Python and is slow.
   Measured (``tests/test_reference.py``): Mitsuba's per-pixel mean hit position (256 random
-  samples), projected with `Camera.project`, lands within 0.07 px of the pixel centre, with and
-  without an off-centre principal point; a one-pixel error would show as 1 px.
+  samples), projected with `Camera.project`, lands within 0.07 px of the pixel centre with either
+  sensor, with and without an off-centre principal point and with f_x = 1.01 f_y or 1.2 f_y; a
+  one-pixel error would show as 1 px.
 - **Directional sources** (`mitsuba_direction`). Mitsuba's ``directional`` emitter takes the
   direction light *travels*, −ω, and an ``irradiance`` (power per unit area normal to the beam),
   the same quantity as our sources' irradiance.
@@ -48,7 +56,8 @@ from .sphere import equirect_directions
 __all__ = [
     "mitsuba_variant",
     "mitsuba_direction",
-    "mitsuba_sensor_to_world",
+    "mitsuba_sensor",
+    "PINHOLE_SENSOR",
     "envmap_to_mitsuba",
     "MITSUBA_ENVMAP_TO_WORLD",
     "mitsuba_scene_dict",
@@ -69,6 +78,13 @@ MITSUBA_ENVMAP_TO_WORLD = np.array(
 )
 # OpenCV camera axes (x right, y down, z forward) in Mitsuba's camera space (x left, y up, z forward).
 _OPENCV_TO_MITSUBA_CAMERA = np.diag([-1.0, -1.0, 1.0])
+
+# Relative |f_x − f_y| / f_y up to which Mitsuba's square-pixel ``perspective`` sensor is used: at
+# 8192 px it moves the image's edge by 0.004 px.
+_SQUARE_PIXEL_RTOL = 1e-6
+#: Name of the Python sensor plugin for cameras with f_x ≠ f_y (registered per variant on first use).
+PINHOLE_SENSOR = "sparselight_pinhole"
+_registered_pinhole = set()  # variants in which PINHOLE_SENSOR is registered
 
 # One llvm render call traces width·height·spp paths at once (wavefront); more than ~4 M samples
 # per call costs GiBs of memory, so larger renders are split into passes that are averaged.
@@ -186,30 +202,42 @@ def mitsuba_direction(omega):
     return -np.asarray(omega, dtype=np.float64)
 
 
-def mitsuba_sensor_to_world(camera):
-    """Mitsuba ``perspective`` sensor parameters that reproduce our pinhole ``camera`` exactly.
+def mitsuba_sensor(camera):
+    """The Mitsuba sensor that reproduces our pinhole ``camera`` exactly (module docstring).
+
+    Plain NumPy; `mitsuba_scene_dict` adds the clip planes, film and sampler.
+
+    Parameters
+    ----------
+    camera : Camera
 
     Returns
     -------
+    plugin : str
+        ``'perspective'`` when f_x = f_y (relative difference ≤ 1e-6), else `PINHOLE_SENSOR`.
     to_world : (4, 4) float64
-        Camera-to-world matrix ``[Rᵀ·diag(−1, −1, 1) | centre]`` (module docstring).
-    params : dict
-        ``fov`` (degrees, vertical), ``fov_axis`` ('y'), ``principal_point_offset_x``/``_y``
-        (fractions of the film size).
+        Sensor-to-world matrix, a rotation and the camera centre: ``[Rᵀ·diag(−1, −1, 1) | c]`` for
+        ``perspective`` (Mitsuba's camera axes), ``[Rᵀ | c]`` for `PINHOLE_SENSOR` (OpenCV's).
+    params : dict of float
+        ``perspective``: ``fov`` (degrees, vertical), ``fov_axis`` ('y'), ``principal_point_offset_x``
+        and ``_y`` (fractions of the film size). `PINHOLE_SENSOR`: ``fx``, ``fy``, ``cx``, ``cy``
+        (pixels, K's entries).
 
     Raises
     ------
     InputError
-        When K has skew or non-square pixels (f_x ≠ f_y), which Mitsuba's sensor cannot represent.
+        When K has skew (neither sensor has one; `Camera` refuses it too).
     """
     K = camera.K
     if abs(K[0, 1]) > 1e-9 * K[0, 0]:
-        raise InputError(f"Mitsuba's perspective sensor has no skew; the camera's K[0, 1] is {K[0, 1]}")
-    if abs(K[0, 0] - K[1, 1]) > 1e-6 * K[1, 1]:
-        raise InputError(f"Mitsuba's perspective sensor needs square pixels; the camera has fx={K[0, 0]}, fy={K[1, 1]}")
+        raise InputError(f"Mitsuba's sensors have no skew; the camera's K[0, 1] is {K[0, 1]}")
     to_world = np.eye(4)
-    to_world[:3, :3] = camera.R.T @ _OPENCV_TO_MITSUBA_CAMERA
     to_world[:3, 3] = camera.center
+    if abs(K[0, 0] - K[1, 1]) > _SQUARE_PIXEL_RTOL * K[1, 1]:
+        to_world[:3, :3] = camera.R.T
+        params = {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
+        return PINHOLE_SENSOR, to_world, params
+    to_world[:3, :3] = camera.R.T @ _OPENCV_TO_MITSUBA_CAMERA
     params = {
         "fov": camera.fov_y,
         "fov_axis": "y",
@@ -217,7 +245,50 @@ def mitsuba_sensor_to_world(camera):
         "principal_point_offset_x": -(K[0, 2] - camera.width / 2.0) / camera.width,
         "principal_point_offset_y": -(K[1, 2] - camera.height / 2.0) / camera.height,
     }
-    return to_world, params
+    return "perspective", to_world, params
+
+
+def _register_pinhole(mi):
+    """Register `PINHOLE_SENSOR` in the current variant (once per variant)."""
+    variant = mi.variant()
+    if variant in _registered_pinhole:
+        return
+    import drjit as dr
+
+    class PinholeSensor(mi.Sensor):
+        """A pinhole of intrinsics f_x, f_y, c_x, c_y (pixels), OpenCV axes, ``to_world = [Rᵀ | c]``."""
+
+        def __init__(self, props):
+            super().__init__(props)
+            self.fx, self.fy = float(props["fx"]), float(props["fy"])
+            self.cx, self.cy = float(props["cx"]), float(props["cy"])
+            self.near_clip = float(props.get("near_clip", 1e-2))
+            self.far_clip = float(props.get("far_clip", 1e4))
+            self.m_needs_sample_3 = False  # no aperture
+
+        def sample_ray(self, time, sample1, sample2, sample3, active=True):
+            wavelengths, weight = self.sample_wavelengths(dr.zeros(mi.SurfaceInteraction3f), sample1, active)
+            film = self.film()
+            # sample2 ∈ [0, 1)² spans the crop window; (u, v) are continuous pixel coordinates of the film
+            u = sample2.x * film.crop_size().x + film.crop_offset().x
+            v = sample2.y * film.crop_size().y + film.crop_offset().y
+            d = dr.normalize(mi.Vector3f((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0))
+            to_world = self.world_transform()
+            inv_z = dr.rcp(d.z)  # clip planes are distances along the optical axis, as in 'perspective'
+            direction = to_world @ d
+            origin = to_world.translation() + direction * (self.near_clip * inv_z)
+            ray = mi.Ray3f(origin, direction, (self.far_clip - self.near_clip) * inv_z, time, wavelengths)
+            return ray, weight
+
+        def sample_ray_differential(self, time, sample1, sample2, sample3, active=True):
+            ray, weight = self.sample_ray(time, sample1, sample2, sample3, active)
+            return mi.RayDifferential3f(ray), weight  # no differentials: no textures to filter
+
+        def to_string(self):
+            return f"PinholeSensor[fx={self.fx}, fy={self.fy}, cx={self.cx}, cy={self.cy}]"
+
+    mi.register_sensor(PINHOLE_SENSOR, lambda props: PinholeSensor(props))
+    _registered_pinhole.add(variant)
 
 
 # -- environment maps ------------------------------------------------------------------------------
@@ -438,7 +509,9 @@ def mitsuba_scene_dict(scene, *, envmap=None, envmap_bitmap=None, sources=None, 
         raise InputError(f"bounces must be an integer >= 1; got {bounces!r}")
     _check_spp(spp, sampler)
     cam = scene.camera
-    to_world, sensor_params = mitsuba_sensor_to_world(cam)
+    plugin, to_world, sensor_params = mitsuba_sensor(cam)
+    if plugin == PINHOLE_SENSOR:
+        _register_pinhole(mi)
     # Clip planes bracketing the scene: Mitsuba's defaults (0.01, 1e4) clip small or large scenes.
     corners = scene.triangles.reshape(-1, 3)
     far = 2.0 * float(np.max(np.linalg.norm(corners - cam.center, axis=1))) + scene.diagonal
@@ -446,7 +519,7 @@ def mitsuba_scene_dict(scene, *, envmap=None, envmap_bitmap=None, sources=None, 
         "type": "scene",
         "integrator": {"type": "path", "max_depth": int(bounces) + 1, "hide_emitters": True},
         "sensor": {
-            "type": "perspective",
+            "type": plugin,
             "to_world": mi.ScalarTransform4f(to_world.astype(np.float32)),
             "near_clip": far * 1e-6,
             "far_clip": far,
