@@ -2,10 +2,10 @@
 
 `read_image` is the one image reader: EXR and .hdr are linear, float TIFF too; the integer codes of
 8- and 16-bit PNG, JPEG and TIFF are scaled by their full scale and sRGB-decoded unless told they
-are linear. It returns float32 linear radiance, (H, W) for one channel or (H, W, 3) for RGB, and
-rejects unreadable files and NaN, infinite and negative values with an `InputError` naming the
-file; `read_json` gives the same one-line errors for the JSON files (scene, lighting, camera,
-points, objects).
+are linear (`read_depth` reads depth maps instead, as stored). It returns float32 linear radiance,
+(H, W) for one channel or (H, W, 3) for RGB, and rejects unreadable files and NaN, infinite and
+negative values with an `InputError` naming the file; `read_json` gives the same one-line errors
+for the JSON files (scene, lighting, camera, points, objects).
 """
 
 import hashlib
@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "read_image_codes", "PHOTO_EXTENSIONS", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
+__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "read_image_codes", "read_depth", "PHOTO_EXTENSIONS", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
 
 # OpenEXR DWA compression leaves tiny negative values in dark texels of some probes
 # (shared/probes/README.md: interior.exr). Values above −1e-3 × the image maximum are taken as
@@ -110,15 +110,20 @@ def _validate(img, path):
     return img
 
 
-def read_exr(path):
-    """Read an OpenEXR image: (H, W) for a one-channel file, else (H, W, 3) RGB; float32, validated."""
+def _exr_channels(path):
+    """An OpenEXR file's channels as stored: {name: (H, W) or (H, W, k) array} (OpenEXR groups RGB, RGBA)."""
     import OpenEXR
 
     try:
         f = OpenEXR.File(str(path))
-        channels = {name: ch.pixels for name, ch in f.channels().items()}
+        return {name: ch.pixels for name, ch in f.channels().items()}
     except Exception as exc:  # OpenEXR raises RuntimeError and others on broken files
         raise InputError(f"{path}: cannot read EXR: {exc}") from None
+
+
+def read_exr(path):
+    """Read an OpenEXR image: (H, W) for a one-channel file, else (H, W, 3) RGB; float32, validated."""
+    channels = _exr_channels(path)
     if "RGB" in channels or "RGBA" in channels:
         img = channels.get("RGB", channels.get("RGBA"))[..., :3]
     elif len(channels) == 1:
@@ -406,6 +411,62 @@ def read_image_codes(path):
     if ext not in _PHOTO_READERS:
         raise InputError(f"{path}: unsupported photo type {ext or '(none)'} (use .png, .jpg or .tif)")
     return _PHOTO_READERS[ext](path)
+
+
+def read_depth(path):
+    """The stored values of a one-channel depth map, exactly, as (H, W) float64.
+
+    No scaling and no sRGB decoding: the caller converts the values to lengths. NaN and ±inf are
+    kept as stored (depth maps mark missing depth with them, or with 0).
+
+    Parameters
+    ----------
+    path : path-like
+        By extension: ``.npy`` (a 2-D array of real numbers, or (H, W, 1)); ``.png`` and ``.tif``/
+        ``.tiff`` (one channel: the integer codes as `read_image_codes` reads them, 8 or 16 bits,
+        or the float samples of a float TIFF; an alpha channel is dropped); ``.exr`` (its only
+        channel, or the one named ``Z``).
+
+    Returns
+    -------
+    (H, W) float64
+
+    Raises
+    ------
+    InputError
+        One line naming the file: not found, an unsupported type, broken data, more than one
+        channel, not 2-D.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        with open(path, "rb") as f:
+            if f.read(6) != b"\x93NUMPY":  # the format's magic string (numpy.lib.format)
+                raise InputError(f"{path}: not a .npy file")
+        try:
+            values = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: cannot read .npy: {_one_line(exc)}") from None
+        if values.dtype.kind not in "iuf":
+            raise InputError(f"{path}: a depth map must hold real numbers; got dtype {values.dtype}")
+    elif ext == ".exr":
+        channels = _exr_channels(path)
+        if len(channels) != 1 and "Z" not in channels:
+            raise InputError(f"{path}: a depth EXR needs one channel or one named Z; got {', '.join(channels)}")
+        values = channels["Z"] if "Z" in channels else next(iter(channels.values()))
+    elif ext in (".png", ".tif", ".tiff"):
+        values = read_image_codes(path)[0]
+    else:
+        raise InputError(f"{path}: unsupported depth map type {ext or '(none)'} (use .npy, .png, .exr or .tif)")
+    if values.ndim == 3 and values.shape[2] == 1:
+        values = values[..., 0]
+    if values.ndim != 2:
+        raise InputError(f"{path}: a depth map must have one channel, shape (H, W); got shape {values.shape}")
+    if values.size == 0:
+        raise InputError(f"{path}: the depth map is empty")
+    return np.asarray(values, dtype=np.float64)
 
 
 def read_image(path, *, srgb=True):

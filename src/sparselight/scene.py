@@ -9,7 +9,10 @@ A scene file is JSON (DESIGN.md §5); mesh paths are relative to the file::
 
 Per object, optional ``translate`` (3,), ``rotate_deg`` (x, y, z, applied in that order about the
 world axes, before the translation) and ``scale`` (a number or (3,)). ``builtin`` names a procedural
-object (``ground``) or a whole builtin scene, whose objects are all added. The format is declared
+object (``ground``) or a whole builtin scene, whose objects are all added. An object may also be a
+depth map, ``{"depth": "depth.png", "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "scale": 0.001}``
+(`sparselight.depth`: a height-field mesh, in a world frame with z up and the camera above the
+origin); a scene file with one needs no ``camera``. The format is declared
 once, in `sparselight.schema` (``sparselight schema scene``); the loaders here build from its models.
 """
 
@@ -24,8 +27,8 @@ import trimesh
 
 from .camera import Camera
 from .errors import InputError
-from .io import read_json
-from .schema import MAX_IMAGE_SIDE, load, validate
+from .io import read_depth, read_json
+from .schema import MAX_IMAGE_SIDE, DepthObjectEntry, load, validate
 
 __all__ = ["SceneObject", "Scene", "load_scene", "load_objects", "builtin_scene", "builtin_scene_names"]
 
@@ -216,6 +219,29 @@ def _load_mesh(path, where):
     return loaded
 
 
+def _depth_object(entry, where, base):
+    """The SceneObject and camera of one validated `schema.DepthObjectEntry` (`sparselight.depth`)."""
+    from .depth import depth_mesh
+
+    path = base / entry.depth
+    try:
+        values = read_depth(path)
+    except InputError as exc:
+        raise InputError(f"{where}.depth: {exc}") from None
+    mesh, camera = depth_mesh(values, entry.K, scale=entry.scale, up=entry.up, max_depth_jump=entry.max_depth_jump,
+                              camera_height=entry.camera_height, where=f"{where}.depth: {path}")
+    albedo = _albedo(_DEFAULT_ALBEDO if entry.albedo is None else entry.albedo, where)
+    return SceneObject(Path(entry.depth).stem if entry.name is None else entry.name, mesh, albedo), camera
+
+
+def _entry_objects(entry, index, base, source):
+    """(SceneObjects, camera or None) of one validated entry: the camera of a depth map, None otherwise."""
+    if isinstance(entry, DepthObjectEntry):
+        obj, camera = _depth_object(entry, f"{source}: objects[{index}]", base)
+        return [obj], camera
+    return _objects_from_entry(entry, index, base, source), None
+
+
 def _objects_from_entry(entry, index, base, source):
     """SceneObjects of one validated `schema.SceneObjectEntry` (a builtin scene gives several)."""
     where = f"{source}: objects[{index}]"
@@ -239,13 +265,17 @@ def _objects_from_entry(entry, index, base, source):
 def scene_from_dict(doc, base=Path("."), source="scene"):
     """A Scene from a parsed scene file (`sparselight.schema.SceneFile`).
 
-    ``base`` resolves relative mesh paths, ``source`` names the file in errors.
+    ``base`` resolves relative mesh and depth-map paths, ``source`` names the file in errors. Without
+    ``camera`` the camera is that of the first depth object (`sparselight.depth.depth_mesh`).
     """
     spec = validate("scene", doc, source)
-    objects = []
+    objects, cameras = [], []
     for i, entry in enumerate(spec.objects):
-        objects.extend(_objects_from_entry(entry, i, base, source))
-    return Scene(objects, Camera.from_spec(spec.camera), Path(source).stem if spec.name is None else spec.name)
+        entry_objects, camera = _entry_objects(entry, i, base, source)
+        objects.extend(entry_objects)
+        cameras.append(camera)
+    camera = Camera.from_spec(spec.camera) if spec.camera is not None else next(c for c in cameras if c is not None)
+    return Scene(objects, camera, Path(source).stem if spec.name is None else spec.name)
 
 
 def load_objects(path):
@@ -258,7 +288,7 @@ def load_objects(path):
     spec = load("objects", path)
     objects = []
     for i, entry in enumerate(spec.objects):
-        objects.extend(_objects_from_entry(entry, i, path.parent, str(path)))
+        objects.extend(_entry_objects(entry, i, path.parent, str(path))[0])
     return objects
 
 

@@ -140,7 +140,7 @@ def _tagged(*members, error):
     return Annotated[first | second, Discriminator(pick, custom_error_type="wrong_type", custom_error_message=error)]
 
 
-_TAGS = {"<number>", "<list>", "<K, R, t>", "<look-at>"}
+_TAGS = {"<number>", "<list>", "<K, R, t>", "<look-at>", "<depth>", "<mesh or builtin>"}
 
 _Albedo01 = _number("reflectance in [0, 1]", ge=0, le=1)
 _Albedo = _tagged(
@@ -204,11 +204,14 @@ class LookAtCamera(_Strict):
         return self
 
 
+_Intrinsics = _vector(_vector(_number("pixels", ge=-K_MAX, le=K_MAX), 3, "row"), 3,
+                      "intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels, fx > 0, fy > 0")
+
+
 class MatrixCamera(_Strict):
     """A camera by intrinsics K and world-to-camera R, t (x_cam = R x + t), as written by export and register."""
 
-    K: _vector(_vector(_number("pixels", ge=-K_MAX, le=K_MAX), 3, "row"), 3,
-               "intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels, fx > 0, fy > 0")
+    K: _Intrinsics
     R: _vector(_vector(_Unit, 3, "row"), 3, f"world-to-camera rotation: orthonormal within {ROTATION_TOL:g}, det +1")
     t: _vector(_number("scene units", ge=-TRANSLATION_MAX, le=TRANSLATION_MAX), 3, "world-to-camera translation")
     width: _Side
@@ -295,15 +298,81 @@ class SceneObjectEntry(_Strict):
         return self
 
 
-_Objects = Annotated[list[SceneObjectEntry], Field(min_length=1)]
+_CameraVector = _number("camera coordinates (x right, y down, z forward)", ge=-COORD_MAX, le=COORD_MAX)
+
+
+class DepthObjectEntry(_Strict):
+    """One entry of ``objects`` from a depth map: a height-field mesh (`sparselight.depth`).
+
+    One vertex per pixel with depth, two triangles per 2 × 2 pixels, triangles across a depth
+    discontinuity (a relative depth spread above ``max_depth_jump``) dropped. The world frame: z
+    along ``up``, the camera at (0, 0, camera_height) looking along +y, its right along +x, so that
+    by default the lowest point of the depth map lies on z = 0. A scene file without ``camera``
+    takes its camera from its first depth object: K, that frame and the depth map's size.
+    """
+
+    depth: Annotated[str, Field(min_length=1, description="depth map (.npy, .png, .tif, .exr; one channel), relative "
+                                                          "to this file: per pixel the depth along the optical axis; "
+                                                          "0, NaN and inf mark pixels without depth")]
+    K: _Intrinsics
+    scale: _number(f"scene units (metres) per stored depth value, e.g. 0.001 for a 16-bit PNG in millimetres, "
+                   f"in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]", ge=LENGTH_MIN, le=LENGTH_MAX)
+    albedo: _Albedo = None
+    name: str = None
+    up: _vector(_CameraVector, 3, "world up in camera coordinates, not along the optical axis; default the "
+                                  "camera's -y (up in the image)") = [0.0, -1.0, 0.0]
+    max_depth_jump: _number("largest relative depth spread (z_max - z_min) / z_min of a kept triangle; wider "
+                            "triangles bridge a depth discontinuity and are dropped", gt=0, le=LENGTH_MAX) = 0.05
+    camera_height: _number("height of the camera centre above z = 0, scene units; default: the height that puts "
+                           "the lowest point of the depth map on z = 0", ge=-COORD_MAX, le=COORD_MAX) = None
+
+    @model_validator(mode="after")
+    def _checks(self):
+        problem = intrinsics_problem(self.K)
+        if problem:
+            raise _Problem(problem, "K")
+        if math.hypot(self.up[0], self.up[1]) <= 1e-9 * math.hypot(*self.up):
+            raise _Problem("expected a non-zero vector not along the optical axis (0, 0, 1)", "up")
+        return self
+
+
+def _entry_kind(value):
+    if isinstance(value, dict):
+        return "<depth>" if "depth" in value else "<mesh or builtin>"
+    return None
+
+
+_Entry = Annotated[
+    Annotated[SceneObjectEntry, Tag("<mesh or builtin>")] | Annotated[DepthObjectEntry, Tag("<depth>")],
+    Discriminator(_entry_kind, custom_error_type="wrong_type",
+                  custom_error_message="expected an object: {mesh or builtin, ...} or {depth, K, scale, ...}"),
+]
+_Objects = Annotated[list[_Entry], Field(min_length=1)]
+
+
+def _camera_or_depth(schema):
+    """JSON Schema of SceneFile: ``camera`` is required unless an object is a depth map."""
+    schema["anyOf"] = [{"required": ["camera"]},
+                       {"properties": {"objects": {"contains": {"required": ["depth"]}}}}]
 
 
 class SceneFile(_Strict):
-    """A scene file: a camera and Lambertian objects (DESIGN.md §5); mesh paths are relative to it."""
+    """A scene file: a camera and Lambertian objects (DESIGN.md §5); mesh and depth paths are relative to it.
 
-    camera: CameraSpec
+    ``camera`` may be left out when an object is a depth map; the camera is then that depth map's.
+    """
+
+    model_config = ConfigDict(json_schema_extra=_camera_or_depth)
+
+    camera: CameraSpec = None
     objects: _Objects
     name: str = None
+
+    @model_validator(mode="after")
+    def _camera(self):
+        if self.camera is None and not any(isinstance(o, DepthObjectEntry) for o in self.objects):
+            raise _Problem("missing key 'camera' (it may be left out only when an object is a depth map)")
+        return self
 
 
 class ObjectsFile(_Strict):
