@@ -1,17 +1,25 @@
 """The ``sparselight`` command line: a thin argparse layer over the library.
 
 User errors (bad files, sizes, values, names) print one line ``sparselight: error: ...`` and exit
-with status 2, without a traceback and without leaving a partial output file.
+with status 2, without a traceback and without leaving a partial output file. A command checks
+every output path it was given (type, folder) before any work, and writes its outputs together
+after all of it (`_Outputs`): all of them or none.
 """
 
 import argparse
 import json
+import os
+import secrets
+import shutil
 import sys
 import time
 import warnings
 from pathlib import Path
 
 from .errors import InputError
+
+_IMAGE_TYPES = (".exr", ".png", ".npy")
+_CACHED = ("demo", "recover", "render", "insert", "synth", "experiment")  # the commands that use the transport cache
 
 _EPILOG = {
     "demo": "example:\n  sparselight demo --out demo_out\n  sparselight demo --out demo_out --quick",
@@ -147,6 +155,96 @@ def _parser():
     return parser
 
 
+class _Outputs:
+    """A command's output files: checked before any work, written together after it, all or none.
+
+    `check` refuses (`InputError`, naming the option) a path of the wrong type, an existing
+    folder where a file goes (or a file where a folder goes), a folder under a regular file or
+    one that cannot be written, and two outputs on one path. `add` queues a writer; `commit` runs
+    each into a temporary name beside its target and, once all have succeeded, renames them into
+    place; when one fails, the others' temporary files and the folders made for them are removed.
+    """
+
+    def __init__(self):
+        self._checked = {}  # resolved path -> option
+        self._pending = []  # (path, write(path), is_folder)
+
+    def check(self, path, option, types=None, message=None):
+        """The output ``path`` of ``option`` (a `Path`), after checking it; ``types`` None: a folder.
+
+        ``message`` replaces the one for a wrong type.
+        """
+        path = Path(path)
+        if types is not None:
+            ext = path.suffix.lower()
+            if ext not in types:
+                raise InputError(message or f"{option} {path}: cannot write {ext or 'a file without an extension'}; "
+                                            f"use {', '.join(types)}")
+            if path.is_dir():
+                raise InputError(f"{option} {path}: is a folder, expected a {'/'.join(types)} file")
+        elif path.exists() and not path.is_dir():
+            raise InputError(f"{option} {path}: exists and is not a folder")
+        folder = path.parent if types is not None else path
+        existing = folder
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            raise InputError(f"{option} {path}: {existing} is not a folder")
+        if not os.access(existing, os.W_OK | os.X_OK):
+            raise InputError(f"{option} {path}: cannot write in {existing}")
+        key = os.path.abspath(path)
+        if key in self._checked:
+            raise InputError(f"{option} {path}: the same path as {self._checked[key]}")
+        self._checked[key] = option
+        return path
+
+    def add(self, path, write, folder=False):
+        """Queue ``write(tmp)``, which fills ``tmp`` (a file of ``path``'s type, or a folder) for ``path``."""
+        self._pending.append((Path(path), write, folder))
+
+    @staticmethod
+    def _missing_folders(path):
+        missing = []
+        while not path.exists() and path != path.parent:
+            missing.append(path)
+            path = path.parent
+        return missing  # deepest first
+
+    def commit(self):
+        staged, made = [], []
+        try:
+            for path, write, folder in self._pending:
+                made += [p for p in self._missing_folders(path if folder else path.parent) if p not in made]
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.stem}.{secrets.token_hex(4)}.part{'' if folder else path.suffix}")
+                staged.append((tmp, path, folder))
+                if folder:
+                    tmp.mkdir()
+                write(tmp)
+            for tmp, path, folder in staged:
+                if folder:
+                    path.mkdir(exist_ok=True)
+                    for f in sorted(tmp.iterdir()):
+                        os.replace(f, path / f.name)
+                    tmp.rmdir()
+                else:
+                    os.replace(tmp, path)
+        except BaseException:
+            for tmp, _, folder in staged:
+                if folder:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                else:
+                    tmp.unlink(missing_ok=True)
+            for p in sorted(made, key=lambda p: len(p.parts), reverse=True):
+                try:
+                    p.rmdir()
+                except OSError:
+                    pass
+            raise
+        finally:
+            self._pending = []
+
+
 class _Context:
     """What every command needs: output, caching, timing."""
 
@@ -155,6 +253,19 @@ class _Context:
         self.quiet = args.quiet or args.json
         self.summary = {"command": args.command}
         self.t0 = time.perf_counter()
+        self.outputs = _Outputs()
+
+    def check_cache_dir(self):
+        """An explicit ``--cache-dir`` that cannot be written is an error (the default one only warns, when used)."""
+        folder = self.args.cache_dir
+        if not folder or self.args.no_cache:
+            return
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with open(folder / f".write-test.{secrets.token_hex(4)}", "xb") as f:
+                Path(f.name).unlink()
+        except OSError as exc:
+            raise InputError(f"--cache-dir {folder}: cannot write there ({exc.strerror or exc})") from None
 
     @property
     def cache(self):
@@ -243,6 +354,9 @@ def cmd_recover(ctx):
     from .photo import prepare_photo
 
     a = ctx.args
+    ctx.outputs.check(a.out, "--out", (".json",))
+    if a.render:
+        ctx.outputs.check(a.render, "--render", _IMAGE_TYPES)
     scene, image = _scene_and_photo(ctx)
     try:
         method = get_method(a.method, **_parse_params(a.param))
@@ -257,7 +371,7 @@ def cmd_recover(ctx):
     if prep.n_excluded:
         ctx.say(prep.summary())
     lighting = prep.fit(method)
-    lighting.save(a.out)
+    ctx.outputs.add(a.out, lighting.save)
     fitted = lighting.render(tr)
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
@@ -272,7 +386,9 @@ def cmd_recover(ctx):
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
     if a.render:
-        write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
+        rendered = _radiance(ctx, tr.to_image(fitted), a.render)
+        ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
+    ctx.outputs.commit()
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
 
@@ -293,10 +409,13 @@ def cmd_render(ctx):
     from .lighting import Lighting
 
     a = ctx.args
+    ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
     lighting = Lighting.load(a.lighting)
     scene = ctx.scene(a.scene)
     tr = ctx.transport(scene)
-    write_image(a.out, _radiance(ctx, tr.to_image(lighting.render(tr)), a.out))
+    image = _radiance(ctx, tr.to_image(lighting.render(tr)), a.out)
+    ctx.outputs.add(a.out, lambda p: write_image(p, image))
+    ctx.outputs.commit()
     ctx.say(f"rendered {scene.name} under {a.lighting} -> {a.out}")
     ctx.summary.update(out=str(a.out), scene=scene.name)
 
@@ -308,8 +427,10 @@ def cmd_insert(ctx):
     from .scene import load_objects
 
     a = ctx.args
-    if a.alpha and a.alpha.suffix.lower() not in (".exr", ".npy"):
-        raise InputError(f"{a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy")
+    ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
+    if a.alpha:
+        ctx.outputs.check(a.alpha, "--alpha", (".exr", ".npy"),
+                          f"--alpha {a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy")
     lighting = Lighting.load(a.lighting)
     objects = load_objects(a.objects)
     scene, image = _scene_and_photo(ctx)
@@ -317,9 +438,10 @@ def cmd_insert(ctx):
         image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
     tr = ctx.transport(scene)
     out = insert_objects(image, tr, lighting, objects, cache=ctx.cache, progress=not ctx.quiet, name=str(a.image))
-    write_image(a.out, out.composite)
+    ctx.outputs.add(a.out, lambda p: write_image(p, out.composite))
     if a.alpha:
-        write_image(a.alpha, out.alpha.astype("float32"))
+        ctx.outputs.add(a.alpha, lambda p: write_image(p, out.alpha.astype("float32")))
+    ctx.outputs.commit()
     covered = int((out.alpha > 0).sum())
     ctx.say(f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} ({covered} pixels covered) -> {a.out}")
     ctx.summary.update(out=str(a.out), objects=[o.name for o in objects], covered_pixels=covered)
@@ -330,6 +452,7 @@ def cmd_synth(ctx):
     from .io import write_image
 
     a = ctx.args
+    ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
     scene = ctx.scene(a.scene)
     env = _probe(a.envmap, a.rotate)
     if a.renderer == "mitsuba":
@@ -343,13 +466,16 @@ def cmd_synth(ctx):
         image = tr.to_image(tr.render_weights(envmap_to_weights(env, tr.omega)))
     if a.gray and image.ndim == 3:
         image = image.mean(axis=2)
-    write_image(a.out, image)
+    ctx.outputs.add(a.out, lambda p: write_image(p, image))
+    ctx.outputs.commit()
     ctx.say(f"synthesised {scene.name} under {a.envmap} ({a.renderer}) -> {a.out}")
     ctx.summary.update(out=str(a.out), renderer=a.renderer)
 
 
 def cmd_scene(ctx):
     a = ctx.args
+    if a.export:
+        ctx.outputs.check(a.export, "--export")
     scene = ctx.scene(a.scene)
     info = {
         "name": scene.name,
@@ -358,7 +484,10 @@ def cmd_scene(ctx):
         "hash": scene.content_hash,
     }
     if a.export:
-        info["exported"] = str(scene.export(a.export))
+        written = []
+        ctx.outputs.add(a.export, lambda tmp: written.append(scene.export(tmp)), folder=True)
+        ctx.outputs.commit()
+        info["exported"] = str(a.export / written[0].name)
     if not a.json:
         print(f"{scene!r}\n  hash {scene.content_hash[:16]}")
         for o in info["objects"]:
@@ -373,8 +502,11 @@ def cmd_envmap(ctx):
     from .lighting import Lighting
 
     a = ctx.args
+    ctx.outputs.check(a.out, "--out", (".exr",))
     lighting = Lighting.load(a.lighting)
-    write_exr(a.out, _radiance(ctx, lighting.to_envmap(a.width), a.out))
+    env = _radiance(ctx, lighting.to_envmap(a.width), a.out)
+    ctx.outputs.add(a.out, lambda p: write_exr(p, env))
+    ctx.outputs.commit()
     ctx.say(f"{a.lighting} -> {a.out} ({a.width}x{a.width // 2})")
     ctx.summary.update(out=str(a.out))
 
@@ -417,13 +549,15 @@ def cmd_register(ctx):
     from .registration import camera_to_json, load_points, register_camera
 
     a = ctx.args
+    ctx.outputs.check(a.out, "--out", (".json",))
     scene = ctx.scene(a.scene)
     points3d, pixels = load_points(a.points)
     cam = scene.camera
     reg = register_camera(points3d, pixels, cam.K, cam.width, cam.height, refine_intrinsics=a.intrinsics,
                           click_sigma_px=a.click_sigma, source=a.points)
     doc = camera_to_json(reg)
-    atomic_write(a.out, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
+    ctx.outputs.add(a.out, lambda p: atomic_write(p, lambda tmp: tmp.write_text(json.dumps(doc, indent=1))))
+    ctx.outputs.commit()
     ctx.say(f"{scene.name}: {reg.summary()} -> {a.out}")
     ctx.summary.update(out=str(a.out), reprojection_rms_px=reg.reprojection_rms_px, outliers=[int(i) for i in reg.outliers],
                        inlier_threshold_px=reg.inlier_threshold_px)
@@ -452,6 +586,8 @@ def main(argv=None):
         warnings.filterwarnings("always", category=RuntimeWarning, module="sparselight")
         warnings.showwarning = lambda message, category, *rest: print(f"sparselight: warning: {message}", file=sys.stderr)
         try:
+            if args.command in _CACHED:
+                ctx.check_cache_dir()
             COMMANDS[args.command](ctx)
         except InputError as exc:
             print(f"sparselight: error: {exc}", file=sys.stderr)

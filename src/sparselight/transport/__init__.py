@@ -26,8 +26,9 @@ from threadpoolctl import threadpool_limits
 from .._arrays import readonly
 from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
-from ._embree import EmbreeTracer, primary_samples, trace_sources
-from .cache import CacheEntry, default_cache_dir
+from . import _memory
+from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
+from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
 __all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "DEFAULT_DIRECTIONS", "DEFAULT_SPP",
            "MAX_DIRECTIONS", "MAX_SPP"]
@@ -42,6 +43,9 @@ _BLOCK_ROWS = 4096  # rows of T converted to float64 at a time for exact Gram pr
 # blocks made it 2–3× slower). A float32 product is not enough for the sparse method: its
 # cross-validation errors are differences of terms up to 10⁸ times larger on noise-free images.
 _ADJOINT_ROWS = 64
+# Camera rays traced, at most this many per side, to estimate the geometry's share of the pixels
+# before a transport too large for the memory is refused (`_check_memory_before_tracing`).
+_COVERAGE_PROBE = 64
 
 
 def _check_directions(n):
@@ -308,6 +312,39 @@ def object_coverage(scene, spp=4):
 
 
 
+def _describe(scene, n_directions, spp):
+    cam = scene.camera
+    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}"
+
+
+def _check_memory_before_tracing(scene, n_directions, spp):
+    """Refuse, before the camera rays, a transport that would not fit (`_memory.check_memory`).
+
+    Checked: the camera rays' own peak, and the transport for the pixels that see geometry,
+    bounded by all W·H pixels or, where that bound is too much, estimated from camera rays through
+    at most `_COVERAGE_PROBE`² pixel centres (the exact check follows the camera rays). The
+    message gives the larger of the two.
+    """
+    cam = scene.camera
+    n_all = cam.width * cam.height
+    primary = (_memory.primary_bytes(cam.width, cam.height, spp), f"{n_all * spp:,} camera rays while tracing them")
+    bound = _memory.transport_bytes(n_all, n_directions, spp, THREADS)
+    limit, _ = _memory.memory_limit()
+    if limit is None or max(primary[0], bound) <= limit:
+        return
+    d, share = n_all, "all the pixels"
+    if bound > limit:
+        nu, nv = min(cam.width, _COVERAGE_PROBE), min(cam.height, _COVERAGE_PROBE)
+        u, v = np.meshgrid((np.arange(nu) + 0.5) * cam.width / nu, (np.arange(nv) + 0.5) * cam.height / nv)
+        eye, dirs = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
+        prim, _ = EmbreeTracer(scene.triangles).intersect(np.broadcast_to(eye, dirs.shape), dirs)
+        coverage = float(np.mean(prim >= 0))
+        d, share = int(round(coverage * n_all)), f"{coverage:.0%} of the image"
+    shadow = (_memory.transport_bytes(d, n_directions, spp, THREADS),
+              f"T: about {d:,} geometry pixels ({share}) x {n_directions} directions x 4 bytes")
+    _memory.check_memory(*max(primary, shadow), _describe(scene, n_directions, spp))
+
+
 def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True, progress=False):
     """Ray trace (or load from the cache) the light transport of a scene.
 
@@ -324,13 +361,22 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
     cache : bool or path-like, default=True
         False: always trace. True: use `default_cache_dir`. A path: use that folder. Entries are
         keyed by the scene's content hash, the directions and spp, written atomically and verified
-        by checksum on load; a corrupt or stale entry is rebuilt with a warning.
+        by checksum on load; a corrupt, stale or incomplete entry is rebuilt with a warning. Safe
+        for several processes at once (`sparselight.transport.cache`). A folder that cannot be
+        written warns once and the transport is returned uncached.
     progress : bool, default=False
         Show a progress bar while tracing.
 
     Returns
     -------
     Transport
+
+    Raises
+    ------
+    InputError
+        For out-of-range N or spp, a camera that sees no geometry, and a transport that would not
+        fit in memory (`sparselight.transport._memory`: half the available memory, or
+        ``$SPARSELIGHT_MAX_MEMORY``), checked before it is allocated.
     """
     if omega is None:
         _check_directions(n_directions)
@@ -343,21 +389,29 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
             raise InputError("light directions must lie on the upper hemisphere (z > 0)")
         solid_angle = np.full(len(omega), 2 * np.pi / len(omega))
     _check_spp(spp)
+    n = len(omega)
 
     entry = None
     if cache:
         entry = CacheEntry.for_transport(default_cache_dir() if cache is True else Path(cache), scene, omega, spp)
+        if entry.npz.is_file():  # loading reads the arrays into memory
+            _memory.check_memory(entry.npz.stat().st_size, f"its cache entry {entry.npz.name}",
+                                 _describe(scene, n, spp))
         loaded = entry.load(scene)
         if loaded is not None:
             arrays, samples, meta = loaded
             transport = Transport(scene, arrays["omega"], arrays["solid_angle"], arrays["T"], arrays["pixel_index"],
                                   arrays["chroma"], samples, int(meta["spp"]))
             transport.timings = {**meta.get("timings", {}), "cached": True}
-            transport._cache_entry = entry
+            transport._cache_entry = CacheEntry(entry.npz, entry.meta, meta["sha256"])
             return transport
 
+    _check_memory_before_tracing(scene, n, spp)
     t0 = time.perf_counter()
     tracer, pixel_index, chroma, samples = primary_samples(scene, spp)
+    _memory.check_memory(_memory.transport_bytes(len(pixel_index), n, spp, THREADS),
+                         f"T: {len(pixel_index):,} geometry pixels x {n} directions x 4 bytes",
+                         _describe(scene, n, spp))
     t1 = time.perf_counter()
     T = trace_sources(tracer, samples, omega, len(pixel_index), spp, progress, scene.name)
     t2 = time.perf_counter()
@@ -366,8 +420,10 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
     if entry is not None:
         arrays = {k: getattr(transport, k) for k in ("omega", "solid_angle", "T", "pixel_index", "chroma")}
-        entry.save(arrays, transport._samples, {"scene": scene.name, "scene_hash": scene.content_hash,
-                                                "n_directions": transport.n_directions, "spp": transport.spp,
-                                                "shape": list(transport.image_shape), "timings": transport.timings})
-        transport._cache_entry = entry
+        try:
+            transport._cache_entry = entry.save(arrays, transport._samples, {
+                "scene": scene.name, "scene_hash": scene.content_hash, "n_directions": transport.n_directions,
+                "spp": transport.spp, "shape": list(transport.image_shape), "timings": transport.timings})
+        except OSError as exc:  # a cache folder that cannot be written: go on without it
+            warn_unwritable(entry.npz.parent, exc)
     return transport
