@@ -159,6 +159,12 @@ class CacheEntry:
             if fd is not None:
                 os.close(fd)  # releases the lock
 
+    def _remove_orphans(self):
+        """Remove the temporary files of killed writers; call with the exclusive lock held."""
+        if fcntl is not None:  # no other writer of this entry is running: its temporary files are orphans
+            for orphan in self.npz.parent.glob(f".{self.key}.*.part"):
+                orphan.unlink(missing_ok=True)
+
     @staticmethod
     def _unusable(name, exc, action, stacklevel):
         """Warn that a file of the entry is unusable; ``stacklevel`` counts from the caller of this."""
@@ -205,9 +211,7 @@ class CacheEntry:
         payload = {k: arrays[k] for k in _ARRAYS}
         payload.update({f"sample_{k}": v for k, v in samples.items()})
         with self._locked(exclusive=True):
-            if fcntl is not None:  # no other writer of this entry is running: its temporary files are orphans
-                for orphan in self.npz.parent.glob(f".{self.key}.*.part"):
-                    orphan.unlink(missing_ok=True)
+            self._remove_orphans()
             self.meta.unlink(missing_ok=True)  # until the new JSON is written, the entry is incomplete
             self.gram.unlink(missing_ok=True)  # a rebuilt entry's old TᵀT is stale
             sha = _write_hashed(self.npz, lambda f: np.savez(f, **payload))
@@ -252,6 +256,7 @@ class CacheEntry:
                 meta = json.loads(self.meta.read_text())
                 if meta.get("sha256") != self.sha256:
                     return
+                self._remove_orphans()
                 meta["gram_sha256"] = _write_hashed(self.gram, lambda f: np.save(f, G))
                 write_json(self.meta, meta)
         except (OSError, json.JSONDecodeError):
