@@ -292,3 +292,70 @@ def test_zeros_for_t_are_writable_zeros(shape):
     assert not a.any()
     a[-1, -1] = 1.0
     assert a.sum() == 1.0
+
+
+def _never_traced(*args, **kwargs):
+    raise AssertionError("camera rays traced for a transport that cannot fit")
+
+
+def test_a_transport_too_large_for_memory_is_refused_before_tracing(monkeypatch):
+    """4096² at N = 4000 (≈ 270 GB of T): refused in milliseconds, saying how much and what to lower.
+
+    Before the camera rays, the share of pixels that see geometry is estimated from 64² probe rays;
+    it agrees with the share a real (256²) transport of the scene has.
+    """
+    import re
+
+    import sparselight.transport as transport_module
+
+    share = build_transport(box_scene(256, 256), 10, 1, cache=False).n_pixels / 256**2
+    monkeypatch.setattr(transport_module, "primary_samples", _never_traced)
+    monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "64G")
+    with pytest.raises(InputError) as info:
+        build_transport(box_scene(4096, 4096), 4000, 4, cache=False)
+    msg = str(info.value)
+    assert "\n" not in msg and "at 4096x4096, N=4000, spp=4 needs about" in msg and "64 GB allowed" in msg
+    assert "lower the image size (--size), the directions N (--directions) or spp (--spp)" in msg
+    need_gb = float(re.search(r"needs about ([\d.]+) GB", msg).group(1))
+    assert need_gb == pytest.approx(4 * 4096**2 * 4000 * share / 1e9, rel=0.05)  # T, and 2% for the samples
+
+
+def test_the_memory_estimate_counts_only_the_pixels_that_see_geometry(monkeypatch):
+    """A small ball in an empty view (≈ 6% of the pixels): all W·H pixels would exceed the bound,
+    the estimate does not, and the transport is built; a tighter bound refuses it before tracing."""
+    import trimesh
+
+    import sparselight.transport as transport_module
+    from sparselight.camera import Camera
+
+    ball = SceneObject("ball", trimesh.creation.icosphere(subdivisions=2, radius=0.5), np.full(3, RHO))
+    scene = Scene([ball], Camera.look_at([0, 0, 5], [0, 0, 0], up=[0, 1, 0], fov_y=40, width=128, height=128), "ball")
+    monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "12M")
+    assert 4 * 128 * 128 * 500 > 12e6  # T for every pixel would not fit
+    tr = build_transport(scene, 500, 1, cache=False)
+    assert 0.03 < tr.n_pixels / 128**2 < 0.1
+    monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "1.5M")
+    monkeypatch.setattr(transport_module, "primary_samples", _never_traced)
+    with pytest.raises(InputError, match=r"'ball' at 128x128, N=500, spp=1 needs about .* than the 0.0015 GB allowed"):
+        build_transport(scene, 500, 1, cache=False)
+
+
+def test_memory_limit_from_the_machine_or_the_environment(tmp_path, monkeypatch):
+    from sparselight.transport import _memory
+
+    monkeypatch.delenv("SPARSELIGHT_MAX_MEMORY", raising=False)
+    limit, how = _memory.memory_limit()
+    available = _memory.available_memory()
+    assert available > 0 and limit == pytest.approx(_memory.LIMIT_FRACTION * available) and "available" in how
+    for text, value in (("8G", 8e9), ("512M", 512e6), ("1000", 1000.0), ("1.5 GB", 1.5e9)):
+        monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", text)
+        assert _memory.memory_limit()[0] == value
+    monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "lots")
+    with pytest.raises(InputError, match=r"\$SPARSELIGHT_MAX_MEMORY='lots': expected a number of bytes"):
+        build_transport(box_scene(8, 8), 10, 1, cache=False)
+    # a cache entry larger than the bound is refused before it is read
+    monkeypatch.delenv("SPARSELIGHT_MAX_MEMORY")
+    build_transport(box_scene(16, 16), 30, 1, cache=tmp_path)
+    monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "1K")
+    with pytest.raises(InputError, match=r"needs about .* \(its cache entry \w+\.npz\)"):
+        build_transport(box_scene(16, 16), 30, 1, cache=tmp_path)

@@ -374,6 +374,10 @@ def cmd_recover(ctx):
     ctx.outputs.add(a.out, lighting.save)
     fitted = lighting.render(tr)
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
+    if a.render:
+        rendered = _radiance(ctx, tr.to_image(fitted), a.render)
+        ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
+    ctx.outputs.commit()
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
     chosen = {k: lighting.params[k] for k in ("lambda", "lambda_ratio", "noise_sigma") if k in lighting.params}
     if "lambda_ratio" in chosen:  # sparse: say which λ its rule chose
@@ -385,10 +389,6 @@ def cmd_recover(ctx):
         ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
-    if a.render:
-        rendered = _radiance(ctx, tr.to_image(fitted), a.render)
-        ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
-    ctx.outputs.commit()
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
 
