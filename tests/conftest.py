@@ -1,4 +1,12 @@
-"""Shared fixtures: small scenes and transports that build in well under a second."""
+"""Shared fixtures: small scenes and transports that build in well under a second.
+
+Tests marked ``mitsuba`` need the mitsuba extra: they are skipped where it is missing, except under
+CI (``CI=true``, as CI services set it), where a missing Mitsuba, or one whose LLVM back end does
+not work (`sparselight.reference.mitsuba_variant` falls back to scalar_rgb), fails them instead.
+"""
+
+import os
+import warnings
 
 import numpy as np
 import pytest
@@ -9,6 +17,37 @@ from sparselight.scene import Scene, SceneObject
 from sparselight.transport import build_transport
 
 RHO = 0.8
+CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def require_mitsuba():
+    """Skip the calling test where Mitsuba is missing; under CI fail it, also where LLVM does not work."""
+    try:
+        import mitsuba  # noqa: F401
+
+        missing = None
+    except ImportError as exc:
+        missing = str(exc)
+    if missing and CI:
+        pytest.fail(f"CI=true: Mitsuba is not installed ({missing}); install the mitsuba extra", pytrace=False)
+    if missing:
+        pytest.skip(f"needs the mitsuba extra ({missing})")
+    if CI:
+        from sparselight.reference import mitsuba_variant
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the scalar_rgb fallback's warning: failed below
+            variant = mitsuba_variant()
+        if not variant.startswith("llvm_"):
+            pytest.fail(f"CI=true: Mitsuba renders with {variant}, not an LLVM variant: libLLVM is missing or "
+                        "incompatible (.ci/run installs libllvm19)", pytrace=False)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Before the fixtures of a test marked ``mitsuba`` are set up: `require_mitsuba`."""
+    if item.get_closest_marker("mitsuba"):
+        require_mitsuba()
 
 
 def json_numbers(node, path="results"):
@@ -23,6 +62,18 @@ def json_numbers(node, path="results"):
     elif isinstance(node, list):
         for i, v in enumerate(node):
             yield from json_numbers(v, f"{path}[{i}]")
+
+
+def json_statuses(node, path="results"):
+    """Every ``"status"`` string in a parsed JSON document, with the path of the object holding it."""
+    if isinstance(node, dict):
+        if isinstance(node.get("status"), str):
+            yield path, node["status"]
+        for k, v in node.items():
+            yield from json_statuses(v, f"{path}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from json_statuses(v, f"{path}[{i}]")
 
 
 def plane_mesh(size=20.0):

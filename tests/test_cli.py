@@ -213,7 +213,6 @@ def _sun_sky(path, sun, radius_deg=2.0, width=256):
 def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
     """A user's own scenes (OBJ/PLY/STL meshes + scene files) and probe (EXR), truth by Mitsuba, all
     through the command line: `sparse` finds the sun and transfers to the other scene far better than SH."""
-    pytest.importorskip("mitsuba")
     import trimesh
 
     torus = trimesh.creation.torus(major_radius=0.8, minor_radius=0.25)

@@ -12,10 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import json_numbers
+from conftest import json_numbers, json_statuses
 from sparselight.experiments import paper, peer
 from sparselight.experiments.paper import PEER_LABELS, run_paper_experiments
-from sparselight.methods import COMPARISON
+from sparselight.methods import COMPARISON, comparison
 from sparselight.solvers import nonneg_ridge
 
 QUICK_PROBES = ("interior", "pedestrian_overpass")
@@ -31,6 +31,33 @@ def _reject_constant(name):
     raise ValueError(f"results.json holds the non-finite number {name}")
 
 
+def _check_statuses(doc):
+    """Every cell of every method is "ok": a method that failed, was skipped or did not import fails the test.
+
+    Only the peer (Mitsuba AD) may be "unavailable" (no Mitsuba, or no AD variant: its reason is
+    in ``peer``), and it is "not applicable" in the model tables; every compared method is a core
+    dependency, so each must import ("available").
+    """
+    peer_status = "ok" if doc["peer"]["status"] == "available" else "unavailable"
+    for path, status in json_statuses(doc):
+        if path.startswith("results.methods."):
+            assert status == "available", (path, status)
+        elif path == "results.peer":
+            assert status in ("available", "unavailable")
+        elif any(label in path for label in PEER_LABELS):
+            expected = "not applicable" if ".in_model." in path else peer_status
+            assert status.startswith(expected), (path, status)
+        else:
+            assert status == "ok", (path, status)
+
+
+def _cells(doc, tables=("table1", "table2"), variant="renderer"):
+    """(where, cells by label) for each image of the tables."""
+    for table in tables:
+        for probe, cells in doc["tables"][table][variant].items():
+            yield f"{table} {variant} {probe}", cells
+
+
 def _check_report(out, results):
     for name in ("report.md", "report.html", "results.json", *FIGURES):
         assert (out / name).is_file(), f"{name} missing"
@@ -42,17 +69,17 @@ def _check_report(out, results):
     bad = [(p, v) for p, v in numbers if not math.isfinite(v)]
     assert not bad, bad[:5]
 
-    labels = [label for label, _, _ in COMPARISON]
+    _check_statuses(doc)
+    labels = [label for label, _, _ in comparison()]
+    assert len(list(json_statuses(doc))) > 150
     for table in ("table1", "table2"):
         for variant in ("renderer", "in_model"):
             cells = doc["tables"][table][variant]
             assert sorted(cells) == sorted(QUICK_PROBES)
             for probe in QUICK_PROBES:
+                assert set(labels) <= set(cells[probe])
                 for label in labels:
-                    cell = cells[probe][label]
-                    assert cell["status"] == "ok" or cell["status"].startswith(("unavailable", "skipped", "failed")), cell
-                assert cells[probe]["paper"]["status"] == "ok" and cells[probe]["SH"]["status"] == "ok"
-                assert cells[probe]["paper"]["rms255"] >= 0 and cells[probe]["paper"]["rel_l2"] >= 0
+                    assert cells[probe][label]["rms255"] >= 0 and cells[probe][label]["rel_l2"] >= 0
     pairs = {"teacup->table-chairs", "table-chairs->teacup"}
     for variant in ("renderer", "in_model"):
         assert set(doc["tables"]["table3"][variant]) == pairs
@@ -71,9 +98,12 @@ def _check_report(out, results):
         r = doc["sparse_vs_paper"][what]
         assert r["cases"] == 2 * len(QUICK_PROBES) and r["target"] == target
         assert math.isclose(r["ratio"], r["mean_a"] / r["mean_b"]) and r["holds"] == (r["ratio"] <= target)
-    # in the model, the paper's method is far better than SH (cast shadows matter)
-    t1 = doc["tables"]["table1"]["in_model"]["interior"]
-    assert t1["paper"]["rms255"] < 0.5 * t1["SH"]["rms255"]
+    # In the model (images T x of the fitting grid: deterministic), the paper's method is far better than SH
+    # (cast shadows matter) and paper and sparse recover the image nearly exactly. Measured on the quick
+    # run: paper/SH at most 0.03, paper at most 0.64 and sparse at most 0.25 (255 scale).
+    for where, cells in _cells(doc, variant="in_model"):
+        assert cells["paper"]["rms255"] < 0.2 * cells["SH"]["rms255"], where
+        assert cells["paper"]["rms255"] < 1.5 and cells["sparse"]["rms255"] < 1.0, where
     assert len(doc["fig13"]["in_model"]["rms255"]) == len(doc["fig13"]["ks"])
 
     md = (out / "report.md").read_text()
@@ -95,7 +125,6 @@ def cache_dir(tmp_path_factory):
 
 @pytest.mark.mitsuba
 def test_quick_run_with_mitsuba(tmp_path, cache_dir):
-    pytest.importorskip("mitsuba")
     lines = []
     results = run_paper_experiments(tmp_path, quick=True, cache=cache_dir, progress=False, log=lines.append)
     doc, md = _check_report(tmp_path, results)
@@ -104,6 +133,15 @@ def test_quick_run_with_mitsuba(tmp_path, cache_dir):
     assert all(v is not None and v >= 0 for per in doc["truth"]["noise_rms255"].values() for v in per.values())
     assert any(line.startswith("[paper] table 1") for line in lines)
     assert results["wall_s"] < 180
+    # The README's ordering, sparse < paper < SH, on the quick data against Mitsuba's truth. Bounds from
+    # the quick run (llvm_ad_rgb, Mitsuba 3.9) with a margin of 15-25%: paper/SH at most 0.76 per image;
+    # mean sparse/paper 0.75 in transfer and in recovery; RMS to the Mitsuba image at most 7.53 (sparse)
+    # and 12.05 (paper).
+    for where, cells in _cells(doc):
+        assert cells["paper"]["rms255"] < 0.9 * cells["SH"]["rms255"], where
+        assert cells["sparse"]["rms255"] < 10.0 and cells["paper"]["rms255"] < 15.0, where
+    for what in ("transfer", "recovery"):
+        assert doc["sparse_vs_paper"][what]["ratio"] < 0.9, doc["sparse_vs_paper"][what]
     # the modern peer (issue #5), where this Mitsuba can differentiate
     if doc["peer"]["status"] != "available":
         pytest.skip(f"no automatic-differentiation variant of Mitsuba: {doc['peer']['reason']}")
@@ -133,6 +171,9 @@ def test_quick_run_without_mitsuba_uses_labelled_fallback(tmp_path, cache_dir, m
     assert doc["peer"]["status"] == "unavailable" and "Mitsuba" in doc["peer"]["reason"]
     assert all(doc["tables"]["table1"]["renderer"][p][label]["status"] == "unavailable" for p in QUICK_PROBES for label in PEER_LABELS)
     assert "UNAVAILABLE" in md
+    # Against the fallback truth (our transport at 4 N: no path-tracing noise), sparse is far below paper.
+    # Measured: mean sparse/paper 0.37 in transfer, 0.27 in recovery.
+    assert doc["sparse_vs_paper"]["transfer"]["ratio"] < 0.6 and doc["sparse_vs_paper"]["recovery"]["ratio"] < 0.5
 
 
 def test_paper_numbers_cover_the_comparison():
@@ -239,7 +280,6 @@ def test_mean_and_ratio_helpers():
 
 @pytest.mark.mitsuba
 def test_peer_fits_a_nonnegative_upper_hemisphere_map():
-    pytest.importorskip("mitsuba")
     if peer.peer_status()[0] is None:
         pytest.skip(peer.peer_status()[1])
     from sparselight.reference import envmap_to_mitsuba, render_mitsuba
@@ -257,6 +297,9 @@ def test_peer_fits_a_nonnegative_upper_hemisphere_map():
     b = tr.from_image(render_mitsuba(scene, envmap=env, spp=64, sampler="independent").mean(axis=2))
     lines = []
     res = peer.fit_envmap(scene, tr.pixel_index, b, budget_s=0.0, max_iter=60, log=lines.append, log_every=20)
+    # Counts fixed by the control flow, not by the arithmetic: a zero budget is used up by the first
+    # iteration, and the stopping rule first compares windows at 2 × WINDOW = 100 > 60 iterations.
+    assert peer.WINDOW * 2 > 60
     assert res.budget.iterations == 1 and res.budget.stop == "budget"
     assert res.converged.iterations == 60 and res.converged.stop == "iteration cap" and len(res.losses) == 60
     assert res.converged.wall_s >= res.budget.wall_s > 0 and len(lines) == 3

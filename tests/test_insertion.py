@@ -139,7 +139,6 @@ def test_bad_input_is_a_clear_error(ground):
 def test_insertion_agrees_with_mitsuba_rendering_the_scene_with_the_ball():
     # The photo and the truth (the scene with the ball) are Mitsuba renders with the same seed, so
     # pixels the ball does not change carry the same noise; the lighting is recovered from the photo.
-    pytest.importorskip("mitsuba")
     from sparselight.envmap import bundled_probe
     from sparselight.methods import get_method
     from sparselight.reference import render_mitsuba

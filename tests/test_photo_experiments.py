@@ -7,15 +7,13 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("mitsuba")
-
-from conftest import json_numbers  # noqa: E402
-from sparselight.camera import Camera  # noqa: E402
-from sparselight.experiments.photos import OBJECTS, REGISTRATION_TOL, run_photo_experiments  # noqa: E402
-from sparselight.io import read_image  # noqa: E402
-from sparselight.registration import load_points  # noqa: E402
-from sparselight.scene import builtin_scene  # noqa: E402
-from sparselight.scenes import BUILTIN_SCENES  # noqa: E402
+from conftest import json_numbers, json_statuses
+from sparselight.camera import Camera
+from sparselight.experiments.photos import OBJECTS, REGISTRATION_TOL, run_photo_experiments
+from sparselight.io import read_image
+from sparselight.registration import load_points
+from sparselight.scene import builtin_scene
+from sparselight.scenes import BUILTIN_SCENES
 
 pytestmark = pytest.mark.mitsuba
 
@@ -66,8 +64,12 @@ def test_results_json_is_complete_and_finite(quick_run):
     bad = [(p, v) for p, v in json_numbers(doc) if not math.isfinite(v)]
     assert not bad, bad[:5]
     assert doc["table4"] and doc["table5"] and doc["fig13"]["status"] == "ok"
-    ok = [r for r in doc["table4"] if all(r[o].get("status") == "ok" for o in OBJECTS)]
-    assert {r["method"] for r in ok} >= {"SH", "paper"}
+    # every method imports, and every cell of every method is "ok" (a failed or skipped fit fails the test)
+    statuses = list(json_statuses(doc))
+    assert len(statuses) > 80
+    for path, status in statuses:
+        assert status == ("available" if path.startswith("results.methods.") else "ok"), (path, status)
+    assert {r["method"] for r in doc["table4"]} >= {"SH", "NNL (100 DS)", "SDP", "Haar", "paper", "sparse"}
     for r in doc["table4_robust"]:
         for o in OBJECTS:
             if r[o].get("status") == "ok":
@@ -75,6 +77,18 @@ def test_results_json_is_complete_and_finite(quick_run):
     # the paper's numbers are typed in beside ours
     assert doc["paper"]["table4"]["Proposed"]["chair1"]["rms255"] == 7.50
     assert doc["paper"]["table5"]["Proposed"]["chair2->chair1"] == 8.58
+
+
+def test_the_paper_method_is_below_sh_on_every_photo(quick_run):
+    """Table 4 on the quick photos (8-bit, registered cameras, Mitsuba truth): paper below SH per object.
+
+    Measured paper/SH: 0.76 (chair1), 0.81 (chair2), 0.85 (couch), plain and robust; bound 0.95.
+    """
+    _, _, results, _, _ = quick_run
+    for table in ("table4", "table4_robust"):
+        rows = {r["method"]: r for r in results[table]}
+        for obj in OBJECTS:
+            assert rows["paper"][obj]["rms255"] < 0.95 * rows["SH"][obj]["rms255"], (table, obj)
 
 
 def test_photos_are_8bit_jpegs_and_saturated_pixels_were_excluded(quick_run):

@@ -53,7 +53,6 @@ def _rms255(image, truth, pixel_index):
 
 @pytest.fixture(scope="module")
 def variant():
-    pytest.importorskip("mitsuba")
     return ref.mitsuba_variant()
 
 

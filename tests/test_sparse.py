@@ -67,13 +67,29 @@ def test_shared_support_across_channels_with_distinct_colours(box_transport, gri
     assert np.min(np.abs(chroma[:, None, :] - chroma[None, :, :]).sum(axis=2) + 10 * np.eye(3)) > 0.3
 
 
+@pytest.fixture(scope="module")
+def noisy_grid_image(grid_sources):
+    """The grid sources' image plus white noise of σ = 1% of its maximum (seeded).
+
+    On the noise-free image the scaled lasso's λ sits at the floor of its range (λ/λ_max = 1e-4),
+    where the fixed point is never solved for; with this noise it lies at 0.036 λ_max.
+    """
+    image = grid_sources[2]
+    return image + 0.01 * image.max() * np.random.default_rng(7).standard_normal(image.shape)
+
+
 @pytest.mark.parametrize("rule", ["noise", "cv"])
-def test_lambda_rule_is_scale_free(box_transport, grid_sources, rule):
+def test_lambda_rule_is_scale_free(box_transport, noisy_grid_image, rule):
+    from sparselight.methods.sparse._lambda import _LAMBDA_MIN_RATIO
+
     method = SparseMethod(rule, refine=False)
-    lighting = method.fit(box_transport, grid_sources[2])
+    lighting = method.fit(box_transport, noisy_grid_image)
     again = SparseMethod(rule, refine=False)
-    scaled = again.fit(box_transport, 1000.0 * grid_sources[2])
-    assert again.lambda_ratio_ == method.lambda_ratio_
+    scaled = again.fit(box_transport, 1000.0 * noisy_grid_image)
+    if rule == "noise":  # the fixed point λ = σ̂ λ₀ was solved for, away from the ends of the range
+        assert 100 * _LAMBDA_MIN_RATIO < method.lambda_ratio_ < 0.5
+        assert np.isclose(again.noise_sigma_, 1000.0 * method.noise_sigma_, rtol=1e-9)
+    assert np.isclose(again.lambda_ratio_, method.lambda_ratio_, rtol=1e-9)  # 3e-12 measured
     assert np.isclose(again.lambda_, 1000.0 * method.lambda_, rtol=1e-9)
     assert np.array_equal(again.support_, method.support_)
     assert np.allclose(scaled.directions, lighting.directions)
