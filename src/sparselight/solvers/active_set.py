@@ -29,8 +29,11 @@ _EPS = np.finfo(np.float64).eps
 # (~N·eps ≈ 2e-13 at N = 1000) and far below any change that could alter the fit.
 _DUAL_RTOL = 1e-10
 # Free coefficients must make their dual values vanish; where one of them is above this (scaled),
-# the solve is refined once by the residual (iterative refinement), which restores it to round-off.
+# the solve is refined by the residual (iterative refinement), which restores it to round-off:
+# once for a well-conditioned passive set, a few times where near-dependent columns (the smooth
+# part's lobes, exactly dependent in their 9-dimensional image space) make it ill-conditioned.
 _ACCURACY_RTOL = 1e-9
+_REFINE_STEPS = 4
 # An index enters a passive set of size k only if the Cholesky pivot of Q[P, P] keeps a fraction
 # above 10·k·eps of its diagonal (the backward error of a Cholesky factor of order k is ~k·eps):
 # a smaller pivot means the column lies in the span of the passive ones to working precision.
@@ -66,9 +69,10 @@ class _Factor:
     the pages of a numpy.zeros/empty array cost nothing until written.
     """
 
-    def __init__(self, Q, F, block_fn=None):
+    def __init__(self, Q, F, block_fn=None, pivot_rtol=None):
         self.Q = Q
         self.N = Q.shape[0]
+        self.pivot_rtol = np.zeros(self.N) if pivot_rtol is None else np.asarray(pivot_rtol, dtype=np.float64)
         self.F = np.ascontiguousarray(F, dtype=np.float64).reshape(self.N, -1)
         self.block_fn = block_fn
         self.pos = np.full(self.N, -1)  # position of each index, −1 outside P
@@ -96,7 +100,8 @@ class _Factor:
 
         With L = U⁻ᵀ Q[P, B] and S = Q[B, B] − LᵀL = U₂₂ᵀU₂₂ (the Schur complement), the new
         inverse factor is [[U⁻¹, −U⁻¹ L U₂₂⁻¹], [0, U₂₂⁻¹]]. An index enters only if its pivot in
-        S keeps a fraction above _PIVOT_FACTOR·k·eps of its diagonal Q_jj.
+        S keeps a fraction above _PIVOT_FACTOR·k·eps (or the index's ``pivot_rtol``, if larger) of
+        its diagonal Q_jj.
         """
         B = np.asarray(B, dtype=np.int64)
         b, k = len(B), self.k
@@ -106,7 +111,7 @@ class _Factor:
         RBP, QBB = RB[:, self.idx[:k]], RB[:, B]  # Q[B, P] (b, k), Q[B, B] (b, b)
         L = self.tri(RBP.T, transpose=True)  # (k, b)
         S = QBB - L.T @ L
-        ok, U22 = _pivots(0.5 * (S + S.T), QBB.diagonal(), k)  # S = U₂₂ᵀU₂₂
+        ok, U22 = _pivots(0.5 * (S + S.T), QBB.diagonal(), k, self.pivot_rtol[B])  # S = U₂₂ᵀU₂₂
         if not ok.all():
             B, RB, L, RBP, QBB = B[ok], RB[ok], L[:, ok], RBP[ok], QBB[np.ix_(ok, ok)]
             blk = None if blk is None else blk[ok][:, np.concatenate([np.ones(k, dtype=bool), ok])]
@@ -242,23 +247,24 @@ class _Factor:
         return z @ self.rows[: self.k] if self.k else np.zeros(self.N)
 
 
-def _pivots(S, qbb, k):
+def _pivots(S, qbb, k, rtol):
     """Which of a block's indices enter a factor of order k, and the Cholesky factor of S on those.
 
     Greedy in order on the Schur complement S (b, b): index j enters if its pivot keeps a fraction
-    above _PIVOT_FACTOR·(k + 1 + entered)·eps of its diagonal qbb[j]. Returns (mask (b,), upper
-    factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
+    above max(_PIVOT_FACTOR·(k + 1 + entered)·eps, rtol[j]) of its diagonal qbb[j]. Returns
+    (mask (b,), upper factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
     """
     b = len(qbb)
     U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: np.linalg.cholesky's wrapping costs more at b ≤ 64
-    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
+    floor = np.maximum(_PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS, rtol)
+    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > floor * qbb):
         return np.ones(b, dtype=bool), U
     ok = np.zeros(b, dtype=bool)
     acc, Lc = [], np.zeros((0, 0))
     for j in range(b):
         l = solve_triangular(Lc, S[acc, j], lower=True, check_finite=False) if acc else np.zeros(0)
         d2 = S[j, j] - l @ l
-        if qbb[j] > 0 and d2 > _PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS * qbb[j]:
+        if qbb[j] > 0 and d2 > max(_PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS, rtol[j]) * qbb[j]:
             n = len(acc)
             grown = np.zeros((n + 1, n + 1))
             grown[:n, :n], grown[n, :n], grown[n, n] = Lc, l, np.sqrt(d2)
@@ -289,6 +295,11 @@ class ActiveSet:
         ``block_fn(rows, cols, Q[rows][:, cols])`` -> B[rows][:, cols] of a symmetric matrix whose
         block on the passive set is kept in factor order (``fac.blk``; the cross-validation's
         held-out Gram).
+    pivot_rtol : (N,) float, optional
+        Per index, the least fraction of its squared norm that its column must keep outside the
+        span of the passive ones to enter (beyond the round-off floor 10·k·eps): for columns
+        known to be exactly dependent in groups, such as the smooth part's lobes, whose images all
+        lie in the 9-dimensional span of the harmonic images.
 
     Notes
     -----
@@ -306,11 +317,11 @@ class ActiveSet:
     support, O(k³). Indices whose pivot is below 10·k·eps of their diagonal (dependent on the
     passive ones to working precision) are skipped too. A solve ends when no index is
     infeasible; its KKT conditions are then checked on the dual values w = f − Qx computed from
-    Q's rows, with one step of iterative refinement if the free ones are not at round-off.
+    Q's rows, with iterative refinement while the free ones are not at round-off.
     """
 
-    def __init__(self, Q, F, block_fn=None):
-        self.fac = _Factor(Q, F, block_fn)
+    def __init__(self, Q, F, block_fn=None, *, pivot_rtol=None):
+        self.fac = _Factor(Q, F, block_fn, pivot_rtol)
         self.held = np.zeros(0, dtype=bool)  # per position: held at zero
         self.z = np.zeros(0)  # the solution on the positions
         self.n_iter = 0
@@ -361,9 +372,11 @@ class ActiveSet:
             back = R[nu > tol]
             out = np.flatnonzero((fac.pos < 0) & ~skip & (w > tol))
             n_inf = len(neg) + len(back) + len(out)
-            if n_inf == 0 and k and np.abs(w[fac.indices[free]]).max(initial=0.0) > _ACCURACY_RTOL * scale:
-                # The free duals should vanish: refine once by the residual, refresh what the
-                # factor maintains, and look again.
+            for _ in range(_REFINE_STEPS):
+                if not (n_inf == 0 and k and np.abs(w[fac.indices[free]]).max(initial=0.0) > _ACCURACY_RTOL * scale):
+                    break
+                # The free duals should vanish: refine by the residual, refresh what the factor
+                # maintains, and look again.
                 dz, dnu = fac.schur_solve(fac.solve(np.where(free, w[fac.indices], 0.0)), R)
                 z, nu = z + dz, nu + dnu
                 Qz = fac.Qz(z)
@@ -419,7 +432,8 @@ class ActiveSet:
         From the unconstrained minimiser on the support, block principal pivoting over leaving and
         re-entering support indices only (held positions stay at zero, nothing is appended, the
         solver's state is unchanged). With ``check``, the KKT violation of the restricted problem
-        is computed from Q's rows (one (k, N) product) and refined once if above _ACCURACY_RTOL.
+        is computed from Q's rows (one (k, N) product) and refined while above _ACCURACY_RTOL
+        (at most _REFINE_STEPS times).
         """
         fac = self.fac
         k = fac.k
@@ -452,25 +466,25 @@ class ActiveSet:
         if not check:
             return z, None
         on = ~fixed
-        for refine in (True, False):
+        for step in range(_REFINE_STEPS + 1):
             w = f_P - fac.Qz(z)[fac.indices]
             scale = max(float(np.abs(f_P[on]).max(initial=0.0)), float(np.abs((f_P - w)[on]).max(initial=0.0)))
-            if not (refine and np.abs(w[on & ~held]).max(initial=0.0) > _ACCURACY_RTOL * scale):
+            if step == _REFINE_STEPS or np.abs(w[on & ~held]).max(initial=0.0) <= _ACCURACY_RTOL * scale:
                 break
             dz, _ = fac.schur_solve(fac.solve(np.where(~held, w, 0.0)), np.flatnonzero(held))
             z = z + dz
         return z, kkt_violation(w[on], z[on], scale)
 
 
-def nnls_columns(Q, F, x0=None):
+def nnls_columns(Q, F, x0=None, *, pivot_rtol=None):
     """min_{x ≥ 0} ½ xᵀQx − fᵀx for each column f of F (N, C), warm-started on the support of x0 (N, C).
 
-    Returns (x (N, C), largest scaled KKT violation).
+    ``pivot_rtol`` as in `ActiveSet`. Returns (x (N, C), largest scaled KKT violation).
     """
     F = np.asarray(F, dtype=np.float64).reshape(len(Q), -1)
     out, kkt = np.zeros(F.shape), 0.0
     for c in range(F.shape[1]):
-        solver = ActiveSet(Q, F[:, c])
+        solver = ActiveSet(Q, F[:, c], pivot_rtol=pivot_rtol)
         if x0 is not None:
             solver.start(np.flatnonzero(x0[:, min(c, x0.shape[1] - 1)] > 0))
         kkt = max(kkt, solver.solve([1.0]))

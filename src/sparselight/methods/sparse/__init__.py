@@ -32,6 +32,7 @@ from ..._arrays import readonly
 from ...lighting import Lighting
 from ...solvers.active_set import KKT_TOL, ActiveSet
 from ..base import Interval, Method, Options
+from ._cone import nnls_with_lobes
 from ._lambda import choose, cross_validate, fold_layout, lambda_path, scaled_lasso
 from ._offgrid import refine
 
@@ -239,22 +240,15 @@ class SparseMethod(Method):
             # (class Notes, step 3), warm-started on the support of the free-SH selection.
             J = W.shape[1]
             q_cone = np.vstack([Utb, W.T @ Utb])
-            penalised = np.concatenate([np.ones(N), np.zeros(J)])  # sources pay λ, the smooth part does not
-            cone = ActiveSet(Q_cone, np.column_stack([q_cone.mean(axis=1), penalised, q_cone]))
-            cone.start(solver.support)
-            kkt = max(kkt, cone.solve(at(ratio)))
-            on = cone.z > 0
-            order = np.argsort(cone.fac.indices[on])
-            idx = cone.fac.indices[on][order]
-            z = np.zeros((len(idx), C))
-            for c in range(C):
-                z_c, kkt_c = cone.refit(np.eye(2 + C)[2 + c], check=True)
-                z[:, c] = np.maximum(z_c[on][order], 0.0)
-                kkt = max(kkt, kkt_c)
-            is_source = idx < N
-            S, s = idx[is_source], z[is_source]
-            lobes = np.zeros((J, C))
-            lobes[idx[~is_source] - N] = z[~is_source]
+            penalty = np.concatenate([np.full(N, d * lam_max * ratio), np.zeros(J)])  # sources pay λ, lobes not
+            warm = np.zeros((N + J, 1))
+            warm[solver.support] = 1.0
+            z, kkt_sel = nnls_with_lobes(Q_cone, q_cone.mean(axis=1) - penalty, N, x0=warm)
+            selected = np.flatnonzero(z[:N, 0] > 0)
+            # Refit per channel without the ℓ1 bias: the selected sources and any lobes.
+            z, kkt_fit = nnls_with_lobes(Q_cone, q_cone, N, x0=np.repeat(z, C, axis=1), sources=selected)
+            kkt = max(kkt, kkt_sel, kkt_fit)
+            S, s, lobes = selected, z[selected], z[N:]
             self.support_ = S
             obs = full.observability
         self.lambda_ = lam_max * ratio

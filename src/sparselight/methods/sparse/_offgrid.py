@@ -10,7 +10,7 @@ image is fitted better. Every product is exact Gram form over grid columns and t
 
 import numpy as np
 
-from ...solvers.active_set import nnls_columns
+from ._cone import nnls_with_lobes
 
 __all__ = ["refine", "pattern_search"]
 
@@ -103,7 +103,8 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         free = np.concatenate([near, np.ones(len(A), dtype=bool)])
         fixed = np.concatenate([far, np.zeros(len(A), dtype=bool)])
         X_try = np.vstack([E_try[idx], A])
-        X_loc, kkt_i = nnls_columns(Q[np.ix_(free, free)], q[free] - Q[np.ix_(free, fixed)] @ X_try[fixed], x0=X_try[free])
+        X_loc, kkt_i = nnls_with_lobes(Q[np.ix_(free, free)], q[free] - Q[np.ix_(free, fixed)] @ X_try[fixed],
+                                       int(near.sum()), x0=X_try[free])
         kkt = max(kkt, kkt_i)
         X_after = X_try.copy()
         X_after[free] = X_loc
@@ -133,7 +134,7 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         # The moves were kept on local refits; one global refit (warm-started) lets every
         # other source adapt to the new shadows. NNLS: it can only lower the residual.
         Q, q = cols.problem(active)
-        X, kkt_g = nnls_columns(Q, q, x0=np.vstack([E[active], A]))
+        X, kkt_g = nnls_with_lobes(Q, q, len(active), x0=np.vstack([E[active], A]))
         kkt = max(kkt, kkt_g)
         E[:] = 0.0
         E[active], A = X[: len(active)], X[len(active):]
