@@ -25,20 +25,13 @@ import numpy as np
 from ._arrays import readonly
 from .sphere import nonnegative_sh_lobes
 
-__all__ = ["HarmonicProjection", "Fold", "LOBE_PIVOT_RTOL"]
+__all__ = ["HarmonicProjection", "Fold"]
 
 # Rows of T converted to float64 at a time for a held-out fold's exact Gram product.
 _BLOCK_ROWS = 4096
 # Eigenvalues of TᵀT below this fraction of the largest are taken as zero by `span_weights` (the
 # span of T to working precision: the float32 T has ~1e-7 relative error, squared ~1e-14 in G).
 _SPAN_RTOL = 1e-10
-# The lobes' images (`HarmonicProjection.nonnegative_lobes`) all lie in the 9-dimensional span of
-# the harmonic images, so beyond 9 of them every one is exactly dependent on the others, up to
-# round-off (pivots ~1e-13 of its squared norm) that can still pass an active set's round-off test
-# and make its factor ill-conditioned. A lobe enters an active set only if its image keeps 1e-8 of
-# its squared norm (1e-4 of its norm) outside the span of the passive columns: a lobe below that
-# changes the fit by less than 1e-4 of its own image, far under any noise.
-LOBE_PIVOT_RTOL = 1e-8
 # ‖R_k‖ is floored here so that a direction whose image lies wholly in the harmonic span (no
 # cast shadow in view) does not divide by zero.
 _NORM_FLOOR = 1e-300

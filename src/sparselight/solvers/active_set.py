@@ -48,7 +48,11 @@ _BACKUP = 3
 # Fraction of the factor's positions held at zero by the Schur complement before they are removed.
 _HELD_FRACTION = 0.25
 # Largest scaled KKT violation accepted from a solve (see `kkt_violation`); a larger one raises.
-KKT_TOL = 1e-7
+# It is the resolution limit of a Gram-form solve: a column whose part outside the span of the
+# passive ones is below ~√(10·k·eps) of its norm fails the pivot test, and its dual value cannot be
+# driven below ~√(10·k·eps)·‖column‖·‖residual‖ (`nnls.nnls_gram`, Notes): up to a few 1e-7 of the
+# scale, measured, where neighbouring directions' images on a smooth surface are near-parallel.
+KKT_TOL = 1e-6
 
 
 class _Factor:
@@ -69,10 +73,9 @@ class _Factor:
     the pages of a numpy.zeros/empty array cost nothing until written.
     """
 
-    def __init__(self, Q, F, block_fn=None, pivot_rtol=None):
+    def __init__(self, Q, F, block_fn=None):
         self.Q = Q
         self.N = Q.shape[0]
-        self.pivot_rtol = np.zeros(self.N) if pivot_rtol is None else np.asarray(pivot_rtol, dtype=np.float64)
         self.F = np.ascontiguousarray(F, dtype=np.float64).reshape(self.N, -1)
         self.block_fn = block_fn
         self.pos = np.full(self.N, -1)  # position of each index, −1 outside P
@@ -100,8 +103,7 @@ class _Factor:
 
         With L = U⁻ᵀ Q[P, B] and S = Q[B, B] − LᵀL = U₂₂ᵀU₂₂ (the Schur complement), the new
         inverse factor is [[U⁻¹, −U⁻¹ L U₂₂⁻¹], [0, U₂₂⁻¹]]. An index enters only if its pivot in
-        S keeps a fraction above _PIVOT_FACTOR·k·eps (or the index's ``pivot_rtol``, if larger) of
-        its diagonal Q_jj.
+        S keeps a fraction above _PIVOT_FACTOR·k·eps of its diagonal Q_jj.
         """
         B = np.asarray(B, dtype=np.int64)
         b, k = len(B), self.k
@@ -111,7 +113,7 @@ class _Factor:
         RBP, QBB = RB[:, self.idx[:k]], RB[:, B]  # Q[B, P] (b, k), Q[B, B] (b, b)
         L = self.tri(RBP.T, transpose=True)  # (k, b)
         S = QBB - L.T @ L
-        ok, U22 = _pivots(0.5 * (S + S.T), QBB.diagonal(), k, self.pivot_rtol[B])  # S = U₂₂ᵀU₂₂
+        ok, U22 = _pivots(0.5 * (S + S.T), QBB.diagonal(), k)  # S = U₂₂ᵀU₂₂
         if not ok.all():
             B, RB, L, RBP, QBB = B[ok], RB[ok], L[:, ok], RBP[ok], QBB[np.ix_(ok, ok)]
             blk = None if blk is None else blk[ok][:, np.concatenate([np.ones(k, dtype=bool), ok])]
@@ -247,24 +249,23 @@ class _Factor:
         return z @ self.rows[: self.k] if self.k else np.zeros(self.N)
 
 
-def _pivots(S, qbb, k, rtol):
+def _pivots(S, qbb, k):
     """Which of a block's indices enter a factor of order k, and the Cholesky factor of S on those.
 
     Greedy in order on the Schur complement S (b, b): index j enters if its pivot keeps a fraction
-    above max(_PIVOT_FACTOR·(k + 1 + entered)·eps, rtol[j]) of its diagonal qbb[j]. Returns
-    (mask (b,), upper factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
+    above _PIVOT_FACTOR·(k + 1 + entered)·eps of its diagonal qbb[j]. Returns (mask (b,), upper
+    factor U of S[mask, mask] = UᵀU, Fortran-ordered for `dtrtri`).
     """
     b = len(qbb)
     U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: np.linalg.cholesky's wrapping costs more at b ≤ 64
-    floor = np.maximum(_PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS, rtol)
-    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > floor * qbb):
+    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
         return np.ones(b, dtype=bool), U
     ok = np.zeros(b, dtype=bool)
     acc, Lc = [], np.zeros((0, 0))
     for j in range(b):
         l = solve_triangular(Lc, S[acc, j], lower=True, check_finite=False) if acc else np.zeros(0)
         d2 = S[j, j] - l @ l
-        if qbb[j] > 0 and d2 > max(_PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS, rtol[j]) * qbb[j]:
+        if qbb[j] > 0 and d2 > _PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS * qbb[j]:
             n = len(acc)
             grown = np.zeros((n + 1, n + 1))
             grown[:n, :n], grown[n, :n], grown[n, n] = Lc, l, np.sqrt(d2)
@@ -295,11 +296,6 @@ class ActiveSet:
         ``block_fn(rows, cols, Q[rows][:, cols])`` -> B[rows][:, cols] of a symmetric matrix whose
         block on the passive set is kept in factor order (``fac.blk``; the cross-validation's
         held-out Gram).
-    pivot_rtol : (N,) float, optional
-        Per index, the least fraction of its squared norm that its column must keep outside the
-        span of the passive ones to enter (beyond the round-off floor 10·k·eps): for columns
-        known to be exactly dependent in groups, such as the smooth part's lobes, whose images all
-        lie in the 9-dimensional span of the harmonic images.
 
     Notes
     -----
@@ -320,8 +316,8 @@ class ActiveSet:
     Q's rows, with iterative refinement while the free ones are not at round-off.
     """
 
-    def __init__(self, Q, F, block_fn=None, *, pivot_rtol=None):
-        self.fac = _Factor(Q, F, block_fn, pivot_rtol)
+    def __init__(self, Q, F, block_fn=None):
+        self.fac = _Factor(Q, F, block_fn)
         self.held = np.zeros(0, dtype=bool)  # per position: held at zero
         self.z = np.zeros(0)  # the solution on the positions
         self.n_iter = 0
@@ -476,15 +472,15 @@ class ActiveSet:
         return z, kkt_violation(w[on], z[on], scale)
 
 
-def nnls_columns(Q, F, x0=None, *, pivot_rtol=None):
+def nnls_columns(Q, F, x0=None):
     """min_{x ≥ 0} ½ xᵀQx − fᵀx for each column f of F (N, C), warm-started on the support of x0 (N, C).
 
-    ``pivot_rtol`` as in `ActiveSet`. Returns (x (N, C), largest scaled KKT violation).
+    Returns (x (N, C), largest scaled KKT violation).
     """
     F = np.asarray(F, dtype=np.float64).reshape(len(Q), -1)
     out, kkt = np.zeros(F.shape), 0.0
     for c in range(F.shape[1]):
-        solver = ActiveSet(Q, F[:, c], pivot_rtol=pivot_rtol)
+        solver = ActiveSet(Q, F[:, c])
         if x0 is not None:
             solver.start(np.flatnonzero(x0[:, min(c, x0.shape[1] - 1)] > 0))
         kkt = max(kkt, solver.solve([1.0]))

@@ -105,7 +105,11 @@ class SparseMethod(Method):
     observability_ : (N,) float64
         `observability` of each grid direction, in [0, 1].
     kkt_ : float
-        Largest scaled KKT violation over the final lasso and refits.
+        Largest scaled KKT violation over the solves that make the lighting (selection at λ, refits,
+        refinement); above `solvers.active_set.KKT_TOL` (1e-6) the fit raises.
+    lambda_rule_kkt_ : float
+        The same over the free-SH solves by which the λ rule chose λ (reported, not guarded: they
+        only choose λ).
     n_traces_ : int
         Source images ray traced by the refinement.
 
@@ -247,7 +251,9 @@ class SparseMethod(Method):
             selected = np.flatnonzero(z[:N, 0] > 0)
             # Refit per channel without the ℓ1 bias: the selected sources and any lobes.
             z, kkt_fit = nnls_with_lobes(Q_cone, q_cone, N, x0=np.repeat(z, C, axis=1), sources=selected)
-            kkt = max(kkt, kkt_sel, kkt_fit)
+            # The λ rule's solves only choose λ (and warm-start the selection); the guard is on the
+            # problems whose solution is the lighting.
+            self.lambda_rule_kkt_, kkt = kkt, max(kkt_sel, kkt_fit)
             S, s, lobes = selected, z[selected], z[N:]
             self.support_ = S
             obs = full.observability
@@ -285,6 +291,7 @@ class SparseMethod(Method):
             "n_lobes": int(np.sum(np.any(lobes > 0, axis=1))),
             "n_sources": int(len(s)),
             "kkt_violation": float(kkt),
+            "lambda_rule_kkt_violation": float(self.lambda_rule_kkt_),
             "refined": refined,
             "n_traces": int(self.n_traces_),
             "source_observability": [float(v) for v in source_obs],

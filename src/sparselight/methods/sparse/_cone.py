@@ -22,6 +22,31 @@ __all__ = ["nnls_with_lobes"]
 _LOBE_DUAL_RTOL = 1e-10
 # Outer iterations at most: far above the ~10 that a fit needs, a guard against cycling.
 _MAX_OUTER = 200
+# A solve whose KKT violation is above this gets one exchange (`_solve_with_exchange`): well above
+# round-off (~1e-15), well below the fit's guard (`active_set.KKT_TOL`, 1e-7).
+_EXCHANGE_KKT = 1e-10
+
+
+def _solve_with_exchange(Q, f, start):
+    """The active set's solution x of min_{x ≥ 0} ½ xᵀQx − fᵀx from the passive set ``start``, exchanged once if needed.
+
+    Near-parallel columns (images of neighbouring directions on smooth surfaces) can leave a column
+    that wants in but fails the pivot test against the passive ones, although the solution needs
+    it *instead of* one of them. If the KKT conditions then miss round-off, the solve is repeated
+    with the wanting indices entered first, so that the test falls on the redundant column.
+    """
+    solver = ActiveSet(Q, f)
+    solver.start(start)
+    kkt = solver.solve([1.0])
+    x = solver.x()
+    if kkt <= _EXCHANGE_KKT:
+        return x
+    w = f - Q[:, x > 0] @ x[x > 0]
+    scale = max(float(np.abs(f).max(initial=0.0)), float(np.abs(f - w).max(initial=0.0)))
+    want = np.flatnonzero((x == 0) & (w > _LOBE_DUAL_RTOL * scale))
+    again = ActiveSet(Q, f)
+    again.start(np.concatenate([want[np.argsort(-w[want], kind="stable")], np.flatnonzero(x > 0)]))
+    return again.x() if again.solve([1.0]) < kkt else x
 
 
 def nnls_with_lobes(Q, F, n_sources, *, x0=None, sources=None):
@@ -59,10 +84,8 @@ def nnls_with_lobes(Q, F, n_sources, *, x0=None, sources=None):
         z = np.zeros(len(Q))
         for _ in range(_MAX_OUTER):
             cols = np.concatenate([allowed, n + np.asarray(lobes, dtype=np.int64)])
-            solver = ActiveSet(Q[np.ix_(cols, cols)], f[cols])
-            solver.start(np.flatnonzero(np.isin(cols, np.concatenate([support, n + np.asarray(lobes, dtype=np.int64)]))))
-            solver.solve([1.0])
-            x = solver.x()
+            x = _solve_with_exchange(Q[np.ix_(cols, cols)], f[cols],
+                                     np.flatnonzero(np.isin(cols, np.concatenate([support, n + np.asarray(lobes, dtype=np.int64)]))))
             z = np.zeros(len(Q))
             z[cols] = x
             support = allowed[z[allowed] > 0]

@@ -71,14 +71,21 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         cos = np.clip(cols.directions @ cols.directions[i], -1.0, 1.0)
         members = np.flatnonzero((np.arccos(cos) <= merge_radius * spacing) & (lum > 0) & ~done)
         start = _normalise(lum[members] @ cols.directions[members])
-        # The image left to the refined light: b minus every other source and the smooth part.
-        r = b - cols.render_all(E) + cols.render(members, E[members]) - H @ (cols.g @ A)
+        # The image left to the refined light and the smooth part: b minus every other source.
+        # The search scores a direction by the fit it gives with the smooth part refit freely on
+        # the face of the cone it sits on: the span of its active lobes' images B.
+        r = b - cols.render_all(E) + cols.render(members, E[members])
+        U = _orthonormal(H @ cols.g[:, A.mean(axis=1) > 0])  # (d, r): an orthonormal basis of span(B)
+        Utr = U.T @ r
 
-        def objective(omegas, r=r):
+        def objective(omegas, r=r, U=U, Utr=Utr):
+            # The fit's gain from one source at ω (irradiance ≥ 0 per channel): with P_B the
+            # projection onto span(B), ⟨(I − P_B)t, (I − P_B)r⟩² / ‖(I − P_B)t‖².
             t = transport.source_images(omegas).astype(np.float64)  # (d, n)
-            tt = np.einsum("pn,pn->n", t, t)
-            # The fit's gain from one source of the best irradiance ≥ 0 per channel at each ω.
-            gain = np.sum(np.maximum(t.T @ r, 0.0) ** 2, axis=1) / np.where(tt > 0, tt, np.inf)
+            Ut = U.T @ t
+            tt = np.einsum("pn,pn->n", t, t) - np.einsum("jn,jn->n", Ut, Ut)
+            tr = t.T @ r - Ut.T @ Utr  # (n, C)
+            gain = np.sum(np.maximum(tr, 0.0) ** 2, axis=1) / np.where(tt > 0, tt, np.inf)
             return -gain, t
 
         omega, image, n_traces = pattern_search(start, objective, 0.5 * spacing, _SEARCH_STOP * spacing, budget)
@@ -289,6 +296,15 @@ def _quadratic_min(p, f):
     if not np.all(np.isfinite(A)) or np.linalg.eigvalsh(A).min() <= 0:
         return None
     return -np.linalg.solve(A, g)
+
+
+def _orthonormal(B):
+    """An orthonormal basis (d, r) of the span of the columns of B (d, m), rank r to round-off (eigen-decomposition of BᵀB)."""
+    if not B.shape[1]:
+        return B
+    ev, V = np.linalg.eigh(B.T @ B)
+    keep = ev > 1e-12 * max(float(ev.max()), 1e-300)
+    return B @ (V[:, keep] / np.sqrt(ev[keep]))
 
 
 def _normalise(v):
