@@ -263,3 +263,44 @@ def test_fixed_lambda_ratio_skips_cross_validation(box_transport, grid_sources, 
     # λ_max: the free-SH selection takes no source; the cone keeps only what smooth light cannot explain.
     assert none.params["lambda_rule"].startswith("fixed") and top.lambda_ == pytest.approx(none.params["lambda_max"])
     assert none.n_sources <= len(method.support_)
+
+
+# -- physical light on objects without cast shadows (issue #20) ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sphere_transport():
+    """A lone sphere (no ground, no cast shadow anywhere), 48², N = 300, 2×2 sub-pixels."""
+    from sparselight.scenes.primitives import sphere
+
+    cam = Camera.look_at([0.0, -5.2, 3.0], [0.0, 0.0, 1.0], fov_y=24.0, width=48, height=48)
+    scene = Scene([SceneObject("ball", sphere([0.0, 0.0, 1.0], 1.0, subdivisions=4), np.full(3, 0.8))], cam, "ball")
+    return build_transport(scene, 300, 4, cache=False)
+
+
+@pytest.mark.parametrize("elev_deg, az_deg", [(60.0, 250.0), (35.0, 300.0), (20.0, 160.0)])
+def test_a_light_on_a_convex_object_comes_out_as_a_source(sphere_transport, elev_deg, az_deg):
+    """One directional light (off the grid) and a weak sky on a sphere: the free harmonics would take
+    the light as lobes; the physical smooth part leaves it to a source, in the right direction."""
+    tr = sphere_transport
+    e, a = np.radians(elev_deg), np.radians(az_deg)
+    sun = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    sky = np.zeros((1, 9))
+    sky[0, 0] = 0.05 * np.sqrt(4 * np.pi)  # L = 0.05: ~5% of the horizontal irradiance
+    image = Lighting(sky, sun[None], [[np.pi]]).render(tr)
+    noisy = image + 0.002 * image.max() * np.random.default_rng(int(elev_deg)).standard_normal(image.shape)
+    lighting = SparseMethod().fit(tr, tr.to_image(noisy))
+    dominant = lighting.dominant_direction()
+    half_cell = 0.5 * np.degrees(np.sqrt(np.mean(tr.solid_angle)))  # ≈ 4.2° at N = 300
+    assert _angle(dominant["direction"], sun) < half_cell
+    assert dominant["share"] >= 0.8 and _angle(dominant["source"]["direction"], sun) < half_cell
+    assert lighting.min_radiance().min() >= 0.0
+
+
+def test_recovered_radiance_is_non_negative_on_the_dense_hemisphere(box_transport, grid_sources, fitted):
+    _, lighting = fitted
+    assert np.all(lighting.min_radiance() >= 0.0) and np.all(lighting.irradiance >= 0.0)
+    x = np.zeros(box_transport.n_directions)
+    x[grid_sources[0]] = grid_sources[1].mean(axis=1)
+    noisy, _ = _noisy(box_transport, x, 0.02, 7)
+    assert np.all(SparseMethod().fit(box_transport, box_transport.to_image(noisy)).min_radiance() >= 0.0)

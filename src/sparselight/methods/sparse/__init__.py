@@ -12,7 +12,13 @@ Beyond the paper's Algorithm 1 (`sparselight.methods.paper`), which it keeps as 
   scaling the image scales the lighting and changes nothing else.
 - **One support for all channels.** Sources are selected on the luminance (the mean of the
   albedo-corrected channels); every selected source then gets its own colour.
-- **No ℓ1 bias.** The selected sources and the SH part are refit by non-negative least squares.
+- **Physical light on any geometry.** The smooth part is not free: it lies in the cone of
+  non-negative radiance of SH order 2 (non-negative combinations of lobes (t + μ·ω)², which
+  generate that cone: `sphere.nonnegative_sh_lobes`), so the total radiance is ≥ 0 everywhere.
+  On an object without cast shadows a directional light's image lies almost entirely (≈ 98%,
+  Basri & Jacobs 2003) in the span of the 9 harmonic images, and free harmonics take it as lobes
+  with negative rings; non-negative smooth light cannot, so the light comes out as a source.
+- **No ℓ1 bias.** The selected sources and the smooth part are refit by non-negative least squares.
 - **Off the grid.** The strongest lights are moved to continuous directions by a pattern search
   on the residual, re-tracing their shadows (`Transport.source_images`), within a fixed ray budget.
 - **What the image cannot tell.** `observability` measures, per direction, how much of a source's
@@ -115,10 +121,12 @@ class SparseMethod(Method):
 
     Notes
     -----
-    Model (Mei et al. 2011 Sec. 4 with the SH part free): b_c ≈ H c_c + T s_c, s_c ≥ 0, for each
-    channel c, with the 9 harmonic images H = T Y_Ω and the (d, N) directional source images T.
+    Model (Mei et al. 2011 Sec. 4, the SH part physical): b_c ≈ H c_c + T s_c, s_c ≥ 0, for each
+    channel c, with the 9 harmonic images H = T Y_Ω and the (d, N) directional source images T,
+    and the smooth radiance Σ_j c_j Y_j ≥ 0 everywhere: c_c = g a_c, a_c ≥ 0, for the J lobes g.
 
-    1. **Selection** on the luminance y = mean_c b_c, with c eliminated exactly (P = H(HᵀH)⁻¹Hᵀ):
+    1. **The free-SH selection**, which chooses λ (step 2), on the luminance y = mean_c b_c with c
+       free and eliminated exactly (P = H(HᵀH)⁻¹Hᵀ):
 
            s = argmin_{s ≥ 0} (1 / 2d) ‖(I − P)(y − T s)‖² + λ Σ_k s_k,
 
@@ -141,14 +149,23 @@ class SparseMethod(Method):
        - "cv": K-fold cross-validation over pixel blocks on λ = λ_max · 10^(−j/4), j = 0 … 16:
          each fold fits steps 1 and 3 on the other folds' pixels and scores the squared error of
          the *refit* prediction on its own.
-    3. **Refit** without the ℓ1 bias, per channel, on the shared support S:
-       min_{c, s_S ≥ 0} ‖b_c − H c − T_S s_S‖² (NNLS in Gram form, KKT-checked).
+    3. **Selection and refit with the physical smooth part**, at that λ, warm-started on step 1's
+       support: s, a = argmin_{s ≥ 0, a ≥ 0} (1 / 2d) ‖y − T s − H g a‖² + λ Σ_k s_k (the smooth part
+       is not penalised: the prior is only that light is sparse *beyond* smooth non-negative
+       light), then per channel without the ℓ1 bias on the selected sources S:
+       min_{s_S ≥ 0, a ≥ 0} ‖b_c − T_S s_S − H g a‖². Both in Gram form (the lobes' images are
+       T Y_Ω g), the lobes entering one at a time (`_cone.nnls_with_lobes`, since beyond 9 of
+       them they are exactly dependent), KKT-checked. Where the free-SH fit of step 1 is already
+       non-negative this is step 1's solution; where it rang below zero, or took a directional
+       light as lobes (objects without cast shadows), the sources take what non-negative smooth
+       light cannot explain.
     4. **Off-grid refinement** (``refine=True``), for the ``refine_sources`` strongest lights in
        turn: the grid sources within ``merge_radius`` spacings of the light are taken out and
        its direction is searched from their irradiance-weighted centroid by a compass/quadratic
-       pattern search (`_offgrid.pattern_search`) that minimises the residual of the image with the other
-       sources fixed and this source's irradiance (≥ 0, per channel) and the SH part refit in
-       closed form; its shadow image is re-traced at every trial direction. Then step 3 runs on
+       pattern search (`_offgrid.pattern_search`) that minimises the residual of the image with the
+       other sources fixed and this source's irradiance (≥ 0, per channel) and the smooth part
+       refit in closed form on its face of the cone (the span of its active lobes); its shadow
+       image is re-traced at every trial direction. Then step 3's refit runs on
        the sources within twice the merge radius (grid and traced; fragments in the light's own
        cell dropped, the others kept only if the NNLS gives them light), with the rest fixed,
        and the move is kept only if it lowers the residual of the whole image — so a light that
@@ -164,8 +181,8 @@ class SparseMethod(Method):
     at the chosen λ; with ``lambda_ratio`` fixed, only the last. The refinement (`refine_s`) ray
     traces at most ``max_traces`` shadow images.
 
-    The rendered image is H c + Σ_k s_k T_k: sources of irradiance s_k at ω_k plus SH radiance c
-    (`Lighting`), which transfers to other scenes as is.
+    The rendered image is H c + Σ_k s_k T_k: sources of irradiance s_k at ω_k plus SH radiance
+    c = g a, non-negative on the whole sphere (`Lighting`), which transfers to other scenes as is.
     """
 
     name = "sparse"
