@@ -5,6 +5,7 @@ CI (``CI=true``, as CI services set it), where a missing Mitsuba, or one whose L
 not work (`sparselight.reference.mitsuba_variant` falls back to scalar_rgb), fails them instead.
 """
 
+import json
 import os
 import warnings
 
@@ -111,3 +112,18 @@ def box_transport():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """A folder holding bench.obj (a 1 × 0.5 × 0.25 box), for the scene files the tests write."""
+    path = tmp_path_factory.mktemp("files")
+    trimesh.creation.box(extents=[1.0, 0.5, 0.25]).export(path / "bench.obj")
+    return path
+
+
+def write_json_file(folder, name, doc):
+    """``doc`` as the JSON file ``folder/name``; NaN and Infinity as Python's json writes and reads them."""
+    path = folder / name
+    path.write_text(json.dumps(doc))
+    return path

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
+from conftest import write_json_file
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -125,19 +125,6 @@ CASES = [(base, parts, label) for base in BASES for parts in _nodes(BASES[base][
 INVALID = [c for c in CASES if not _valid(*c)]
 
 
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    path = tmp_path_factory.mktemp("fuzz")
-    trimesh.creation.box(extents=[1.0, 0.5, 0.25]).export(path / "bench.obj")
-    return path
-
-
-def _write(folder, name, doc):
-    path = folder / name
-    path.write_text(json.dumps(doc))  # NaN and Infinity as Python's json writes and reads them
-    return path
-
-
 def _check_refusal(message, path, key):
     """One line, the file first, then the key path at, above or below ``key`` (or naming it)."""
     assert "\n" not in message and message.startswith(f"{path}: "), message
@@ -151,7 +138,7 @@ def test_every_single_mutation_is_refused_naming_the_key_or_loads(folder):
     wrong = []
     for base, parts, label in CASES:
         loader, name, doc = BASES[base]
-        path = _write(folder, name, _mutated(doc, parts, MUTATIONS[label]))
+        path = write_json_file(folder, name, _mutated(doc, parts, MUTATIONS[label]))
         try:
             loader(path)
             refused = None
@@ -195,7 +182,7 @@ def test_a_value_of_another_json_type_is_refused_naming_the_key(folder, data):
     value = data.draw(_json_values().filter(lambda v: _json_type(v) != _json_type(original)))
     if re.search(r"\.(albedo|scale)$", _path(parts)) and isinstance(value, list):
         return  # the other form of a number-or-3-numbers field: checked by the valid-file tests
-    path = _write(folder, name, _mutated(doc, parts, value))
+    path = write_json_file(folder, name, _mutated(doc, parts, value))
     with pytest.raises(InputError) as info:
         loader(path)
     _check_refusal(str(info.value), path, _path(parts))
@@ -243,7 +230,7 @@ def test_numbers_are_refused_exactly_outside_their_stated_range(folder, data):
     if re.fullmatch(r"(camera\.)?fov_y", key) and expect:
         focal = 0.5 * _get(doc, parts[:-1])["height"] / math.tan(math.radians(x) / 2)
         expect = focal <= 1e12  # a stated limit of the K entries, pixels
-    path = _write(folder, name, _mutated(doc, parts, x))
+    path = write_json_file(folder, name, _mutated(doc, parts, x))
     if expect:
         loader(path)
     else:
@@ -288,12 +275,12 @@ def _object(draw):
 def test_every_generated_valid_scene_loads_and_round_trips(folder, camera, objects, matrix):
     if matrix:
         camera = Camera.from_dict(camera).to_dict()
-    scene = load_scene(_write(folder, "valid.json", {"camera": camera, "objects": objects}))
+    scene = load_scene(write_json_file(folder, "valid.json", {"camera": camera, "objects": objects}))
     assert len(scene.objects) == len(objects)
     for obj, entry in zip(scene.objects, objects):
         np.testing.assert_array_equal(obj.albedo, np.broadcast_to(entry.get("albedo", 0.8), (3,)))
     assert load_scene(scene.export(folder / "export")).content_hash == scene.content_hash
-    assert load_objects(_write(folder, "objs.json", {"objects": objects}))[0].name == scene.objects[0].name
+    assert load_objects(write_json_file(folder, "objs.json", {"objects": objects}))[0].name == scene.objects[0].name
 
 
 @st.composite
@@ -319,7 +306,7 @@ def _lighting(draw):
 @FUZZ
 @given(doc=_lighting())
 def test_every_generated_valid_lighting_file_loads_and_round_trips(folder, doc):
-    path = _write(folder, "light.json", doc)
+    path = write_json_file(folder, "light.json", doc)
     lighting = Lighting.load(path)
     assert lighting.channels == doc["channels"] and lighting.n_sources == len(doc["sources"])
     lighting.save(path)
@@ -331,9 +318,9 @@ def test_every_generated_valid_lighting_file_loads_and_round_trips(folder, doc):
        pairs=st.lists(st.tuples(_vec, st.lists(st.floats(-1e4, 1e4), min_size=2, max_size=2)), max_size=8))
 def test_every_generated_camera_and_points_file_loads(folder, camera, rms, pairs):
     cam = Camera.from_dict(camera)
-    back = Camera.load(_write(folder, "camera.json", {**cam.to_dict(), "reprojection_rms_px": rms}))
+    back = Camera.load(write_json_file(folder, "camera.json", {**cam.to_dict(), "reprojection_rms_px": rms}))
     assert np.array_equal(back.K, cam.K) and np.array_equal(back.R, cam.R) and np.array_equal(back.t, cam.t)
-    X, x = load_points(_write(folder, "points.json", {"pairs": [[list(p), list(q)] for p, q in pairs]}))
+    X, x = load_points(write_json_file(folder, "points.json", {"pairs": [[list(p), list(q)] for p, q in pairs]}))
     assert X.shape == (len(pairs), 3) and np.array_equal(x, np.array([q for _, q in pairs]).reshape(-1, 2))
 
 
@@ -359,7 +346,7 @@ _LIGHT_CASES = [c for c in INVALID if c[0] == "lighting"]
 @given(case=st.sampled_from(_SCENE_CASES))
 def test_scene_export_of_a_bad_scene_file_is_one_error_line_and_no_output(folder, case):
     base, parts, label = case
-    path = _write(folder, "cli_scene.json", _mutated(BASES[base][2], parts, MUTATIONS[label]))
+    path = write_json_file(folder, "cli_scene.json", _mutated(BASES[base][2], parts, MUTATIONS[label]))
     out = folder / "cli_export"
     _assert_one_error_line(*_run(["scene", str(path), "--export", str(out)]))
     assert not out.exists()
@@ -369,7 +356,7 @@ def test_scene_export_of_a_bad_scene_file_is_one_error_line_and_no_output(folder
 @given(case=st.sampled_from(_LIGHT_CASES))
 def test_render_with_a_bad_lighting_file_is_one_error_line_and_no_output(folder, case):
     _, parts, label = case
-    path = _write(folder, "cli_light.json", _mutated(LIGHT, parts, MUTATIONS[label]))
+    path = write_json_file(folder, "cli_light.json", _mutated(LIGHT, parts, MUTATIONS[label]))
     out = folder / "cli_render.exr"
     _assert_one_error_line(*_run(["render", "teacup", "--lighting", str(path), "--out", str(out), "--quiet",
                                   "--no-cache", "--size", "8", "8", "--directions", "10"]))
@@ -384,14 +371,14 @@ def test_render_with_a_bad_lighting_file_is_one_error_line_and_no_output(folder,
     ["envmap", "LIGHT", "--out", "OUT.exr", "--width", "3"],
 ])
 def test_options_out_of_range_are_one_error_line_and_no_output(folder, argv):
-    light, out = _write(folder, "opt_light.json", LIGHT), folder / "opt_out.exr"
+    light, out = write_json_file(folder, "opt_light.json", LIGHT), folder / "opt_out.exr"
     argv = [str(light) if a == "LIGHT" else str(out) if a == "OUT.exr" else a for a in argv]
     _assert_one_error_line(*_run([*argv, "--quiet", "--no-cache"]))
     assert not out.exists()
 
 
 def test_a_bad_scene_file_in_a_real_process(folder):
-    path = _write(folder, "proc.json", {"camera": {**LOOK, "fov_y": "wide"}, "objects": [{"builtin": ["ground"]}]})
+    path = write_json_file(folder, "proc.json", {"camera": {**LOOK, "fov_y": "wide"}, "objects": [{"builtin": ["ground"]}]})
     out = folder / "proc_export"
     env = {**os.environ, "PYTHONPATH": str(Path(sparselight.__file__).parents[1])}
     proc = subprocess.run([sys.executable, "-m", "sparselight.cli", "scene", str(path), "--export", str(out)],

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import write_json_file
 import trimesh
 
 from sparselight import schema
@@ -24,19 +25,6 @@ LIGHT = {"format": "sparselight.lighting/1", "method": "sparse", "channels": 1,
          "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
          "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]}],
          "params": {"lam": 0.1}, "timings": {"solve_s": 0.2}}
-
-
-@pytest.fixture(scope="module")
-def folder(tmp_path_factory):
-    path = tmp_path_factory.mktemp("schema")
-    trimesh.creation.box(extents=[1.0, 0.5, 0.25]).export(path / "bench.obj")
-    return path
-
-
-def _write(folder, name, doc):
-    path = folder / name
-    path.write_text(json.dumps(doc))
-    return path
 
 
 @pytest.mark.parametrize("kind", sorted(schema.MODELS))
@@ -201,12 +189,12 @@ def test_loaders_name_their_file(folder):
          "pairs[1][1]: expected at least 2"),
     ]
     for loader, name, doc, expected in cases:
-        path = _write(folder, name, doc)
+        path = write_json_file(folder, name, doc)
         with pytest.raises(InputError) as info:
             loader(path)
         assert str(info.value).startswith(f"{path}: ") and expected in str(info.value), str(info.value)
     with pytest.raises(InputError, match=r"objects\[0\]\.mesh: mesh file .*missing\.obj not found"):
-        load_scene(_write(folder, "scene.json", {"camera": LOOK, "objects": [{"mesh": "missing.obj"}]}))
+        load_scene(write_json_file(folder, "scene.json", {"camera": LOOK, "objects": [{"mesh": "missing.obj"}]}))
 
 
 @pytest.mark.parametrize("name", builtin_scene_names())
@@ -214,7 +202,7 @@ def test_builtin_scenes_load_identically_through_a_scene_file(name, tmp_path):
     scene = builtin_scene(name)
     if name not in BUILTIN_OBJECTS:  # "couch" in a scene file is the builtin object (it comes first)
         doc = {"name": name, "camera": BUILTIN_SCENES[name].camera, "objects": [{"builtin": name}]}
-        assert load_scene(_write(tmp_path, "s.json", doc)).content_hash == scene.content_hash
+        assert load_scene(write_json_file(tmp_path, "s.json", doc)).content_hash == scene.content_hash
     exported = load_scene(scene.export(tmp_path / "export"))
     assert exported.content_hash == scene.content_hash and exported.name == name
 
@@ -226,7 +214,7 @@ def test_a_scene_file_loads_as_the_scene_built_in_code(folder):
                         "rotate_deg": [10, 20, 30], "scale": [1, 2, 0.5], "name": "b"},
                        {"builtin": "ground", "size": 7.5, "albedo": 0.3},
                        {"builtin": "teacup", "scale": 3}]}
-    loaded = load_scene(_write(folder, "mixed.json", doc))
+    loaded = load_scene(write_json_file(folder, "mixed.json", doc))
 
     def placed(mesh, scale, angles=(0, 0, 0), shift=(0, 0, 0)):
         m = mesh.copy()
@@ -252,7 +240,7 @@ def test_a_scene_file_loads_as_the_scene_built_in_code(folder):
 
 def test_camera_and_lighting_files_round_trip(folder):
     cam = Camera.look_at([3, -4, 2], [0, 0, 0.5], fov_y=50, width=40, height=30)
-    back = Camera.load(_write(folder, "cam.json", {**cam.to_dict(), "reprojection_rms_px": 0.4}))
+    back = Camera.load(write_json_file(folder, "cam.json", {**cam.to_dict(), "reprojection_rms_px": 0.4}))
     for a in ("K", "R", "t"):
         np.testing.assert_array_equal(getattr(back, a), getattr(cam, a))
     light = Lighting.from_dict(LIGHT, "light.json")
