@@ -353,7 +353,11 @@ class ActiveSet:
         skip = np.zeros(N, dtype=bool)
         best, backup, restarts = np.inf, _BACKUP, 10
         fac.keep_columns(self.held)
-        stop = self.n_iter + (10 * N + 100 if max_iter is None else max_iter)
+        budget = 10 * N + 100 if max_iter is None else int(max_iter)
+        stop = self.n_iter + budget
+        # Block pivoting that has not settled in half the budget is cycling on degenerate columns
+        # (near-parallel images): Lawson & Hanson's one-index-at-a-time method takes over.
+        fallback = self.n_iter + max(budget // 2, 1)
         while True:
             self.n_iter += 1
             k = fac.k
@@ -382,6 +386,8 @@ class ActiveSet:
                 back = R[nu > tol]
                 out = np.flatnonzero((fac.pos < 0) & ~skip & (w > tol))
                 n_inf = len(neg) + len(back) + len(out)
+            if n_inf and self.n_iter >= fallback and budget > 1:
+                return self._lawson_hanson(c, stop)
             if n_inf == 0 or self.n_iter >= stop:
                 if n_inf == 0 and restarts and np.any(skip & (w > tol)):
                     # Skipped indices still want to enter: give them another chance, without the
@@ -421,6 +427,58 @@ class ActiveSet:
         x = np.zeros(N)
         x[fac.indices] = self.z
         return kkt_violation(w, x, scale)
+
+    def _lawson_hanson(self, c, stop):
+        """Lawson & Hanson's NNLS (1995, Ch. 23) for f = F c on a fresh factor, from x = 0.
+
+        One index enters at a time, the one of largest dual value; the solve on the passive set is
+        exact, and where it is not positive the iterate steps back to feasibility and the
+        positions that reach 0 leave. An entering index whose pivot fails the test, or whose new
+        coefficient is ≤ 0, is skipped until the passive set next changes. It cannot cycle, so it is
+        the fall-back of `solve` on degenerate problems. Returns the scaled KKT violation.
+        """
+        old = self.fac
+        fac = self.fac = _Factor(old.Q, old.F, old.block_fn)
+        f = fac.F @ c
+        f_max = float(np.abs(f).max(initial=0.0))
+        skip = np.zeros(fac.N, dtype=bool)
+        x = np.zeros(0)  # on the positions
+        while True:
+            Qx = fac.Qz(x)
+            w = f - Qx
+            scale = max(f_max, float(np.abs(Qx).max(initial=0.0)))
+            cand = np.where((fac.pos < 0) & ~skip, w, -np.inf)
+            j = int(np.argmax(cand))
+            if not cand[j] > _DUAL_RTOL * scale or self.n_iter >= stop:
+                break
+            self.n_iter += 1
+            if not fac.append(np.array([j]))[0]:
+                skip[j] = True
+                continue
+            x = np.append(x, 0.0)
+            while True:
+                z = fac.V[: fac.k] @ c
+                if z[-1] <= 0.0 and x[-1] == 0.0:  # the new index would not be positive: reject it
+                    fac.drop([fac.k - 1])
+                    x, skip[j] = x[:-1], True
+                    break
+                if np.all(z > 0.0):
+                    x, skip[:] = z, False
+                    break
+                # Step from x toward z until the first coordinate reaches 0; it leaves.
+                ratio = np.full(len(x), np.inf)
+                neg = z <= 0.0
+                ratio[neg] = x[neg] / (x[neg] - z[neg])
+                i = int(np.argmin(ratio))
+                x = x + ratio[i] * (z - x)
+                x[i] = 0.0
+                stayed = fac.drop(np.flatnonzero(x <= 0.0))
+                x = x[stayed]
+        self.held = np.zeros(fac.k, dtype=bool)
+        self.z = x
+        full = np.zeros(fac.N)
+        full[fac.indices] = x
+        return kkt_violation(w, full, scale)
 
     def refit(self, c, *, check=False):
         """NNLS for f = F c restricted to the current support: (z on the positions, KKT violation or None).
