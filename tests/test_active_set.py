@@ -78,3 +78,19 @@ def test_factor_append_drop_and_held_positions(rng):
     x = np.zeros(fac.N)
     x[P] = z
     assert np.allclose(nu, q[P[R]] - Q[P[R]] @ x, rtol=1e-8, atol=1e-10)  # the held positions' dual values
+
+
+def test_lawson_hanson_fallback_is_exact_on_degenerate_problems(rng):
+    """The one-index-at-a-time fall-back of `ActiveSet.solve` reaches the same optimum as block
+    pivoting, also with exactly dependent columns (where the coefficients are not unique)."""
+    for m, n, dup in ((80, 60, 0), (120, 90, 10), (40, 120, 0)):
+        A, Q, q = _random_gram(rng, m, n, dup)
+        N = Q.shape[0]
+        for mu in (0.0, 0.1 * q.max()):
+            bpp = ActiveSet(Q, np.column_stack([q, np.ones(N)]))
+            kkt_bpp = bpp.solve([1.0, -mu])
+            lh = ActiveSet(Q, np.column_stack([q, np.ones(N)]))
+            kkt_lh = lh._lawson_hanson(np.array([1.0, -mu]), stop=10 * N + 100)
+            x = lh.x()
+            assert kkt_lh < 1e-9 and kkt_bpp < 1e-9 and np.all(x >= 0)
+            assert np.allclose(A @ x, A @ bpp.x(), atol=1e-8 * np.abs(A @ bpp.x()).max())  # fitted values are unique
