@@ -120,25 +120,34 @@ class Camera:
         """Vertical field of view in degrees."""
         return float(np.degrees(2.0 * np.arctan(0.5 * self.height / self.K[1, 1])))
 
-    def pixel_samples(self, spp):
+    def pixel_samples(self, spp, rows=None):
         """Stratified sub-pixel sample positions.
 
         Each pixel is split into s × s strata (spp = s²) and sampled at the stratum centres, which
         is a box pixel filter integrated by the midpoint rule.
 
+        Parameters
+        ----------
+        spp : int
+            Samples per pixel, a square number.
+        rows : (start, stop), optional
+            Only the pixel rows start ≤ v < stop (a band of the image; the same values as those
+            rows of the whole image's samples).
+
         Returns
         -------
-        uv : (height·width·spp, 2) float64
+        uv : (n_rows·width·spp, 2) float64
             (u, v) continuous pixel coordinates, pixel-major (row-major pixels, then strata).
         """
         s = int(round(np.sqrt(spp)))
         if s * s != spp or s < 1:
             raise InputError(f"spp must be a square number (1, 4, 9, 16, ...); got {spp}")
+        start, stop = (0, self.height) if rows is None else rows
         offs = (np.arange(s) + 0.5) / s
         sv, su = np.meshgrid(offs, offs, indexing="ij")
-        rows, cols = np.meshgrid(np.arange(self.height), np.arange(self.width), indexing="ij")
-        u = cols.reshape(-1, 1) + su.reshape(1, -1)
-        v = rows.reshape(-1, 1) + sv.reshape(1, -1)
+        pix_v, pix_u = np.meshgrid(np.arange(start, stop), np.arange(self.width), indexing="ij")
+        u = pix_u.reshape(-1, 1) + su.reshape(1, -1)
+        v = pix_v.reshape(-1, 1) + sv.reshape(1, -1)
         return np.stack([u.ravel(), v.ravel()], axis=1)
 
     def rays(self, uv):

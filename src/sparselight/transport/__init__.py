@@ -90,6 +90,15 @@ class Transport:
         self._cache_entry = None  # this transport's disk-cache entry (`CacheEntry`), if any
         self._harmonic = {}  # harmonic_images per order
 
+    def __getstate__(self):
+        """A pickle of the transport (to ship it to Dask workers once) holds its arrays and what was computed from
+        them (TᵀT, the projection, harmonic images), without the Embree scene, a C object rebuilt from the scene's
+        triangles on first use (`_tracer`), nor the disk-cache entry, which names files of this machine."""
+        state = self.__dict__.copy()
+        state.pop("_tracer", None)
+        state["_cache_entry"] = None
+        return state
+
     def __repr__(self):
         h, w = self.image_shape
         return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp})"

@@ -88,17 +88,22 @@ class EmbreeTracer:
 # One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
 # step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def primary_samples(scene, spp):
-    """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry."""
+def primary_samples(scene, spp, *, rows=None, tracer=None):
+    """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry.
+
+    ``rows`` = (start, stop) traces only that band of pixel rows (``pixel_index`` still indexes the
+    whole image; a band may see no geometry), with ``tracer`` when given, else a new one.
+    Returns (tracer, pixel_index (d,) int64, chroma (d, 3), samples dict of (d·spp, ...) arrays).
+    """
     cam = scene.camera
-    tracer = EmbreeTracer(scene.triangles)
-    eye, dirs = cam.rays(cam.pixel_samples(spp))
+    tracer = EmbreeTracer(scene.triangles) if tracer is None else tracer
+    eye, dirs = cam.rays(cam.pixel_samples(spp, rows))
     prim, dist = tracer.intersect(np.broadcast_to(eye, dirs.shape), dirs)
     hit = prim >= 0
-    n_pix = cam.width * cam.height
+    n_pix = len(dirs) // spp
     hit_pix = hit.reshape(n_pix, spp)
     pixel_index = np.flatnonzero(hit_pix.any(axis=1))
-    if len(pixel_index) == 0:
+    if len(pixel_index) == 0 and rows is None:
         raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
     keep = np.zeros(n_pix, dtype=bool)
     keep[pixel_index] = True
@@ -121,7 +126,7 @@ def primary_samples(scene, spp):
         "normal": normal.astype(np.float32),
         "weight": (albedo / np.pi).astype(np.float32),  # ρ/π of the Lambertian BRDF
     }
-    return tracer, pixel_index, chroma, samples
+    return tracer, pixel_index + (0 if rows is None else rows[0] * cam.width), chroma, samples
 
 
 
