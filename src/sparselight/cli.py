@@ -28,6 +28,13 @@ _EPILOG = {
     "scene": "example:\n  sparselight scene couch --export couch_scene/",
     "envmap": "example:\n  sparselight envmap light.json --out light_env.exr --width 512",
     "cache": "examples:\n  sparselight cache info\n  sparselight cache clear",
+    "batch": (
+        "examples:\n  sparselight batch teacup 'frames/*.exr' --out batch_out\n"
+        "  sparselight batch teacup --manifest frames.csv --out batch_out --scheduler tcp://10.0.0.5:8786\n"
+        "frames.csv: a header 'frame,camera,mask', one frame per line (camera and mask may be empty).\n"
+        "exit status: 0 when every frame was fitted (or resumed), 3 when some frames failed (see frames.csv),\n"
+        "2 on a usage error."
+    ),
     "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out",
     "register": "example:\n  sparselight register chair1 points.json --out camera.json",
     "schema": "example:\n  sparselight schema scene > scene.schema.json",
@@ -127,6 +134,32 @@ def _parser():
     p.add_argument("lighting", type=Path, metavar="LIGHT.json")
     p.add_argument("--out", type=Path, required=True, help="output map (.exr)")
     p.add_argument("--width", type=int, default=256, help="map width W (height W/2; default 256)")
+
+    p = add("batch", "recover the lighting of many frames of SCENE on a Dask cluster: a lighting file per frame, "
+                     "a table, a plot")
+    p.add_argument("scene", metavar="SCENE")
+    p.add_argument("frames", nargs="*", metavar="FRAME", help="image files or quoted glob patterns (as for 'recover')")
+    p.add_argument("--manifest", type=Path, metavar="FILE",
+                   help="CSV or JSON list of frames, with optional per-frame camera and mask")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder (lighting/FRAME.json, frames.csv, frames.parquet, dominant_direction.png)")
+    p.add_argument("--method", default="sparse", metavar="M",
+                   help=f"one of {', '.join(method_names())} (default %(default)s)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a method hyper-parameter (repeatable)")
+    p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
+    p.add_argument("--no-clip-8bit", action="store_true", help="keep saturated and near-black pixels of 8-bit photos")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler (default: a local cluster of --workers processes)")
+    p.add_argument("--workers", type=int, metavar="K", help="worker processes of the local cluster (default: the CPUs)")
+    p.add_argument("--memory-limit", metavar="BYTES",
+                   help="memory for the transport per process, e.g. 4GB (default: a quarter of the machine's, shared); "
+                        "a bigger transport is built out of core in blocks that fit")
+    p.add_argument("--out-of-core", action="store_true",
+                   help="build the transport out of core (Zarr, in blocks) whatever its size")
+    p.add_argument("--force", action="store_true",
+                   help="refit frames whose lighting file is already there and verifies")
+    _add_transport_args(p)
 
     p = add("cache", "show or clear the transport cache")
     p.add_argument("action", choices=["info", "clear"])
@@ -401,6 +434,38 @@ def cmd_cache(ctx):
     ctx.summary.update(folder=str(folder), entries=len(entries), bytes=size)
 
 
+def cmd_batch(ctx):
+    from .batch import EXIT_FAILED_FRAMES, Frame, expand_frames, read_manifest, run_batch
+
+    a = ctx.args
+    frames = [Frame(p) for p in expand_frames(a.frames)] + (read_manifest(a.manifest) if a.manifest else [])
+    if not frames:
+        raise InputError("batch: give frames (files or glob patterns) or --manifest")
+    if a.workers is not None and a.workers < 1:
+        raise InputError(f"--workers must be >= 1; got {a.workers}")
+    memory_limit = None
+    if a.memory_limit is not None:
+        from dask.utils import parse_bytes
+
+        try:
+            memory_limit = parse_bytes(a.memory_limit)
+        except ValueError:
+            raise InputError(f"--memory-limit {a.memory_limit!r}: expected bytes, e.g. 4000000000 or 4GB") from None
+    eight_bit = False if a.no_clip_8bit else ("linear" if a.linear else None)
+    result = run_batch(ctx.scene(a.scene), frames, a.out, method=a.method, params=_parse_params(a.param),
+                       n_directions=a.directions, spp=a.spp, cache=ctx.cache, scheduler=a.scheduler,
+                       n_workers=a.workers, memory_limit=memory_limit, out_of_core=a.out_of_core, linear=a.linear,
+                       eight_bit=eight_bit, force=a.force, progress=not ctx.quiet, log=ctx.say)
+    s = result.summary
+    rate = f" ({s['frames_per_second']:.2f} frames/s)" if s["frames_per_second"] else ""
+    ctx.say(f"{s['frames']} frames: {s['ok']} fitted, {s['resumed']} resumed, {s['failed']} failed{rate} -> "
+            f"{result.table_csv}, {result.plot}")
+    for name, error in s["failed_frames"].items():
+        ctx.say(f"  failed: {name}: {error}")
+    ctx.summary.update(s)
+    return EXIT_FAILED_FRAMES if result.n_failed else 0
+
+
 def cmd_demo(ctx):
     from .demo import run_demo
 
@@ -450,6 +515,7 @@ COMMANDS = {
     "scene": cmd_scene,
     "envmap": cmd_envmap,
     "cache": cmd_cache,
+    "batch": cmd_batch,
     "experiment": cmd_experiment,
     "register": cmd_register,
     "schema": cmd_schema,
@@ -465,7 +531,7 @@ def main(argv=None):
         warnings.filterwarnings("always", category=RuntimeWarning, module="sparselight")
         warnings.showwarning = lambda message, category, *rest: print(f"sparselight: warning: {message}", file=sys.stderr)
         try:
-            COMMANDS[args.command](ctx)
+            status = COMMANDS[args.command](ctx) or 0
         except InputError as exc:
             print(f"sparselight: error: {exc}", file=sys.stderr)
             return 2
@@ -478,7 +544,7 @@ def main(argv=None):
     if args.json:
         ctx.summary["wall_s"] = round(time.perf_counter() - ctx.t0, 3)
         print(json.dumps(ctx.summary, indent=1, default=str))
-    return 0
+    return status
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -201,7 +201,8 @@ class Lighting:
             ``direction`` (3,), ``elevation_deg``, ``azimuth_deg`` (from +x toward +y), ``share``:
             the fraction of the horizontal irradiance ∫ L(ω) cos θ dω (θ from the zenith) carried
             by the sources within 5° of d, and ``source``: the strongest of those sources
-            (direction, irradiance), or None when no source lies that close. None when the
+            (direction, irradiance), or None when no source lies that close; ``irradiance``: that
+            horizontal irradiance ∫ L(ω) cos θ dω itself (gray, sources included). None when the
             lighting's mean direction vanishes (no light, or light symmetric about the horizon).
         """
         moment = np.zeros(3)
@@ -227,7 +228,8 @@ class Lighting:
             source = {"direction": [float(v) for v in self.directions[k]],
                       "irradiance": [float(v) for v in self.irradiance[k]]}
         return {"direction": [float(v) for v in d], "elevation_deg": float(np.degrees(np.arcsin(np.clip(d[2], -1.0, 1.0)))),
-                "azimuth_deg": float(np.degrees(np.arctan2(d[1], d[0])) % 360.0), "share": share, "source": source}
+                "azimuth_deg": float(np.degrees(np.arctan2(d[1], d[0])) % 360.0), "share": share, "source": source,
+                "irradiance": flux}
 
     def to_envmap(self, width=256):
         """The lighting as an equirectangular map (W × W/2, row 0 at the zenith; DESIGN.md §1).

@@ -16,7 +16,7 @@ from .io import atomic_write, linear_to_srgb
 from .lighting import Lighting
 
 __all__ = ["pyplot", "save_figure", "tonemap", "save_panels", "save_hemisphere_lights", "save_stems", "save_coefficients",
-           "save_observability", "plot_observability"]
+           "save_direction_track", "save_observability", "plot_observability"]
 
 
 def pyplot():
@@ -155,6 +155,57 @@ def save_coefficients(path, transport, lightings, *, title=""):
             np.add.at(w, nearest, lighting.irradiance[off].mean(axis=1))
         panels.append((f"{label}: {int(np.sum(w > 0))} non-zero", w))
     return save_stems(path, panels, ylabel="irradiance", title=title)
+
+
+def save_direction_track(path, labels, tracks, *, errors=None, failed=(), title=""):
+    """Directions over a sequence of frames: elevation (top) and azimuth (middle) per frame, one marker series per track.
+
+    Parameters
+    ----------
+    labels : list of str
+        The frames, in order (x axis; thinned to about 12 tick labels).
+    tracks : dict label -> (n, 2) array_like
+        (elevation, azimuth) in degrees per frame, azimuth from +x toward +y; NaN where a frame
+        has none.
+    errors : dict label -> (n,) array_like, optional
+        Angles in degrees per frame (e.g. recovered against true), drawn in a third panel.
+    failed : sequence of int
+        Frames that failed, marked by a red band in every panel.
+    """
+    plt = pyplot()
+    n = len(labels)
+    rows = 3 if errors else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(max(6.0, min(14.0, 0.25 * n + 4.0)), 2.2 * rows), sharex=True,
+                             squeeze=False)
+    x = np.arange(n)
+    markers = "os^dv"
+    for i, (label, values) in enumerate(tracks.items()):
+        v = np.asarray(values, dtype=np.float64).reshape(n, 2)
+        style = dict(marker=markers[i % len(markers)], markersize=4, linewidth=0.8, label=label)
+        axes[0, 0].plot(x, v[:, 0], **style)
+        axes[1, 0].plot(x, v[:, 1], linestyle="none", **{k: w for k, w in style.items() if k != "linewidth"})
+    axes[0, 0].set_ylabel("elevation (°)", fontsize=8)
+    axes[1, 0].set_ylabel("azimuth (°)\nfrom +x toward +y", fontsize=8)
+    axes[1, 0].set_ylim(0, 360)
+    axes[1, 0].set_yticks([0, 90, 180, 270, 360])
+    if errors:
+        for label, values in errors.items():
+            axes[2, 0].plot(x, np.asarray(values, dtype=np.float64), marker="o", markersize=4, linewidth=0.8, label=label)
+        axes[2, 0].set_ylabel("angle (°)", fontsize=8)
+        axes[2, 0].set_ylim(bottom=0)
+        axes[2, 0].legend(fontsize=7)
+    for ax in axes[:, 0]:
+        for k in failed:
+            ax.axvspan(k - 0.4, k + 0.4, color="red", alpha=0.15, linewidth=0)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    step = max(1, int(np.ceil(n / 12)))
+    axes[-1, 0].set_xticks(x[::step])
+    axes[-1, 0].set_xticklabels([labels[k] for k in x[::step]], rotation=30, ha="right", fontsize=7)
+    axes[-1, 0].set_xlabel("frame" + (" (red: failed)" if len(failed) else ""), fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def save_observability(path, transport, lighting):

@@ -32,6 +32,7 @@ import shutil
 import tempfile
 import time
 import warnings
+import weakref
 from functools import cached_property
 from pathlib import Path
 
@@ -66,7 +67,12 @@ _CODEC_LEVEL = 1  # zstd level: T's zeros (shadows, back faces) compress; level 
 
 def default_memory_limit(processes=1):
     """A quarter of the machine's physical memory, shared by ``processes`` processes: bytes (int)."""
-    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not POSIX: ask psutil (a dependency of distributed)
+        import psutil
+
+        total = psutil.virtual_memory().total
     return int(total // (4 * max(1, int(processes))))
 
 
@@ -270,8 +276,8 @@ def build_blocked_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_
         if opened is not None:
             return opened
     if path is None:
-        owner = tempfile.TemporaryDirectory(prefix="sparselight-T-")
-        path = Path(owner.name) / "transport.zarr"
+        owner = _TempFolder()
+        path = owner.path / "transport.zarr"
 
     t0 = time.perf_counter()
     cam = scene.camera
@@ -316,6 +322,14 @@ def build_blocked_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_
     transport._owner = owner
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1, "blocks": len(blocks), "block_rows": rows}
     return transport
+
+
+class _TempFolder:
+    """A temporary folder, removed when the last transport holding it is gone (or at exit)."""
+
+    def __init__(self):
+        self.path = Path(tempfile.mkdtemp(prefix="sparselight-T-"))
+        weakref.finalize(self, shutil.rmtree, self.path, True)
 
 
 def _run_ordered(client, fn, calls):
