@@ -35,7 +35,8 @@ _EPILOG = {
         "exit status: 0 when every frame was fitted (or resumed), 3 when some frames failed (see frames.csv),\n"
         "2 on a usage error."
     ),
-    "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out",
+    "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out"
+                  "\n  sparselight experiment timelapse --out timelapse_out",
     "register": "example:\n  sparselight register chair1 points.json --out camera.json",
     "schema": "example:\n  sparselight schema scene > scene.schema.json",
     "insert": (
@@ -165,7 +166,9 @@ def _parser():
     p.add_argument("action", choices=["info", "clear"])
 
     p = add("experiment", "reproduce the paper's tables and figures")
-    p.add_argument("name", choices=["paper", "photos"], help="paper: synthetic Tables 1-3 and figures; photos: photo-like Tables 4-5 (Sec. 6.3)")
+    p.add_argument("name", choices=["paper", "photos", "timelapse"],
+                   help="paper: synthetic Tables 1-3 and figures; photos: photo-like Tables 4-5 (Sec. 6.3); "
+                        "timelapse: a day of sun recovered frame by frame with 'batch' (needs Mitsuba)")
     p.add_argument("--out", type=Path, required=True, help="output folder for the report")
     p.add_argument("--quick", action="store_true", help="smaller images, fewer directions, two probes (a smoke test)")
     p.add_argument("--probes", type=Path, help="folder of full-size probes (default ../shared/probes when present, else the bundled copies); other .exr/.hdr files in it are extra columns of the full run")
@@ -475,6 +478,11 @@ def cmd_demo(ctx):
 
 def cmd_experiment(ctx):
     a = ctx.args
+    if a.name == "timelapse":
+        from .experiments.timelapse import run_timelapse
+
+        ctx.summary.update(run_timelapse(a.out, quick=a.quick, cache=ctx.cache, progress=not ctx.quiet, log=ctx.say))
+        return
     if a.name == "paper":
         from .experiments.paper import run_paper_experiments as run
     else:
