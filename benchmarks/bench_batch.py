@@ -4,9 +4,9 @@ Part 1, frames per second on synthetic frames of a builtin scene (a sun at a ran
 uniform sky, rendered with the scene's own transport and written as EXR):
 
 - **batch**: `run_batch` on a LocalCluster of ``--workers`` processes (one thread each). Rate of
-  the fitting phase (from the first task submitted to the last row back; the transport already
-  built, scattered once) and end to end (the cluster's start, loading and shipping the transport
-  included).
+  the fitting phase (on a running cluster, from the first task submitted to the last row back; the
+  transport built and scattered once before), with the CPU seconds the workers spent; and end to
+  end, as the command runs (its own cluster started, the transport loaded and shipped).
 - **loop**: the same per-frame work (`sparselight.batch.fit_frame`: read, fit, render for the RMS,
   write the lighting file) in a plain Python loop in this process, the transport in memory.
 - **shell**: ``sparselight recover`` called once per frame by a shell loop (transport cached on
@@ -17,8 +17,8 @@ Goals: batch ≥ 1.7 × loop (fitting phase, 2 workers on 2 cores) and ≥ 5 × 
 Part 2, out-of-core Gram throughput: TᵀT of a transport whose T is ``--oc-ratio`` (4) times the
 memory bound given, computed (a) in core, `Transport.gram` on T in memory, and (b) out of core,
 `BlockedTransport.accumulate_gram` reading the Zarr store block by block, each in a fresh
-subprocess so that its peak resident memory (``ru_maxrss``) is its own; the peak of a subprocess
-that only imports the same modules is printed as the baseline. Throughput in rows of T per second.
+subprocess so that its peak resident memory (VmHWM) is its own; the peak of a subprocess that
+only imports the same modules and opens the store is printed as the baseline. Throughput in rows of T per second.
 Goal: out of core ≥ 0.5 × in core.
 
 Every figure is the best of ``--repeat`` rounds; the load average is printed before and after
@@ -79,22 +79,37 @@ def bench_frames(args, cache):
     print(f"part 1: {args.scene} {args.size}², N = {args.directions}, spp {args.spp}, {tr.n_pixels} pixels, "
           f"{args.frames} frames, method sparse")
 
-    loop, batch_fit, batch_all, shell = [], [], [], []
-    for r in range(args.repeat):
-        out = work / f"loop{r}"
-        (out / "lighting").mkdir(parents=True)
-        t0, c0 = time.perf_counter(), time.process_time()
-        for f in frames:
-            row = fit_frame(tr, f, spec, out / "lighting" / f"{f.name}.json", _job_key(scene.content_hash, f, key_spec))
-            assert row["status"] == "ok", row
-        loop.append((time.perf_counter() - t0, time.process_time() - c0))
+    import logging
 
-        t0 = time.perf_counter()
-        result = run_batch(scene, frames, work / f"batch{r}", n_directions=args.directions, spp=args.spp, cache=cache,
-                           n_workers=args.workers, log=lambda msg: None)
-        assert result.n_failed == 0
-        batch_all.append(time.perf_counter() - t0)
-        batch_fit.append(result.summary["cluster"]["fit_wall_s"])
+    from distributed import Client, LocalCluster
+
+    loop, batch_fit, batch_all, shell = [], [], [], []
+    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        for r in range(args.repeat):
+            out = work / f"loop{r}"
+            (out / "lighting").mkdir(parents=True)
+            t0, c0 = time.perf_counter(), time.process_time()
+            for f in frames:
+                key = _job_key(scene.content_hash, f, key_spec)
+                row = fit_frame(tr, f, spec, out / "lighting" / f"{f.name}.json", key)
+                assert row["status"] == "ok", row
+            loop.append((time.perf_counter() - t0, time.process_time() - c0))
+
+            # The fitting phase on a running cluster, with the CPU seconds its workers spent.
+            cpu0 = sum(client.run(time.process_time).values())
+            result = run_batch(scene, frames, work / f"fit{r}", n_directions=args.directions, spp=args.spp, cache=cache,
+                               scheduler=cluster.scheduler_address, log=lambda msg: None)
+            assert result.n_failed == 0
+            cpu1 = sum(client.run(time.process_time).values())
+            batch_fit.append((result.summary["cluster"]["fit_wall_s"], cpu1 - cpu0))
+
+            # End to end, as the command runs: its own cluster started, the transport loaded and shipped.
+            t0 = time.perf_counter()
+            result = run_batch(scene, frames, work / f"batch{r}", n_directions=args.directions, spp=args.spp,
+                               cache=cache, n_workers=args.workers, log=lambda msg: None)
+            assert result.n_failed == 0
+            batch_all.append(time.perf_counter() - t0)
 
     n_shell = min(args.shell_frames, len(frames))
     env = {**os.environ, "SPARSELIGHT_CACHE_DIR": str(cache)}
@@ -109,12 +124,14 @@ def bench_frames(args, cache):
 
     n = len(frames)
     loop_wall = min(w for w, _ in loop)
-    rates = {"loop": n / loop_wall, "batch (fitting phase)": n / min(batch_fit),
+    rates = {"loop": n / loop_wall, "batch (fitting phase)": n / min(w for w, _ in batch_fit),
              "batch (end to end)": n / min(batch_all), "shell loop of recover": n_shell / min(shell)}
     for name, rate in rates.items():
         print(f"  {name:24s} {rate:7.2f} frames/s")
-    print(f"  loop CPU seconds {min(c for _, c in loop):.2f} for {loop_wall:.2f} s wall "
-          f"(the loop's own tracing threads use up to 2 cores during the off-grid refinement)")
+    loop_cpu, batch_cpu = min(c for _, c in loop), min(c for _, c in batch_fit)
+    print(f"  CPU seconds per frame: loop {loop_cpu / n:.3f} (its tracing threads use up to 2 cores in the off-grid "
+          f"refinement), batch workers {batch_cpu / n:.3f}: the batch's parallel speed-up on {args.workers} idle "
+          f"cores would be about {args.workers * loop_cpu / batch_cpu:.2f}x")
     vs_loop = rates["batch (fitting phase)"] / rates["loop"]
     vs_shell = rates["batch (end to end)"] / rates["shell loop of recover"]
     for name, ratio, goal in (("loop ", vs_loop, TARGET_LOOP), ("shell", vs_shell, TARGET_SHELL)):
@@ -136,13 +153,23 @@ def _gram_child(mode, scene_name, size, n, spp, cache, limit):
         Transport.gram.func(tr)
     elif mode == "blocked":
         tr = build_blocked_transport(scene, n, spp, cache=cache, memory_limit=limit)  # opens the stored blocks
+        tr.T[:1]  # zarr's codec pipeline and I/O threads start on the first read: outside the timing, as T's load is
         t0, c0 = time.perf_counter(), time.process_time()
         tr.accumulate_gram()
-    else:  # baseline: the imports and the scene only
+    else:  # baseline: the imports, the scene and the store opened (zarr loaded), nothing of T read
+        build_blocked_transport(scene, n, spp, cache=cache, memory_limit=limit)
         tr, t0, c0 = None, time.perf_counter(), time.process_time()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
-    print(json.dumps({"wall": wall, "cpu": cpu, "rows": tr.n_pixels if tr else 0, "rss": rss}))
+    print(json.dumps({"wall": wall, "cpu": cpu, "rows": tr.n_pixels if tr else 0, "rss": _peak_rss()}))
+
+
+def _peak_rss():
+    """This process's peak resident memory in bytes: VmHWM (Linux). Not ``ru_maxrss``, which a child inherits
+    from its parent across fork and exec."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # not Linux: KiB on most systems
 
 
 def bench_gram(args, cache):
@@ -158,16 +185,16 @@ def bench_gram(args, cache):
           f"{args.oc_ratio:g} x the bound {limit / 1e6:.1f} MB; {bt.timings.get('blocks', '?')} blocks of "
           f"{bt.block_rows} rows in {bt.path.name}")
     del tr, bt
-    results = {}
-    for mode in ("baseline", "incore", "blocked"):
-        runs = []
-        for _ in range(args.repeat):
+    modes = ("baseline", "incore", "blocked")
+    runs = {mode: [] for mode in modes}
+    for _ in range(args.repeat):  # the modes alternate, so that other jobs slow them alike
+        for mode in modes:
             cmd = [sys.executable, __file__, "--_gram", mode, args.scene, str(args.oc_size), str(args.oc_directions),
                    "1", str(cache), str(limit)]
             child = subprocess.run(cmd, check=True, capture_output=True, text=True)
-            runs.append(json.loads(child.stdout.splitlines()[-1]))
-        results[mode] = {"wall": min(r["wall"] for r in runs), "cpu": min(r["cpu"] for r in runs),
-                         "rows": runs[0]["rows"], "rss": min(r["rss"] for r in runs)}
+            runs[mode].append(json.loads(child.stdout.splitlines()[-1]))
+    results = {mode: {"wall": min(r["wall"] for r in rs), "cpu": min(r["cpu"] for r in rs), "rows": rs[0]["rows"],
+                      "rss": min(r["rss"] for r in rs)} for mode, rs in runs.items()}
     base = results["baseline"]["rss"]
     for mode in ("incore", "blocked"):
         r = results[mode]

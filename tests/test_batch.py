@@ -154,7 +154,7 @@ def test_out_of_core_transport_built_by_the_workers_matches_in_core(cluster, sce
     from distributed import Client
 
     with Client(cluster) as client:
-        # 2 MB: blocks of 256 rows at N = 120
+        # 2 MB: blocks of 192 rows at N = 120
         blocked = build_blocked_transport(scene, N, SPP, cache=tmp_path, memory_limit=2_000_000, client=client)
     assert blocked.timings["blocks"] >= 3
     np.testing.assert_allclose(blocked.T[:], transport.T, rtol=1e-6, atol=1e-8)

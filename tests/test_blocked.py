@@ -96,7 +96,7 @@ def test_methods_fit_the_same_lighting_out_of_core(blocked, incore, name, params
 
 
 def test_memory_stays_under_the_bound(tmp_path):
-    # 8 MB: blocks of 2752 rows at N = 128, so that the fixed 1 MiB and the Gram matrices are a
+    # 8 MB: blocks of 2240 rows at N = 128, so that the fixed 1 MiB and the Gram matrices are a
     # small part of each; T of the 184² box (about 31 000 pixels) is over twice that.
     scene, n, limit = box_scene(184, 184), 128, 8_000_000
     build_blocked_transport(box_scene(32, 32), n, 1, cache=tmp_path, memory_limit=limit)  # imports, first-use caches

@@ -11,14 +11,19 @@ caller sums. `BlockedTransport` then reads the store one chunk at a time: its `g
 ``T @ W`` and ``T[rows]``) are block-wise, so every method fits on it unchanged.
 
 Memory. R is chosen so that one block's working set stays within ``memory_limit`` bytes
-(`block_rows`): its rows of T in float32 and float64 (12 N bytes a row), its samples and ray
-buffers (about 300 bytes a sample), three N × N float64 matrices (the block's Gram matrix, its
-copy in transit, the running sum) and 1 MiB of bookkeeping. The bound holds per process — each worker, and the caller —
-whatever the image size; on top of it come the per-pixel vectors of one image (the image itself,
-Tᵀ's input, the harmonic images: about 100 bytes a pixel, not proportional to N) and each method's
-own N × N matrices. Two phases build the store: tasks over bands of image rows count each row's
-geometry pixels (camera rays only, 1/N of the work), then the block tasks, aligned to the chunks
-so that no two tasks write one chunk.
+(`block_rows`): 16 N bytes a row of T (reading: the chunk as zarr decodes it, its copy in the
+result and its float64 conversion; building: T in float32 and float64), its samples and ray
+buffers (about 300 bytes a sample), three N × N float64 matrices (the running sum, the block's
+product, its copy in transit from a worker) and 1 MiB of bookkeeping. The bound holds per process
+— each worker, and the caller — whatever the image size, for the arrays the computation allocates
+(what tracemalloc counts; the process's resident memory can exceed it by what the C allocator
+keeps of freed blocks: 2× the bound measured with glibc, `benchmarks/bench_batch.py`). On top of
+it come the per-pixel vectors of one image (the image itself, Tᵀ's input, the harmonic images:
+about 100 bytes a pixel, not proportional to N) and each method's own N × N matrices.
+
+Two phases build the store: tasks over bands of image rows count each row's geometry pixels
+(camera rays only, 1/N of the work), then the block tasks, aligned to the chunks so that no two
+tasks write one chunk.
 
 Storage. ``KEY.zarr`` beside the transport's cache entry (same KEY, `CacheEntry.for_transport`):
 arrays ``T`` (d, N) float32 in (R, N) chunks, ``pixel_index``, ``chroma`` and ``samples`` (d·spp, 7)
@@ -49,13 +54,14 @@ __all__ = ["BlockedTransport", "OutOfCoreMatrix", "build_blocked_transport", "bl
            "incore_bytes"]
 
 VERSION = "sparselight.transport.zarr/1"
-# Bytes of one block per row of T beyond its 12 N bytes (float32 + float64 copy), per sub-pixel
+_ROW_COPIES = 16  # bytes per row of T and direction: float32 chunk, its copy out of zarr, float64 conversion
+# Bytes of one block per row of T beyond its 16 N bytes, per sub-pixel
 # sample: the stored samples (28 B) and the camera rays' float64 temporaries while tracing them
 # (uv, directions, hits, normals, points: about 25 float64), and per pixel the two tracing threads'
 # buffers of up to 64 rows of Tᵀ (`trace_sources`, 2 × 64 × 4 B).
 _SAMPLE_BYTES = 300
 _PIXEL_BYTES = 512
-_N2_MATRICES = 3  # the block's Gram matrix, its pickled copy in transit, the caller's running sum
+_N2_MATRICES = 3  # the running sum, the block's product, its pickled copy in transit from a worker
 # Per task, whatever the block: threadpoolctl's scan of the loaded libraries, the tracing thread pool,
 # zarr's codec pipeline, Python objects (0.3 MB measured with tracemalloc at 64 rows, N = 100).
 _TASK_BYTES = 1 << 20
@@ -88,7 +94,7 @@ def block_rows(n_directions, spp, memory_limit):
     """
     N = int(n_directions)
     fixed = _TASK_BYTES + _N2_MATRICES * 8 * N * N
-    per_row = 12 * N + _SAMPLE_BYTES * int(spp) + _PIXEL_BYTES
+    per_row = _ROW_COPIES * N + _SAMPLE_BYTES * int(spp) + _PIXEL_BYTES
     rows = (int(memory_limit) - fixed) // per_row
     if rows < 1:
         need = fixed + per_row
@@ -544,10 +550,15 @@ class BlockedTransport(Transport):
     # -- block-wise products ----------------------------------------------------------------------------
     def accumulate_gram(self):
         """TᵀT (N, N) float64 summed block by block from the store (what `gram` does for a `subset`)."""
-        G = np.zeros((self.n_directions, self.n_directions))
+        N = self.n_directions
+        G, product, buf = np.zeros((N, N)), np.empty((N, N)), None
         for _, _, block in self._blocks():
-            block = block.astype(np.float64)
-            G += block.T @ block
+            if buf is None:
+                buf = np.empty((self.block_rows, N))  # the float64 copy of a block, one buffer for all of them
+            block64 = buf[: len(block)]
+            np.copyto(block64, block)
+            del block
+            G += np.matmul(block64.T, block64, out=product)
         return G
 
     @cached_property
