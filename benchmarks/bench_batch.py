@@ -84,8 +84,9 @@ def bench_frames(args, cache):
     from distributed import Client, LocalCluster
 
     loop, batch_fit, batch_all, shell = [], [], [], []
-    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    with (LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                       dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster,
+          Client(cluster) as client):
         for r in range(args.repeat):
             out = work / f"loop{r}"
             (out / "lighting").mkdir(parents=True)
@@ -182,7 +183,7 @@ def bench_gram(args, cache):
     limit = int(tr.T.nbytes / args.oc_ratio)
     bt = build_blocked_transport(scene, args.oc_directions, 1, cache=cache, memory_limit=limit)
     print(f"part 2: {args.scene} {args.oc_size}², N = {args.oc_directions}, spp 1: T is {tr.T.nbytes / 1e6:.0f} MB = "
-          f"{args.oc_ratio:g} x the bound {limit / 1e6:.1f} MB; {bt.timings.get('blocks', '?')} blocks of "
+          f"{args.oc_ratio:g} x the bound {limit / 1e6:.1f} MB; {-(-bt.n_pixels // bt.block_rows)} blocks of "
           f"{bt.block_rows} rows in {bt.path.name}")
     del tr, bt
     modes = ("baseline", "incore", "blocked")
@@ -218,7 +219,7 @@ def main():
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--directions", type=int, default=977)
     ap.add_argument("--spp", type=int, default=4)
-    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--shell-frames", type=int, default=4, help="frames of the shell loop (each call is slow)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--oc-size", type=int, default=192, help="image side of part 2")

@@ -278,8 +278,10 @@ def _client(scheduler, n_workers):
     from .experiments._common import cpu_count
 
     n = int(n_workers) if n_workers else cpu_count()
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    # Local only; the scheduler's HTTP server on a free port (its default, 8787, may be taken by another cluster).
+    with (LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                       dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster,
+          Client(cluster) as client):
         yield client
 
 
