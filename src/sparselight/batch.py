@@ -356,7 +356,10 @@ def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=
     from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP
     from .transport.blocked import default_memory_limit
 
-    frames = list(frames)
+    # Absolute paths: the workers need not share this process's working directory (a remote cluster
+    # must share the file system of the frames, masks, output folder and an out-of-core store).
+    frames = [Frame(f.image.absolute(), None if f.camera is None else f.camera.absolute(),
+                    None if f.mask is None else f.mask.absolute()) for f in frames]
     if not frames:
         raise InputError("no frames to fit")
     _check_names(frames)
@@ -368,7 +371,7 @@ def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=
     spec = {"method": method, "params": params, "linear": bool(linear), "eight_bit": eight_bit,
             "n_directions": int(n_directions or DEFAULT_DIRECTIONS), "spp": int(spp or DEFAULT_SPP)}
     fit_spec = {k: spec[k] for k in ("method", "params", "linear", "eight_bit")}
-    out = Path(out)
+    out = Path(out).absolute()
     (out / "lighting").mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
