@@ -47,13 +47,16 @@ def _wait_for_go(folder):
 
 
 def hammer_write(folder, writer, n_writers, seconds):
-    """Save entries of generation g (every value of T is g) and their TᵀT, as fast as possible."""
+    """Save entries of generation g (every value of T is g) and their TᵀT, as fast as possible.
+
+    For ``seconds``, and at least 3 times whatever the machine's load (the test needs overlap, not speed).
+    """
     scene, entry = hammer_scene(), hammer_entry(folder)
     d, n = HAMMER_PIXELS, HAMMER_DIRECTIONS
     omega, solid_angle = fibonacci_hemisphere(n)
     _wait_for_go(folder)
     saves, g, end = 0, writer + 1, time.time() + seconds
-    while time.time() < end:
+    while time.time() < end or saves < 3:
         arrays = {"omega": omega, "solid_angle": solid_angle, "T": np.full((d, n), g, np.float32),
                   "pixel_index": np.arange(d), "chroma": np.ones((d, 3), np.float32)}
         samples = {"origin": np.zeros((d, 3), np.float32), "normal": np.zeros((d, 3), np.float32),
@@ -66,12 +69,15 @@ def hammer_write(folder, writer, n_writers, seconds):
 
 
 def hammer_read(folder, seconds):
-    """Load the entry (and its TᵀT) over and over; count loads whose arrays and JSON disagree, and warnings."""
+    """Load the entry (and its TᵀT) over and over; count loads whose arrays and JSON disagree, and warnings.
+
+    For ``seconds``, and until at least 3 loads succeeded whatever the machine's load.
+    """
     scene, entry = hammer_scene(), hammer_entry(folder)
     _wait_for_go(folder)
     stats = {"loads": 0, "misses": 0, "grams": 0, "mismatched": 0, "warnings": []}
     end = time.time() + seconds
-    while time.time() < end:
+    while time.time() < end or stats["loads"] < 3:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             loaded = entry.load(scene)
