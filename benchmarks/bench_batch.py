@@ -76,17 +76,27 @@ def bench_frames(args, cache):
     frames = _frames(tr, work / "frames", args.frames, 0)
     spec = {"method": "sparse", "params": {}, "linear": False, "eight_bit": None}
     key_spec = {**spec, "n_directions": args.directions, "spp": args.spp}
-    print(f"part 1: {args.scene} {args.size}², N = {args.directions}, spp {args.spp}, {tr.n_pixels} pixels, "
-          f"{args.frames} frames, method sparse")
+    print(
+        f"part 1: {args.scene} {args.size}², N = {args.directions}, spp {args.spp}, {tr.n_pixels} pixels, "
+        f"{args.frames} frames, method sparse"
+    )
 
     import logging
 
     from distributed import Client, LocalCluster
 
     loop, batch_fit, batch_all, shell = [], [], [], []
-    with (LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                       dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster,
-          Client(cluster) as client):
+    with (
+        LocalCluster(
+            n_workers=args.workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         for r in range(args.repeat):
             out = work / f"loop{r}"
             (out / "lighting").mkdir(parents=True)
@@ -99,25 +109,43 @@ def bench_frames(args, cache):
 
             # The fitting phase on a running cluster, with the CPU seconds its workers spent.
             cpu0 = sum(client.run(time.process_time).values())
-            result = run_batch(scene, frames, work / f"fit{r}", n_directions=args.directions, spp=args.spp, cache=cache,
-                               scheduler=cluster.scheduler_address, log=lambda msg: None)
+            result = run_batch(
+                scene,
+                frames,
+                work / f"fit{r}",
+                n_directions=args.directions,
+                spp=args.spp,
+                cache=cache,
+                scheduler=cluster.scheduler_address,
+                log=lambda msg: None,
+            )
             assert result.n_failed == 0
             cpu1 = sum(client.run(time.process_time).values())
             batch_fit.append((result.summary["cluster"]["fit_wall_s"], cpu1 - cpu0))
 
             # End to end, as the command runs: its own cluster started, the transport loaded and shipped.
             t0 = time.perf_counter()
-            result = run_batch(scene, frames, work / f"batch{r}", n_directions=args.directions, spp=args.spp,
-                               cache=cache, n_workers=args.workers, log=lambda msg: None)
+            result = run_batch(
+                scene,
+                frames,
+                work / f"batch{r}",
+                n_directions=args.directions,
+                spp=args.spp,
+                cache=cache,
+                n_workers=args.workers,
+                log=lambda msg: None,
+            )
             assert result.n_failed == 0
             batch_all.append(time.perf_counter() - t0)
 
     n_shell = min(args.shell_frames, len(frames))
     env = {**os.environ, "SPARSELIGHT_CACHE_DIR": str(cache)}
     for r in range(args.repeat):
-        lines = [f"{sys.executable} -m sparselight.cli recover {args.scene} {f.image} --out {work}/shell_{f.name}.json "
-                 f"--size {args.size} {args.size} --directions {args.directions} --spp {args.spp} --quiet"
-                 for f in frames[:n_shell]]
+        lines = [
+            f"{sys.executable} -m sparselight.cli recover {args.scene} {f.image} --out {work}/shell_{f.name}.json "
+            f"--size {args.size} {args.size} --directions {args.directions} --spp {args.spp} --quiet"
+            for f in frames[:n_shell]
+        ]
         t0 = time.perf_counter()
         subprocess.run(["bash", "-c", " && ".join(lines)], check=True, env=env)
         shell.append(time.perf_counter() - t0)
@@ -125,14 +153,20 @@ def bench_frames(args, cache):
 
     n = len(frames)
     loop_wall = min(w for w, _ in loop)
-    rates = {"loop": n / loop_wall, "batch (fitting phase)": n / min(w for w, _ in batch_fit),
-             "batch (end to end)": n / min(batch_all), "shell loop of recover": n_shell / min(shell)}
+    rates = {
+        "loop": n / loop_wall,
+        "batch (fitting phase)": n / min(w for w, _ in batch_fit),
+        "batch (end to end)": n / min(batch_all),
+        "shell loop of recover": n_shell / min(shell),
+    }
     for name, rate in rates.items():
         print(f"  {name:24s} {rate:7.2f} frames/s")
     loop_cpu, batch_cpu = min(c for _, c in loop), min(c for _, c in batch_fit)
-    print(f"  CPU seconds per frame: loop {loop_cpu / n:.3f} (its tracing threads use up to 2 cores in the off-grid "
-          f"refinement), batch workers {batch_cpu / n:.3f}: the batch's parallel speed-up on {args.workers} idle "
-          f"cores would be about {args.workers * loop_cpu / batch_cpu:.2f}x")
+    print(
+        f"  CPU seconds per frame: loop {loop_cpu / n:.3f} (its tracing threads use up to 2 cores in the off-grid "
+        f"refinement), batch workers {batch_cpu / n:.3f}: the batch's parallel speed-up on {args.workers} idle "
+        f"cores would be about {args.workers * loop_cpu / batch_cpu:.2f}x"
+    )
     vs_loop = rates["batch (fitting phase)"] / rates["loop"]
     vs_shell = rates["batch (end to end)"] / rates["shell loop of recover"]
     for name, ratio, goal in (("loop ", vs_loop, TARGET_LOOP), ("shell", vs_shell, TARGET_SHELL)):
@@ -182,30 +216,53 @@ def bench_gram(args, cache):
     tr = build_transport(scene, args.oc_directions, 1, cache=cache)
     limit = int(tr.T.nbytes / args.oc_ratio)
     bt = build_blocked_transport(scene, args.oc_directions, 1, cache=cache, memory_limit=limit)
-    print(f"part 2: {args.scene} {args.oc_size}², N = {args.oc_directions}, spp 1: T is {tr.T.nbytes / 1e6:.0f} MB = "
-          f"{args.oc_ratio:g} x the bound {limit / 1e6:.1f} MB; {-(-bt.n_pixels // bt.block_rows)} blocks of "
-          f"{bt.block_rows} rows in {bt.path.name}")
+    print(
+        f"part 2: {args.scene} {args.oc_size}², N = {args.oc_directions}, spp 1: T is {tr.T.nbytes / 1e6:.0f} MB = "
+        f"{args.oc_ratio:g} x the bound {limit / 1e6:.1f} MB; {-(-bt.n_pixels // bt.block_rows)} blocks of "
+        f"{bt.block_rows} rows in {bt.path.name}"
+    )
     del tr, bt
     modes = ("baseline", "incore", "blocked")
     runs = {mode: [] for mode in modes}
     for _ in range(args.repeat):  # the modes alternate, so that other jobs slow them alike
         for mode in modes:
-            cmd = [sys.executable, __file__, "--_gram", mode, args.scene, str(args.oc_size), str(args.oc_directions),
-                   "1", str(cache), str(limit)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--_gram",
+                mode,
+                args.scene,
+                str(args.oc_size),
+                str(args.oc_directions),
+                "1",
+                str(cache),
+                str(limit),
+            ]
             child = subprocess.run(cmd, check=True, capture_output=True, text=True)
             runs[mode].append(json.loads(child.stdout.splitlines()[-1]))
-    results = {mode: {"wall": min(r["wall"] for r in rs), "cpu": min(r["cpu"] for r in rs), "rows": rs[0]["rows"],
-                      "rss": min(r["rss"] for r in rs)} for mode, rs in runs.items()}
+    results = {
+        mode: {
+            "wall": min(r["wall"] for r in rs),
+            "cpu": min(r["cpu"] for r in rs),
+            "rows": rs[0]["rows"],
+            "rss": min(r["rss"] for r in rs),
+        }
+        for mode, rs in runs.items()
+    }
     base = results["baseline"]["rss"]
     for mode in ("incore", "blocked"):
         r = results[mode]
-        print(f"  {mode:8s} {r['rows'] / r['wall'] / 1e3:8.1f} k rows/s  ({r['wall']:.3f} s wall, "
-              f"{r['cpu']:.3f} s CPU), peak RSS {r['rss'] / 1e6:.0f} MB = baseline {base / 1e6:.0f} MB "
-              f"+ {(r['rss'] - base) / 1e6:.0f} MB")
+        print(
+            f"  {mode:8s} {r['rows'] / r['wall'] / 1e3:8.1f} k rows/s  ({r['wall']:.3f} s wall, "
+            f"{r['cpu']:.3f} s CPU), peak RSS {r['rss'] / 1e6:.0f} MB = baseline {base / 1e6:.0f} MB "
+            f"+ {(r['rss'] - base) / 1e6:.0f} MB"
+        )
     ratio = results["incore"]["wall"] / results["blocked"]["wall"]
-    print(f"  out of core / in core throughput = {ratio:.2f}x (goal >= {TARGET_GRAM}) "
-          f"{'PASS' if ratio >= TARGET_GRAM else 'FAIL'}; bound {limit / 1e6:.1f} MB, out-of-core peak above baseline "
-          f"{(results['blocked']['rss'] - base) / 1e6:.1f} MB")
+    print(
+        f"  out of core / in core throughput = {ratio:.2f}x (goal >= {TARGET_GRAM}) "
+        f"{'PASS' if ratio >= TARGET_GRAM else 'FAIL'}; bound {limit / 1e6:.1f} MB, out-of-core peak above baseline "
+        f"{(results['blocked']['rss'] - base) / 1e6:.1f} MB"
+    )
     return {"ratio": ratio, "limit": limit, **results}
 
 

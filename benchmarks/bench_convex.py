@@ -44,8 +44,13 @@ from sparselight.transport._embree import primary_samples
 SUN_IRRADIANCE = np.pi  # W = π: a white Lambertian surface facing the light has radiance ρ
 SKY_RADIANCE = 0.05  # constant sky: π·0.05 of horizontal irradiance, 4.8% of the total
 ALBEDO = 0.8
-GLOSS = {"type": "roughplastic", "distribution": "ggx", "alpha": 0.2, "int_ior": 1.49,
-         "diffuse_reflectance": {"type": "rgb", "value": [ALBEDO] * 3}}
+GLOSS = {
+    "type": "roughplastic",
+    "distribution": "ggx",
+    "alpha": 0.2,
+    "int_ior": 1.49,
+    "diffuse_reflectance": {"type": "rgb", "value": [ALBEDO] * 3},
+}
 READ_NOISE, SHOT_NOISE = 2e-3, 2e-4  # σ² = SHOT·v + READ² on the exposed linear value v ∈ [0, 1]
 EXPOSURE_TARGET = 0.9
 VIEW_ELEVATION_DEG, VIEW_AZIMUTH_DEG = 30.0, 270.0  # the camera looks from −y, 30° up
@@ -64,7 +69,10 @@ def light_directions():
     elev = np.degrees(np.arcsin(omega[:, 2]))
     spiral = omega[(elev >= 10) & (elev <= 80)]
     spiral = spiral[np.linspace(0, len(spiral) - 1, 20).round().astype(int)]
-    near_view = [_unit(VIEW_ELEVATION_DEG + 4, VIEW_AZIMUTH_DEG + 3), _unit(VIEW_ELEVATION_DEG - 3, VIEW_AZIMUTH_DEG - 4)]
+    near_view = [
+        _unit(VIEW_ELEVATION_DEG + 4, VIEW_AZIMUTH_DEG + 3),
+        _unit(VIEW_ELEVATION_DEG - 3, VIEW_AZIMUTH_DEG - 4),
+    ]
     grazing = [_unit(5.0, az) for az in (20.0, 110.0, 200.0, 300.0)]
     return np.vstack([spiral, near_view, grazing])
 
@@ -80,8 +88,12 @@ def blob_mesh():
 def convex_scenes(size):
     eye = [0.0, 0.0, 1.0] + 6.0 * _unit(VIEW_ELEVATION_DEG, VIEW_AZIMUTH_DEG)
     cam = Camera.look_at(eye, [0.0, 0.0, 1.0], fov_y=24.0, width=size, height=size)
-    return {"sphere": Scene([SceneObject("sphere", sphere([0.0, 0.0, 1.0], 1.0, subdivisions=5), np.full(3, ALBEDO))], cam, "sphere"),
-            "blob": Scene([SceneObject("blob", blob_mesh(), np.full(3, ALBEDO))], cam, "blob")}
+    return {
+        "sphere": Scene(
+            [SceneObject("sphere", sphere([0.0, 0.0, 1.0], 1.0, subdivisions=5), np.full(3, ALBEDO))], cam, "sphere"
+        ),
+        "blob": Scene([SceneObject("blob", blob_mesh(), np.full(3, ALBEDO))], cam, "blob"),
+    }
 
 
 def mitsuba_render(scene, omega, spp, glossy, folder):
@@ -91,7 +103,9 @@ def mitsuba_render(scene, omega, spp, glossy, folder):
     from sparselight.reference import _mi, _render_dict, mitsuba_scene_dict
 
     sky = np.full((64, 128, 3), SKY_RADIANCE, dtype=np.float32)
-    key = hashlib.sha256(f"{RENDER_VERSION} {scene.content_hash} {np.round(omega, 12).tolist()} {spp} {glossy}".encode()).hexdigest()[:32]
+    key = hashlib.sha256(
+        f"{RENDER_VERSION} {scene.content_hash} {np.round(omega, 12).tolist()} {spp} {glossy}".encode()
+    ).hexdigest()[:32]
     path = folder / f"convex-{key}.npy" if folder is not None else None
 
     def render():
@@ -135,9 +149,26 @@ def lambertian_reference(scene, image):
 def recover(scene_file, png, method, directions):
     """``sparselight recover SCENE PNG --linear --method M --json``: the summary it prints."""
     out = io.StringIO()
-    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
-        rc = cli_main(["recover", str(scene_file), str(png), "--linear", "--method", method, "--json",
-                       "--directions", str(directions), "--out", str(Path(tmp) / "light.json")])
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        contextlib.redirect_stdout(out),
+        contextlib.redirect_stderr(io.StringIO()),
+    ):
+        rc = cli_main(
+            [
+                "recover",
+                str(scene_file),
+                str(png),
+                "--linear",
+                "--method",
+                method,
+                "--json",
+                "--directions",
+                str(directions),
+                "--out",
+                str(Path(tmp) / "light.json"),
+            ]
+        )
     if rc not in (0, None):
         raise RuntimeError(f"recover exited {rc}")
     return json.loads(out.getvalue())
@@ -184,8 +215,10 @@ def main():
     args.methods = [m for m in args.methods.split(",") if m]
     folder = cache_folder(args.cache, "mitsuba")
     lights = light_directions()
-    print(f"# bench_convex: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {len(lights)} lights, "
-          f"load {os.getloadavg()[0]:.2f}")
+    print(
+        f"# bench_convex: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {len(lights)} lights, "
+        f"load {os.getloadavg()[0]:.2f}"
+    )
     run(convex_scenes(args.size), lights, args, folder, True, "objects without cast shadows (glossy)")
     if args.cast:
         cast = {n: builtin_scene(n, args.size, args.size) for n in ("teacup", "table-chairs")}

@@ -133,12 +133,23 @@ def mitsuba_render(scene, probe_name, env, spp, seed, cache):
     path = None
     if cache:
         key = hashlib.sha256(
-            json.dumps([scene.content_hash, probe_name, hashlib.sha256(env.tobytes()).hexdigest(), spp, seed, reference.mitsuba_variant()]).encode()
+            json.dumps(
+                [
+                    scene.content_hash,
+                    probe_name,
+                    hashlib.sha256(env.tobytes()).hexdigest(),
+                    spp,
+                    seed,
+                    reference.mitsuba_variant(),
+                ]
+            ).encode()
         ).hexdigest()[:24]
         path = Path(cache) / "mitsuba" / f"{key}.npy"
         path.parent.mkdir(parents=True, exist_ok=True)
     shape = (scene.camera.height, scene.camera.width, 3)
-    return cached_render(path, shape, lambda: reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed), "Mitsuba render")[0]
+    return cached_render(
+        path, shape, lambda: reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed), "Mitsuba render"
+    )[0]
 
 
 def main(argv=None):
@@ -149,10 +160,14 @@ def main(argv=None):
     parser.add_argument("--mitsuba-spp", type=int, default=1024, help="Mitsuba samples per pixel per seed (power of 4)")
     parser.add_argument("--scenes", nargs="+", default=["pole", *BUILTINS], help="pole and/or builtin scene names")
     parser.add_argument("--probes", nargs="+", default=None, help="probe file names in --probe-dir (default all)")
-    parser.add_argument("--probe-dir", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)")
+    parser.add_argument(
+        "--probe-dir", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)"
+    )
     parser.add_argument("--cache", default=None, help="folder to keep transports and Mitsuba renders in between runs")
     parser.add_argument("--json", default=None, help="also write the results as JSON here")
-    parser.add_argument("--quick", action="store_true", help="smoke run: 64², N 250/1000, spp 1/4, two probes, 256 Mitsuba spp")
+    parser.add_argument(
+        "--quick", action="store_true", help="smoke run: 64², N 250/1000, spp 1/4, two probes, 256 Mitsuba spp"
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.directions, args.spp, args.mitsuba_spp = 64, [250, 1000], [1, 4], 256
@@ -188,7 +203,9 @@ def main(argv=None):
                     weights = envmap_to_weights(env, transport.omega)
                     ours = transport.render_weights(weights)
                     a, b = noise[name]
-                    one_noise = rms255(a.reshape(-1, 3)[transport.pixel_index], b, transport.pixel_index, refs[name]) / np.sqrt(2.0)
+                    one_noise = rms255(
+                        a.reshape(-1, 3)[transport.pixel_index], b, transport.pixel_index, refs[name]
+                    ) / np.sqrt(2.0)
                     results.append(
                         {
                             "scene": scene.name,
@@ -200,12 +217,19 @@ def main(argv=None):
                             "mitsuba_noise": one_noise,
                         }
                     )
-                log(f"  transport N={n} spp={spp}: {t_build:.1f} s" + (" (cached)" if transport.timings.get("cached") else ""))
+                log(
+                    f"  transport N={n} spp={spp}: {t_build:.1f} s"
+                    + (" (cached)" if transport.timings.get("cached") else "")
+                )
 
     # -- tables ------------------------------------------------------------------------------
     spps = args.spp
-    print(f"\nRMS (255 scale, Mitsuba max = 255) of the transport image vs Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}²")
-    head = f"{'scene':<14} {'probe':<24} {'N':>5} " + " ".join(f"{'spp=' + str(s):>8}" for s in spps) + f" {'mi noise':>9}"
+    print(
+        f"\nRMS (255 scale, Mitsuba max = 255) of the transport image vs Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}²"
+    )
+    head = (
+        f"{'scene':<14} {'probe':<24} {'N':>5} " + " ".join(f"{'spp=' + str(s):>8}" for s in spps) + f" {'mi noise':>9}"
+    )
     print(head)
     print("-" * len(head))
     key = lambda r: (r["scene"], r["probe"], r["N"])  # noqa: E731

@@ -78,14 +78,12 @@ def _solve_sklearn(A, y, lam):
     from sklearn.linear_model import Lasso
 
     m = A.shape[0]
-    model = Lasso(alpha=lam / (2 * m), positive=True, fit_intercept=False, tol=SKLEARN_TOL,
-                  max_iter=100_000)
+    model = Lasso(alpha=lam / (2 * m), positive=True, fit_intercept=False, tol=SKLEARN_TOL, max_iter=100_000)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         model.fit(A, y)
     converged = not any(issubclass(w.category, ConvergenceWarning) for w in caught)
-    return model.coef_.copy(), "converged" if converged else "not converged", \
-        f"{model.n_iter_} CD epochs"
+    return model.coef_.copy(), "converged" if converged else "not converged", f"{model.n_iter_} CD epochs"
 
 
 def _solve_cvxpy(A, y, lam):
@@ -99,8 +97,7 @@ def _solve_cvxpy(A, y, lam):
     return xv, str(prob.status), f"{iters} IPM"
 
 
-SOLVERS = {"l1ls": _solve_l1ls, "l1ls-pcg": _solve_l1ls_pcg, "sklearn": _solve_sklearn,
-           "cvxpy": _solve_cvxpy}
+SOLVERS = {"l1ls": _solve_l1ls, "l1ls-pcg": _solve_l1ls_pcg, "sklearn": _solve_sklearn, "cvxpy": _solve_cvxpy}
 
 
 def compare_solvers(A, y, lam, *, repeats=3, solvers=("l1ls", "l1ls-pcg", "sklearn", "cvxpy")) -> list[dict]:
@@ -138,11 +135,18 @@ def compare_solvers(A, y, lam, *, repeats=3, solvers=("l1ls", "l1ls-pcg", "sklea
             x, status, iterations = solve(A, y, lam)
             best = min(best, time.perf_counter() - t0)
         x = np.asarray(x, dtype=np.float64)
-        rows.append(dict(
-            solver=name, time_s=best, objective=_objective(A, y, lam, x),
-            kkt=kkt_violation(A, y, lam, x), status=status, iterations=iterations,
-            n_large=int(np.count_nonzero(x > 1e-3 * max(float(x.max()), 1e-300))), x=x,
-        ))
+        rows.append(
+            dict(
+                solver=name,
+                time_s=best,
+                objective=_objective(A, y, lam, x),
+                kkt=kkt_violation(A, y, lam, x),
+                status=status,
+                iterations=iterations,
+                n_large=int(np.count_nonzero(x > 1e-3 * max(float(x.max()), 1e-300))),
+                x=x,
+            )
+        )
     f_best = min(r["objective"] for r in rows)
     for r in rows:
         r["excess"] = (r["objective"] - f_best) / abs(f_best) if f_best != 0 else 0.0
@@ -165,22 +169,29 @@ def synthetic_problem(m, n, *, seed=0, n_active=N_ACTIVE, y_max=Y_MAX):
 
 def print_table(title, rows):
     print(title)
-    print(f"  {'solver':<8} {'time [s]':>9} {'objective':>14} {'excess':>9} {'KKT':>9} "
-          f"{'#x>1e-3max':>10}  {'status':<14} iterations")
+    print(
+        f"  {'solver':<8} {'time [s]':>9} {'objective':>14} {'excess':>9} {'KKT':>9} "
+        f"{'#x>1e-3max':>10}  {'status':<14} iterations"
+    )
     for r in rows:
-        print(f"  {r['solver']:<8} {r['time_s']:>9.3f} {r['objective']:>14.6e} {r['excess']:>9.1e} "
-              f"{r['kkt']:>9.1e} {r['n_large']:>10d}  {r['status']:<14} {r['iterations']}")
+        print(
+            f"  {r['solver']:<8} {r['time_s']:>9.3f} {r['objective']:>14.6e} {r['excess']:>9.1e} "
+            f"{r['kkt']:>9.1e} {r['n_large']:>10d}  {r['status']:<14} {r['iterations']}"
+        )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="one small problem, one repeat")
-    parser.add_argument("--blas-threads", type=int, default=1,
-                        help="BLAS threads (default 1; 0 leaves the library default)")
-    parser.add_argument("--y-max", type=float, default=Y_MAX,
-                        help=f"scale of y, max|y| (default {Y_MAX:g}); λ stays {LAM}")
-    parser.add_argument("--solvers", default="l1ls,l1ls-pcg,sklearn,cvxpy",
-                        help="comma-separated subset of l1ls,l1ls-pcg,sklearn,cvxpy")
+    parser.add_argument(
+        "--blas-threads", type=int, default=1, help="BLAS threads (default 1; 0 leaves the library default)"
+    )
+    parser.add_argument(
+        "--y-max", type=float, default=Y_MAX, help=f"scale of y, max|y| (default {Y_MAX:g}); λ stays {LAM}"
+    )
+    parser.add_argument(
+        "--solvers", default="l1ls,l1ls-pcg,sklearn,cvxpy", help="comma-separated subset of l1ls,l1ls-pcg,sklearn,cvxpy"
+    )
     args = parser.parse_args(argv)
     if args.blas_threads > 0:
         from threadpoolctl import threadpool_limits
@@ -198,9 +209,11 @@ def _run(args):
         raise SystemExit(f"unknown solvers {sorted(unknown)}; choose from {sorted(SOLVERS)}")
     shapes = [(100, 300)] if args.quick else [(200, 977), (200, 3000), (500, 977), (500, 3000)]
     repeats = 1 if args.quick else 3
-    print(f"λ = {LAM}, y scaled to max|y| = {args.y_max:g}, {N_ACTIVE}-sparse truth, "
-          f"noise {NOISE_REL:.0%} of RMS(y); best of {repeats}; "
-          f"BLAS threads: {args.blas_threads or 'default'}")
+    print(
+        f"λ = {LAM}, y scaled to max|y| = {args.y_max:g}, {N_ACTIVE}-sparse truth, "
+        f"noise {NOISE_REL:.0%} of RMS(y); best of {repeats}; "
+        f"BLAS threads: {args.blas_threads or 'default'}"
+    )
     for m, n in shapes:
         A, y, _ = synthetic_problem(m, n, y_max=args.y_max)
         rows = compare_solvers(A, y, LAM, repeats=repeats, solvers=solvers)

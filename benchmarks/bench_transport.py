@@ -72,8 +72,12 @@ def main():
     ap.add_argument("--repeat", type=int, default=5, help="rounds of builder and raw, alternating (best of)")
     args = ap.parse_args()
     omega, _ = fibonacci_hemisphere(args.directions)
-    print(f"{args.size}², N = {args.directions}, {THREADS} threads, best of {args.repeat}; load average {os.getloadavg()[0]:.2f} at start")
-    print(f"{'scene':14s} {'spp':>4s} {'rays (M)':>9s} {'build (s)':>10s} {'build Mrays/s':>14s} {'raw Mrays/s':>12s} {'ratio':>6s} {'rounds':>10s} {'cpu':>5s}  target {TARGET:.2f}")
+    print(
+        f"{args.size}², N = {args.directions}, {THREADS} threads, best of {args.repeat}; load average {os.getloadavg()[0]:.2f} at start"
+    )
+    print(
+        f"{'scene':14s} {'spp':>4s} {'rays (M)':>9s} {'build (s)':>10s} {'build Mrays/s':>14s} {'raw Mrays/s':>12s} {'ratio':>6s} {'rounds':>10s} {'cpu':>5s}  target {TARGET:.2f}"
+    )
     failed = 0
     for name in args.scenes:
         scene = builtin_scene(name, args.size, args.size)

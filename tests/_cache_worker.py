@@ -57,12 +57,30 @@ def hammer_write(folder, writer, n_writers, seconds):
     _wait_for_go(folder)
     saves, g, end = 0, writer + 1, time.time() + seconds
     while time.time() < end or saves < 3:
-        arrays = {"omega": omega, "solid_angle": solid_angle, "T": np.full((d, n), g, np.float32),
-                  "pixel_index": np.arange(d), "chroma": np.ones((d, 3), np.float32)}
-        samples = {"origin": np.zeros((d, 3), np.float32), "normal": np.zeros((d, 3), np.float32),
-                   "weight": np.zeros(d, np.float32)}
-        bound = entry.save(arrays, samples, {"scene": scene.name, "scene_hash": scene.content_hash, "n_directions": n,
-                                             "spp": 1, "shape": [8, 8], "timings": {"generation": g}})
+        arrays = {
+            "omega": omega,
+            "solid_angle": solid_angle,
+            "T": np.full((d, n), g, np.float32),
+            "pixel_index": np.arange(d),
+            "chroma": np.ones((d, 3), np.float32),
+        }
+        samples = {
+            "origin": np.zeros((d, 3), np.float32),
+            "normal": np.zeros((d, 3), np.float32),
+            "weight": np.zeros(d, np.float32),
+        }
+        bound = entry.save(
+            arrays,
+            samples,
+            {
+                "scene": scene.name,
+                "scene_hash": scene.content_hash,
+                "n_directions": n,
+                "spp": 1,
+                "shape": [8, 8],
+                "timings": {"generation": g},
+            },
+        )
         bound.save_gram(np.full((n, n), float(d) * g * g))
         saves, g = saves + 1, g + n_writers
     return {"saves": saves}
@@ -160,4 +178,3 @@ def run(conn, name, *args):
     result = kill(*args, conn) if name == "kill" else globals()[name](*args)
     conn.send(result)
     conn.close()
-

@@ -40,8 +40,11 @@ def require_mitsuba():
             warnings.simplefilter("ignore", RuntimeWarning)  # the scalar_rgb fallback's warning: failed below
             variant = mitsuba_variant()
         if not variant.startswith("llvm_"):
-            pytest.fail(f"CI=true: Mitsuba renders with {variant}, not an LLVM variant: libLLVM is missing or "
-                        "incompatible (.ci/run installs libllvm19)", pytrace=False)
+            pytest.fail(
+                f"CI=true: Mitsuba renders with {variant}, not an LLVM variant: libLLVM is missing or "
+                "incompatible (.ci/run installs libllvm19)",
+                pytrace=False,
+            )
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -87,7 +90,10 @@ def pole_scene(width=48, height=48, radius=0.05, pole_height=2.0, scale=1.0):
     pole = trimesh.creation.cylinder(radius=radius * scale, height=pole_height * scale, sections=16)
     pole.apply_translation([0, 0, pole_height * scale / 2])
     cam = Camera.look_at([0, 0, 8 * scale], [0, 0, 0], up=[0, 1, 0], fov_y=60, width=width, height=height)
-    objects = [SceneObject("ground", plane_mesh(40 * scale), np.full(3, RHO)), SceneObject("pole", pole, np.full(3, RHO))]
+    objects = [
+        SceneObject("ground", plane_mesh(40 * scale), np.full(3, RHO)),
+        SceneObject("pole", pole, np.full(3, RHO)),
+    ]
     return Scene(objects, cam, "pole")
 
 
@@ -96,7 +102,9 @@ def box_scene(width=40, height=40):
     box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
     box.apply_translation([0, 0, 0.5])
     cam = Camera.look_at([4, -4, 4], [0, 0, 0.3], fov_y=45, width=width, height=height)
-    return Scene([SceneObject("ground", plane_mesh(), np.full(3, RHO)), SceneObject("box", box, np.full(3, RHO))], cam, "box")
+    return Scene(
+        [SceneObject("ground", plane_mesh(), np.full(3, RHO)), SceneObject("box", box, np.full(3, RHO))], cam, "box"
+    )
 
 
 @pytest.fixture(scope="session")

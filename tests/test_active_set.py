@@ -68,7 +68,9 @@ def test_factor_append_drop_and_held_positions(rng):
     stayed = fac.drop([5, 12, 33])
     assert stayed.sum() == 37 and fac.k == 37
     P = fac.indices
-    assert np.allclose(fac.Ui[: fac.k, : fac.k] @ fac.Ui[: fac.k, : fac.k].T, np.linalg.inv(Q[np.ix_(P, P)]), rtol=1e-8, atol=1e-10)
+    assert np.allclose(
+        fac.Ui[: fac.k, : fac.k] @ fac.Ui[: fac.k, : fac.k].T, np.linalg.inv(Q[np.ix_(P, P)]), rtol=1e-8, atol=1e-10
+    )
     assert np.allclose(fac.V[: fac.k], np.linalg.solve(Q[np.ix_(P, P)], F[P]), rtol=1e-8, atol=1e-10)
     R = np.array([0, 7, 30])
     z, nu = fac.schur_solve(fac.V[: fac.k, 0], R)

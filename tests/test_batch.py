@@ -34,8 +34,14 @@ SUNS = [_unit([np.cos(a), np.sin(a), 1.2]) for a in np.radians([10, 60, 110, 160
 @pytest.fixture(scope="module")
 def cluster():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        silence_logs=logging.ERROR,
+    ) as cluster:
         yield cluster.scheduler_address
 
 
@@ -66,8 +72,17 @@ def frames(transport, tmp_path_factory):
 
 
 def _batch(scene, frames, out, cluster, transport, **kw):
-    return run_batch(scene, frames, out, n_directions=N, spp=SPP, cache=transport._cache_entry.npz.parent,
-                     scheduler=cluster, log=lambda msg: None, **kw)
+    return run_batch(
+        scene,
+        frames,
+        out,
+        n_directions=N,
+        spp=SPP,
+        cache=transport._cache_entry.npz.parent,
+        scheduler=cluster,
+        log=lambda msg: None,
+        **kw,
+    )
 
 
 def test_batch_fits_every_frame_and_reports_the_broken_one(cluster, scene, transport, frames, tmp_path):
@@ -122,8 +137,20 @@ def _read(path):
 def test_cli_batch_exit_status_manifest_cameras_and_masks(cluster, scene, transport, frames, tmp_path, capsys):
     folder, paths, broken = frames
     cache = str(transport._cache_entry.npz.parent)
-    common = ["--directions", str(N), "--spp", str(SPP), "--size", str(SIZE), str(SIZE), "--scheduler", cluster,
-              "--cache-dir", cache, "--quiet"]
+    common = [
+        "--directions",
+        str(N),
+        "--spp",
+        str(SPP),
+        "--size",
+        str(SIZE),
+        str(SIZE),
+        "--scheduler",
+        cluster,
+        "--cache-dir",
+        cache,
+        "--quiet",
+    ]
     scene_file = scene.export(tmp_path / "scene")
     rc = main(["batch", str(scene_file), str(paths[0]), str(broken), "--out", str(tmp_path / "a")] + common)
     assert rc == EXIT_FAILED_FRAMES
@@ -135,12 +162,15 @@ def test_cli_batch_exit_status_manifest_cameras_and_masks(cluster, scene, transp
     mask[:4] = True
     np.save(tmp_path / "mask.npy", mask)
     moved_image = build_transport(scene.with_camera(moved), N, SPP, cache=False)
-    write_image(tmp_path / "moved_frame.exr",
-                moved_image.to_image(Lighting(np.zeros((1, 0)), [SUNS[1]], [[3.0]]).render(moved_image)))
+    write_image(
+        tmp_path / "moved_frame.exr",
+        moved_image.to_image(Lighting(np.zeros((1, 0)), [SUNS[1]], [[3.0]]).render(moved_image)),
+    )
     manifest = tmp_path / "frames.csv"
     manifest.write_text(f"frame,camera,mask\n{paths[1]},,mask.npy\nmoved_frame.exr,moved.json,\n")
-    rc = main(["batch", str(scene_file), "--manifest", str(manifest), "--out", str(tmp_path / "b"), "--json"]
-              + common[:-1])
+    rc = main(
+        ["batch", str(scene_file), "--manifest", str(manifest), "--out", str(tmp_path / "b"), "--json"] + common[:-1]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["ok"] == 2 and summary["failed"] == 0

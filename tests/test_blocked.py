@@ -60,10 +60,15 @@ def test_gram_products_agree_to_rounding(blocked, incore, rng):
     np.testing.assert_allclose(blocked.adjoint(v), incore.adjoint(v), rtol=1e-12)
     x = rng.random(N)
     np.testing.assert_allclose(blocked.render_weights(x), incore.render_weights(x), rtol=1e-12)
-    np.testing.assert_allclose(blocked.render_weights(np.c_[x, x, 2 * x]), incore.render_weights(np.c_[x, x, 2 * x]),
-                               rtol=1e-6)
-    np.testing.assert_allclose(blocked.harmonic_images(2), incore.harmonic_images(2), rtol=1e-5,
-                               atol=1e-6 * float(np.abs(incore.harmonic_images(2)).max()))
+    np.testing.assert_allclose(
+        blocked.render_weights(np.c_[x, x, 2 * x]), incore.render_weights(np.c_[x, x, 2 * x]), rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        blocked.harmonic_images(2),
+        incore.harmonic_images(2),
+        rtol=1e-5,
+        atol=1e-6 * float(np.abs(incore.harmonic_images(2)).max()),
+    )
     omega = np.array([[0.3, -0.2, 0.9], [0.0, 0.6, 0.5]])
     np.testing.assert_allclose(blocked.source_images(omega), incore.source_images(omega), rtol=1e-6, atol=1e-7)
 
@@ -82,9 +87,16 @@ def test_weighted_subset_reads_only_its_rows(blocked, incore, rng):
 
 
 # The off-grid refinement re-traces shadows block by block: 20 traces keep the test short.
-@pytest.mark.parametrize("name, params", [
-    ("sparse", {"max_traces": 20}), ("sparse", {"lambda_rule": "cv", "cv_folds": 3}),
-    ("nnl", {}), ("sh", {}), ("paper", {})])
+@pytest.mark.parametrize(
+    "name, params",
+    [
+        ("sparse", {"max_traces": 20}),
+        ("sparse", {"lambda_rule": "cv", "cv_folds": 3}),
+        ("nnl", {}),
+        ("sh", {}),
+        ("paper", {}),
+    ],
+)
 def test_methods_fit_the_same_lighting_out_of_core(blocked, incore, name, params, rng):
     directions = np.array([[0.3, 0.4, 0.866], [-0.5, 0.1, 0.86]])
     truth = Lighting(np.zeros((1, 9)), directions / np.linalg.norm(directions, axis=1, keepdims=True), [[2.0], [0.7]])

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from sparselight.scenes import (BUILTIN_OBJECTS, BUILTIN_SCENES, SceneSpec, chair, couch, flagpole,
-                                primitives)
+from sparselight.scenes import BUILTIN_OBJECTS, BUILTIN_SCENES, SceneSpec, chair, couch, flagpole, primitives
 
 SCENE_NAMES = ["flagpole", "teacup", "table-chairs", "chair1", "chair2", "couch"]
 
 
 # --- helpers -------------------------------------------------------------------------------------
+
 
 def _camera_basis(cam):
     """(eye, forward, right, up) of a look-at camera, x right, y down, z forward (DESIGN §1)."""
@@ -65,8 +65,7 @@ def first_hits(name):
     eye, d = camera_rays(spec.camera)
     merged = primitives.merge([m for _, m, _ in objs])
     owner = np.concatenate([np.full(len(m.faces), i) for i, (_, m, _) in enumerate(objs)])
-    tri, ray, loc = merged.ray.intersects_id(np.tile(eye, (len(d), 1)), d, multiple_hits=False,
-                                             return_locations=True)
+    tri, ray, loc = merged.ray.intersects_id(np.tile(eye, (len(d), 1)), d, multiple_hits=False, return_locations=True)
     obj = np.full(len(d), -1)
     dist = np.full(len(d), np.inf)
     obj[ray] = owner[tri]
@@ -85,6 +84,7 @@ def surface_distance(mesh, points):
 
 
 # --- registry ------------------------------------------------------------------------------------
+
 
 def test_registry_names_and_types():
     assert sorted(BUILTIN_SCENES) == sorted(SCENE_NAMES)
@@ -116,6 +116,7 @@ def test_builtin_ground_scene_file_call():
 
 # --- every scene ---------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_scene_meshes_valid(name):
     spec, objs = built(name)
@@ -129,7 +130,7 @@ def test_scene_meshes_valid(name):
         assert len(mesh.faces) > 0
         assert np.all(np.isfinite(mesh.vertices))
         # positive area relative to the object's size: no degenerate triangles
-        assert mesh.area_faces.min() > 1e-12 * mesh.scale ** 2, obj_name
+        assert mesh.area_faces.min() > 1e-12 * mesh.scale**2, obj_name
         assert mesh.bounds[0, 2] >= -1e-6, obj_name
         if obj_name == "ground":
             assert np.allclose(mesh.vertices[:, 2], 0.0)
@@ -212,6 +213,7 @@ def test_table_chairs_has_table_and_four_chairs():
 
 # --- markers -------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name,k", [("chair1", 8), ("chair2", 8), ("couch", 7)])
 def test_markers_project_inside_and_are_visible(name, k):
     spec, objs = built(name)
@@ -226,8 +228,9 @@ def test_markers_project_inside_and_are_visible(name, k):
     eye = np.asarray(spec.camera["eye"], float)
     d = m - eye
     dist = np.linalg.norm(d, axis=1)
-    _, ray, loc = merged.ray.intersects_id(np.tile(eye, (k, 1)), d / dist[:, None],
-                                           multiple_hits=False, return_locations=True)
+    _, ray, loc = merged.ray.intersects_id(
+        np.tile(eye, (k, 1)), d / dist[:, None], multiple_hits=False, return_locations=True
+    )
     hit = np.full(k, np.inf)
     hit[ray] = np.linalg.norm(loc - eye, axis=1)
     tol = 1.01 * couch.BALL_RADIUS if name == "couch" else 1e-4
@@ -275,6 +278,7 @@ def test_chair1_chair2_differ_only_in_bars():
 
 
 # --- primitives ----------------------------------------------------------------------------------
+
 
 def test_ground():
     g = primitives.ground(4.0)

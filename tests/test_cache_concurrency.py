@@ -109,10 +109,13 @@ def test_processes_building_the_same_entry_at_once_agree(tmp_path, processes):
     assert _no_part_files(tmp_path)
 
 
-@pytest.mark.parametrize("mode, warns", [("in-npz", "incomplete"), ("before-json", "incomplete"),
-                                          ("in-gram", None), ("before-gram-json", None)])
-def test_a_killed_build_leaves_an_entry_that_verifies_or_is_rebuilt_with_a_warning(tmp_path, mode, warns, monkeypatch,
-                                                                                   processes):
+@pytest.mark.parametrize(
+    "mode, warns",
+    [("in-npz", "incomplete"), ("before-json", "incomplete"), ("in-gram", None), ("before-gram-json", None)],
+)
+def test_a_killed_build_leaves_an_entry_that_verifies_or_is_rebuilt_with_a_warning(
+    tmp_path, mode, warns, monkeypatch, processes
+):
     """SIGKILL in the arrays' write (from outside), before their JSON, in TᵀT's write and before its checksum.
 
     ``in-npz`` rebuilds a corrupt entry (its JSON already removed when the kill comes). Afterwards a

@@ -50,10 +50,38 @@ def _bad_outputs(t):
         (["render", "teacup", "--lighting", light, "--out", t / "folder.exr"], "is a folder"),
         (["synth", "teacup", "--envmap", "interior", "--out", t / "img.jpg"], "cannot write .jpg"),
         (["synth", "teacup", "--envmap", "interior", "--out", t / "img"], "without an extension"),
-        (["insert", "teacup", photo, "--lighting", light, "--objects", objects, "--out", t / "c.exr",
-          "--alpha", t / "a.png"], "as .exr or .npy"),
-        (["insert", "teacup", photo, "--lighting", light, "--objects", objects, "--out", t / "c.exr",
-          "--alpha", t / "c.exr"], "the same path as --out"),
+        (
+            [
+                "insert",
+                "teacup",
+                photo,
+                "--lighting",
+                light,
+                "--objects",
+                objects,
+                "--out",
+                t / "c.exr",
+                "--alpha",
+                t / "a.png",
+            ],
+            "as .exr or .npy",
+        ),
+        (
+            [
+                "insert",
+                "teacup",
+                photo,
+                "--lighting",
+                light,
+                "--objects",
+                objects,
+                "--out",
+                t / "c.exr",
+                "--alpha",
+                t / "c.exr",
+            ],
+            "the same path as --out",
+        ),
         (["insert", "teacup", photo, "--lighting", light, "--objects", objects, "--out", t / "c.bmp"], "--out"),
         (["envmap", light, "--out", t / "env.png"], "use .exr"),
         (["register", "chair1", points, "--out", t / "camera.txt"], "use .json"),
@@ -83,11 +111,40 @@ def test_recover_writes_both_outputs_or_neither(tmp_path, capsys, monkeypatch):
 
     with monkeypatch.context() as m:
         m.setattr(io, "write_exr", full_disk)
-        assert "No space left on device" in _fails(capsys, tmp_path, "recover", "teacup", img, "--method", "sh",
-                                                   "--out", light, "--render", rec, "--quiet", *SMALL)
+        assert "No space left on device" in _fails(
+            capsys,
+            tmp_path,
+            "recover",
+            "teacup",
+            img,
+            "--method",
+            "sh",
+            "--out",
+            light,
+            "--render",
+            rec,
+            "--quiet",
+            *SMALL,
+        )
     assert not (tmp_path / "new").exists()
-    assert main(["recover", "teacup", str(img), "--method", "sh", "--out", str(light), "--render", str(rec), "--quiet",
-                 *SMALL]) == 0
+    assert (
+        main(
+            [
+                "recover",
+                "teacup",
+                str(img),
+                "--method",
+                "sh",
+                "--out",
+                str(light),
+                "--render",
+                str(rec),
+                "--quiet",
+                *SMALL,
+            ]
+        )
+        == 0
+    )
     assert json.loads(light.read_text())["format"] == "sparselight.lighting/1" and rec.is_file()
     assert _files(tmp_path / "new") == ["deep", "deep/light.json", "rec.exr"]  # no temporary file left
 
@@ -120,8 +177,19 @@ def test_scene_export_writes_every_file_or_none(tmp_path, capsys, monkeypatch):
 def test_an_explicit_cache_dir_that_cannot_be_written_is_an_error(tmp_path, capsys, monkeypatch):
     (tmp_path / "a_file").write_text("a regular file")
     out = tmp_path / "img.exr"
-    line = _fails(capsys, tmp_path, "synth", "teacup", "--envmap", "interior", "--out", out,
-                  "--cache-dir", tmp_path / "a_file" / "cache", *SMALL)
+    line = _fails(
+        capsys,
+        tmp_path,
+        "synth",
+        "teacup",
+        "--envmap",
+        "interior",
+        "--out",
+        out,
+        "--cache-dir",
+        tmp_path / "a_file" / "cache",
+        *SMALL,
+    )
     assert "--cache-dir" in line and "cannot write there (Not a directory)" in line
     # the default folder (here from $SPARSELIGHT_CACHE_DIR) only warns, and the run goes on uncached
     monkeypatch.setenv("SPARSELIGHT_CACHE_DIR", str(tmp_path / "a_file" / "cache"))
@@ -133,8 +201,21 @@ def test_an_explicit_cache_dir_that_cannot_be_written_is_an_error(tmp_path, caps
 
 def test_a_transport_too_large_for_memory_is_a_one_line_error(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("SPARSELIGHT_MAX_MEMORY", "64G")
-    line = _fails(capsys, tmp_path, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "big.exr",
-                  "--size", "4096", "4096", "--directions", "4000")
+    line = _fails(
+        capsys,
+        tmp_path,
+        "synth",
+        "teacup",
+        "--envmap",
+        "interior",
+        "--out",
+        tmp_path / "big.exr",
+        "--size",
+        "4096",
+        "4096",
+        "--directions",
+        "4000",
+    )
     assert "4096x4096, N=4000, spp=4 needs about" in line and "lower the image size (--size)" in line
 
 
@@ -145,7 +226,25 @@ def test_insert_writes_the_composite_and_alpha_together(tmp_path, capsys):
     objects = tmp_path / "ball.json"
     objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [0, 0, 0.03], "scale": 0.03}]}))
     comp, alpha = tmp_path / "out" / "comp.png", tmp_path / "out" / "alpha.npy"
-    assert main(["insert", "teacup", str(img), "--lighting", str(light), "--objects", str(objects), "--out", str(comp),
-                 "--alpha", str(alpha), "--quiet", *SMALL]) == 0
+    assert (
+        main(
+            [
+                "insert",
+                "teacup",
+                str(img),
+                "--lighting",
+                str(light),
+                "--objects",
+                str(objects),
+                "--out",
+                str(comp),
+                "--alpha",
+                str(alpha),
+                "--quiet",
+                *SMALL,
+            ]
+        )
+        == 0
+    )
     assert comp.is_file() and np.load(alpha).shape == (24, 24)
     assert _files(tmp_path / "out") == ["alpha.npy", "comp.png"]

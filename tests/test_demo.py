@@ -9,7 +9,16 @@ from sparselight.methods import comparison
 
 def test_quick_demo_writes_a_complete_report(tmp_path):
     summary = run_demo(tmp_path, quick=True, cache=tmp_path / "cache", progress=False, log=lambda msg: None)
-    for name in ("report.html", "report.md", "results.json", "recovery.png", "transfer.png", "lights.png", "coefficients.png", "insertion.png"):
+    for name in (
+        "report.html",
+        "report.md",
+        "results.json",
+        "recovery.png",
+        "transfer.png",
+        "lights.png",
+        "coefficients.png",
+        "insertion.png",
+    ):
         assert (tmp_path / name).stat().st_size > 0, name
     results = json.loads((tmp_path / "results.json").read_text())
     assert [m["method"] for m in results["methods"]] == [label for label, _, _ in comparison()]

@@ -98,8 +98,10 @@ def test_a_builtin_scene_comes_back_in_its_own_frame():
 def _floating_ball():
     """A ball 1 m above a floor, seen from above at an angle: its silhouette is a depth discontinuity all round."""
     cam = Camera.look_at([0, -3.5, 2.5], [0, 0, 0.8], fov_y=40, width=48, height=40)
-    objects = [SceneObject("ball", sphere([0, 0, 1.0], 0.5, subdivisions=4), 0.8),
-               SceneObject("floor", ground(30.0), 0.5)]
+    objects = [
+        SceneObject("ball", sphere([0, 0, 1.0], 0.5, subdivisions=4), 0.8),
+        SceneObject("floor", ground(30.0), 0.5),
+    ]
     return Scene(objects, cam, "ball")
 
 
@@ -191,14 +193,17 @@ def test_depth_files_are_read_exactly(tmp_path):
     np.testing.assert_array_equal(read_depth(tmp_path / "d.npy"), z)
     np.testing.assert_array_equal(read_depth(tmp_path / "d.exr"), with_missing.astype(np.float64))
 
-    scenes = {name: load_scene(_scene_file(tmp_path, {"depth": name, "scale": scale, "albedo": 0.6}))
-              for name, scale in (("d16.png", 0.001), ("d.npy", 1.0), ("d.exr", 1.0))}
+    scenes = {
+        name: load_scene(_scene_file(tmp_path, {"depth": name, "scale": scale, "albedo": 0.6}))
+        for name, scale in (("d16.png", 0.001), ("d.npy", 1.0), ("d.exr", 1.0))
+    }
     for scene in scenes.values():  # the camera from K and the depth map's size
         assert (scene.camera.width, scene.camera.height) == (48, 36)
         np.testing.assert_array_equal(scene.camera.K, K)
         assert scene.objects[0].albedo.tolist() == [0.6] * 3
-    np.testing.assert_allclose(scenes["d16.png"].objects[0].mesh.vertices, scenes["d.npy"].objects[0].mesh.vertices,
-                               atol=1e-3)  # millimetre codes
+    np.testing.assert_allclose(
+        scenes["d16.png"].objects[0].mesh.vertices, scenes["d.npy"].objects[0].mesh.vertices, atol=1e-3
+    )  # millimetre codes
     # missing pixels have no vertex: 15 of them, and the triangles they would have made
     assert len(scenes["d.exr"].objects[0].mesh.vertices) == len(scenes["d.npy"].objects[0].mesh.vertices) - 15
 
@@ -233,8 +238,11 @@ def test_published_scene_schema_accepts_depth_objects(tmp_path):
     validator = jsonschema.Draft202012Validator(schema.json_schema("scene"))
     good = {"objects": [{"depth": "d.png", "K": K, "scale": 0.001, "albedo": 0.5, "up": [0, -1, -0.2]}]}
     assert not list(validator.iter_errors(good))
-    for bad in ({"objects": [{"builtin": "ground"}]}, {"objects": [{"depth": "d.png", "K": K}]},
-                {"objects": [{"depth": "d.png", "K": K, "scale": 0.001, "size": 2}]}):
+    for bad in (
+        {"objects": [{"builtin": "ground"}]},
+        {"objects": [{"depth": "d.png", "K": K}]},
+        {"objects": [{"depth": "d.png", "K": K, "scale": 0.001, "size": 2}]},
+    ):
         assert list(validator.iter_errors(bad)), bad
         with pytest.raises(InputError):
             schema.validate("scene", bad, "scene.json")
@@ -242,6 +250,7 @@ def test_published_scene_schema_accepts_depth_objects(tmp_path):
 
 def _bad_files(folder):
     """(file name, writer) of depth maps that must be refused."""
+
     def raw(data):
         return lambda path: path.write_bytes(data)
 
@@ -273,18 +282,30 @@ def test_bad_depth_files_are_one_line_naming_the_file_and_the_key(tmp_path, name
     assert "\n" not in message and message.startswith(f"{path}: objects[0].depth: {tmp_path / name}"), message
 
 
-@pytest.mark.parametrize("entry, expected", [
-    ({"depth": "d.npy", "K": K}, "objects[0]: missing key 'scale'"),
-    ({"depth": "d.npy", "K": K, "scale": 0}, "objects[0].scale: expected a value >= 1e-06; got 0"),
-    ({"depth": "d.npy", "K": [[60, 0, 31], [0, -58, 25], [0, 0, 1]], "scale": 1}, "objects[0].K: expected positive"),
-    ({"depth": "d.npy", "K": K[:2], "scale": 1}, "objects[0].K: expected at least 3 items; got 2"),
-    ({"depth": "d.npy", "K": K, "scale": 1, "up": [0, 0, -1]}, "objects[0].up: expected a non-zero vector not along"),
-    ({"depth": "d.npy", "K": K, "scale": 1, "max_depth_jump": 0}, "objects[0].max_depth_jump: expected a value > 0"),
-    ({"depth": "d.npy", "K": K, "scale": 1, "scal": 1}, "objects[0]: unknown key 'scal'; did you mean 'scale'?"),
-    ({"depth": "", "K": K, "scale": 1}, "objects[0].depth: expected a non-empty string"),
-    ({"depth": ["d.npy"], "K": K, "scale": 1}, "objects[0].depth: expected a string"),
-    ({"depth": "d.npy", "K": K, "scale": 1, "translate": [0, 0, 1]}, "objects[0]: unknown key 'translate'"),
-])
+@pytest.mark.parametrize(
+    "entry, expected",
+    [
+        ({"depth": "d.npy", "K": K}, "objects[0]: missing key 'scale'"),
+        ({"depth": "d.npy", "K": K, "scale": 0}, "objects[0].scale: expected a value >= 1e-06; got 0"),
+        (
+            {"depth": "d.npy", "K": [[60, 0, 31], [0, -58, 25], [0, 0, 1]], "scale": 1},
+            "objects[0].K: expected positive",
+        ),
+        ({"depth": "d.npy", "K": K[:2], "scale": 1}, "objects[0].K: expected at least 3 items; got 2"),
+        (
+            {"depth": "d.npy", "K": K, "scale": 1, "up": [0, 0, -1]},
+            "objects[0].up: expected a non-zero vector not along",
+        ),
+        (
+            {"depth": "d.npy", "K": K, "scale": 1, "max_depth_jump": 0},
+            "objects[0].max_depth_jump: expected a value > 0",
+        ),
+        ({"depth": "d.npy", "K": K, "scale": 1, "scal": 1}, "objects[0]: unknown key 'scal'; did you mean 'scale'?"),
+        ({"depth": "", "K": K, "scale": 1}, "objects[0].depth: expected a non-empty string"),
+        ({"depth": ["d.npy"], "K": K, "scale": 1}, "objects[0].depth: expected a string"),
+        ({"depth": "d.npy", "K": K, "scale": 1, "translate": [0, 0, 1]}, "objects[0]: unknown key 'translate'"),
+    ],
+)
 def test_bad_depth_entries_are_one_line_naming_the_key(tmp_path, entry, expected):
     path = tmp_path / "scene.json"
     path.write_text(json.dumps({"objects": [entry]}))

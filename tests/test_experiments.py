@@ -20,8 +20,15 @@ from sparselight.solvers import nonneg_ridge
 
 QUICK_PROBES = ("interior", "pedestrian_overpass")
 FIGURES = (
-    ["fig1_flagpole.png", "fig2_l1_vs_l2.png", "fig4_harmonic_images.png", "fig12_random_projection.png", "fig13_sparsity.png",
-     "fig7_transfer_teacup_to_table-chairs.png", "fig7_transfer_table-chairs_to_teacup.png"]
+    [
+        "fig1_flagpole.png",
+        "fig2_l1_vs_l2.png",
+        "fig4_harmonic_images.png",
+        "fig12_random_projection.png",
+        "fig13_sparsity.png",
+        "fig7_transfer_teacup_to_table-chairs.png",
+        "fig7_transfer_table-chairs_to_teacup.png",
+    ]
     + [f"fig5_teacup_{p}.png" for p in QUICK_PROBES]
     + [f"fig6_table-chairs_{p}.png" for p in QUICK_PROBES]
 )
@@ -107,8 +114,22 @@ def _check_report(out, results):
     assert len(doc["fig13"]["in_model"]["rms255"]) == len(doc["fig13"]["ks"])
 
     md = (out / "report.md").read_text()
-    for heading in ("Table 1", "Table 2", "Table 3", "in-model", "Fig. 1", "Fig. 2", "Fig. 4", "Fig. 12", "Fig. 13", "grace",
-                    "Transfer under every probe", "Mean transfer RMS sparse / paper", "Mean recovery RMS sparse / paper", "The modern peer"):
+    for heading in (
+        "Table 1",
+        "Table 2",
+        "Table 3",
+        "in-model",
+        "Fig. 1",
+        "Fig. 2",
+        "Fig. 4",
+        "Fig. 12",
+        "Fig. 13",
+        "grace",
+        "Transfer under every probe",
+        "Mean transfer RMS sparse / paper",
+        "Mean recovery RMS sparse / paper",
+        "The modern peer",
+    ):
         assert heading in md, heading
     for name in FIGURES:
         assert f"({name})" in md, f"report.md does not show {name}"
@@ -154,7 +175,10 @@ def test_quick_run_with_mitsuba(tmp_path, cache_dir):
                 assert 0 <= cell["rms255"] < 255 and cell["fit_s"] > 0 and cell["iterations"] >= 1
             assert budget["iterations"] <= converged["iterations"] <= doc["peer"]["params"]["max_iter"]
             assert budget["stop"].startswith(("budget", "converged", "iteration cap"))
-            assert all(doc["tables"][table]["in_model"][probe][label]["status"].startswith("not applicable") for label in PEER_LABELS)
+            assert all(
+                doc["tables"][table]["in_model"][probe][label]["status"].startswith("not applicable")
+                for label in PEER_LABELS
+            )
     for probe in QUICK_PROBES:
         for cells in doc["tables"]["transfer_all_probes"]["renderer"][probe].values():
             assert all(cells[label]["status"] == "ok" and cells[label]["rms255"] >= 0 for label in PEER_LABELS)
@@ -169,7 +193,11 @@ def test_quick_run_without_mitsuba_uses_labelled_fallback(tmp_path, cache_dir, m
     assert doc["truth"]["renderer"].startswith("FALLBACK") and "FALLBACK" in md
     assert "N=1200" in doc["truth"]["renderer"]  # 4 × the fitting directions
     assert doc["peer"]["status"] == "unavailable" and "Mitsuba" in doc["peer"]["reason"]
-    assert all(doc["tables"]["table1"]["renderer"][p][label]["status"] == "unavailable" for p in QUICK_PROBES for label in PEER_LABELS)
+    assert all(
+        doc["tables"]["table1"]["renderer"][p][label]["status"] == "unavailable"
+        for p in QUICK_PROBES
+        for label in PEER_LABELS
+    )
     assert "UNAVAILABLE" in md
     # Against the fallback truth (our transport at 4 N: no path-tracing noise), sparse is far below paper.
     # Measured: mean sparse/paper 0.37 in transfer, 0.27 in recovery.
@@ -225,12 +253,22 @@ def test_truth_cache_key_separates_every_input():
     a, b = builtin_scene("teacup", 32, 32), builtin_scene("teacup", 48, 48)
     key = paper._truth_key(a, "p", 256, 0)
     assert key == paper._truth_key(a, "p", 256, 0)
-    assert len({key, paper._truth_key(b, "p", 256, 0), paper._truth_key(a, "q", 256, 0),
-                paper._truth_key(a, "p", 1024, 0), paper._truth_key(a, "p", 256, 1)}) == 5
+    assert (
+        len(
+            {
+                key,
+                paper._truth_key(b, "p", 256, 0),
+                paper._truth_key(a, "q", 256, 0),
+                paper._truth_key(a, "p", 1024, 0),
+                paper._truth_key(a, "p", 256, 1),
+            }
+        )
+        == 5
+    )
 
 
 def test_helpers_bisect_support_photo():
-    x, n = paper._bisect(lambda t: t ** 3, 0.0, 2.0, 2.0, rtol=1e-6, max_iter=60)
+    x, n = paper._bisect(lambda t: t**3, 0.0, 2.0, 2.0, rtol=1e-6, max_iter=60)
     assert abs(x - 2.0 ** (1 / 3)) < 1e-5 and n > 1
     assert paper._support(np.array([0.0, 0.0, 0.0])) == (0, 0)
     assert paper._support(np.array([10.0, 0.05, 0.2, 0.0])) == (2, 2)
@@ -264,7 +302,7 @@ def test_nonneg_ridge_matches_nnls_on_the_augmented_system(rng):
         x = nonneg_ridge(A, y, lam)
         ref = nnls_gram(A.T @ A + lam * np.eye(40), A.T @ y).x
         assert np.all(x >= 0)
-        obj = lambda v: np.sum((A @ v - y) ** 2) + lam * np.sum(v ** 2)  # noqa: E731
+        obj = lambda v: np.sum((A @ v - y) ** 2) + lam * np.sum(v**2)  # noqa: E731
         assert obj(x) <= obj(ref) * (1 + 1e-9) + 1e-12
         np.testing.assert_allclose(x, ref, atol=1e-6 * max(1.0, np.abs(ref).max()))
 
@@ -292,8 +330,12 @@ def test_peer_fits_a_nonnegative_upper_hemisphere_map():
     env[2, 5] = 40.0  # a small bright light above the horizon
     # a map in Mitsuba's layout renders exactly as our map it came from
     rendered = render_mitsuba(scene, envmap=env, spp=16, seed=3, sampler="independent")
-    np.testing.assert_allclose(render_mitsuba(scene, envmap_bitmap=envmap_to_mitsuba(env, 2), spp=16, seed=3, sampler="independent"),
-                               rendered, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(
+        render_mitsuba(scene, envmap_bitmap=envmap_to_mitsuba(env, 2), spp=16, seed=3, sampler="independent"),
+        rendered,
+        rtol=1e-5,
+        atol=1e-7,
+    )
     b = tr.from_image(render_mitsuba(scene, envmap=env, spp=64, sampler="independent").mean(axis=2))
     lines = []
     res = peer.fit_envmap(scene, tr.pixel_index, b, budget_s=0.0, max_iter=60, log=lines.append, log_every=20)

@@ -33,22 +33,52 @@ from sparselight.lighting import Lighting
 from sparselight.registration import load_points
 from sparselight.scene import load_objects, load_scene
 
-FUZZ = settings(max_examples=60, derandomize=True, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=60,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
-MUTATIONS = {"string": "x", "null": None, "list": ["x"], "object": {"x": 1}, "true": True,
-             "-1": -1, "0": 0, "1e308": 1e308, "nan": math.nan, "inf": math.inf}
+MUTATIONS = {
+    "string": "x",
+    "null": None,
+    "list": ["x"],
+    "object": {"x": 1},
+    "true": True,
+    "-1": -1,
+    "0": 0,
+    "1e308": 1e308,
+    "nan": math.nan,
+    "inf": math.inf,
+}
 
 LOOK = {"eye": [6, -6, 5], "target": [0, 0, 0.5], "up": [0, 0, 1], "fov_y": 40, "width": 32, "height": 24}
 MATRIX = Camera.look_at([3, -4, 2], [0, 0, 0.5], fov_y=50, width=40, height=30).to_dict()
-OBJECTS = [{"mesh": "bench.obj", "albedo": 0.8, "translate": [0.5, 0.25, 0], "rotate_deg": [0, 0, 30], "scale": 1.5,
-            "name": "b"},
-           {"builtin": "ground", "size": 20.0, "albedo": [0.8, 0.7, 0.6]}]
-LIGHT = {"format": "sparselight.lighting/1", "method": "sparse", "channels": 1,
-         "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
-         "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]},
-                     {"direction": [0.0, -0.6, 0.8], "irradiance": [0.5]}],
-         "params": {"lam": 0.1, "solver": "l1_ls"}, "timings": {"solve_s": 0.2}}
+OBJECTS = [
+    {
+        "mesh": "bench.obj",
+        "albedo": 0.8,
+        "translate": [0.5, 0.25, 0],
+        "rotate_deg": [0, 0, 30],
+        "scale": 1.5,
+        "name": "b",
+    },
+    {"builtin": "ground", "size": 20.0, "albedo": [0.8, 0.7, 0.6]},
+]
+LIGHT = {
+    "format": "sparselight.lighting/1",
+    "method": "sparse",
+    "channels": 1,
+    "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
+    "sources": [
+        {"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]},
+        {"direction": [0.0, -0.6, 0.8], "irradiance": [0.5]},
+    ],
+    "params": {"lam": 0.1, "solver": "l1_ls"},
+    "timings": {"solve_s": 0.2},
+}
 POINTS = {"pairs": [[[0.1, 0.2, 0.3], [10.5, 20.5]], [[1, 0, 0], [3, 4]], [[0, 1, 0.5], [7.25, 1]]]}
 
 # (name, loader, file name, valid document)
@@ -128,7 +158,7 @@ INVALID = [c for c in CASES if not _valid(*c)]
 def _check_refusal(message, path, key):
     """One line, the file first, then the key path at, above or below ``key`` (or naming it)."""
     assert "\n" not in message and message.startswith(f"{path}: "), message
-    reported = message[len(f"{path}: "):].split(": ")[0]
+    reported = message[len(f"{path}: ") :].split(": ")[0]
     assert key.startswith(reported) or reported.startswith(key) or key in message, (key, message)
 
 
@@ -159,7 +189,8 @@ def test_every_single_mutation_is_refused_naming_the_key_or_loads(folder):
 
 
 def _json_values():
-    leaves = st.none() | st.booleans() | st.integers(-10**30, 10**30) | st.floats() | st.text(max_size=6)
+    leaves = st.none() | st.booleans() | st.integers(-(10**30), 10**30) | st.floats() | st.text(max_size=6)
+
     def nest(inner):
         return st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
 
@@ -221,8 +252,13 @@ def test_numbers_are_refused_exactly_outside_their_stated_range(folder, data):
     parts, (_, lo, hi, lo_in, hi_in, integer) = data.draw(st.sampled_from(ranged))
     edges = [lo, hi, -1e308, 1e308, 0, -0.0, 5e-324]
     inside = st.floats(min_value=float(lo), max_value=min(float(hi), 1e300))
-    x = data.draw(st.sampled_from(edges) | st.floats() | st.integers(-10**7, 10**7)
-                  | st.floats(min_value=-1e7, max_value=1e7) | inside)
+    x = data.draw(
+        st.sampled_from(edges)
+        | st.floats()
+        | st.integers(-(10**7), 10**7)
+        | st.floats(min_value=-1e7, max_value=1e7)
+        | inside
+    )
     if integer and isinstance(x, float) and math.isfinite(x) and x.is_integer() and data.draw(st.booleans()):
         x = int(x)  # 32.0 is refused as an integer, 32 accepted
     key = _path(parts)
@@ -260,11 +296,24 @@ def _look_at(draw):
 
 @st.composite
 def _object(draw):
-    entry = draw(st.sampled_from([{"mesh": "bench.obj"}, {"builtin": "ground", "size": draw(st.floats(1e-3, 1e3))},
-                                  {"builtin": "box"}, {"builtin": "ground"}]))
+    entry = draw(
+        st.sampled_from(
+            [
+                {"mesh": "bench.obj"},
+                {"builtin": "ground", "size": draw(st.floats(1e-3, 1e3))},
+                {"builtin": "box"},
+                {"builtin": "ground"},
+            ]
+        )
+    )
     angles = st.lists(st.floats(-360, 360), min_size=3, max_size=3)
-    for key, value in (("albedo", _albedo), ("translate", _vec), ("rotate_deg", angles), ("scale", _scale),
-                       ("name", st.text(min_size=1, max_size=8))):
+    for key, value in (
+        ("albedo", _albedo),
+        ("translate", _vec),
+        ("rotate_deg", angles),
+        ("scale", _scale),
+        ("name", st.text(min_size=1, max_size=8)),
+    ):
         if draw(st.booleans()):
             entry[key] = draw(value)
     return entry
@@ -286,20 +335,31 @@ def test_every_generated_valid_scene_loads_and_round_trips(folder, camera, objec
 @st.composite
 def _lighting(draw):
     channels, order = draw(st.sampled_from([1, 3])), draw(st.integers(-1, 3))
-    coef = draw(st.lists(st.lists(st.floats(-1e3, 1e3), min_size=(order + 1) ** 2, max_size=(order + 1) ** 2),
-                         min_size=channels, max_size=channels))
+    coef = draw(
+        st.lists(
+            st.lists(st.floats(-1e3, 1e3), min_size=(order + 1) ** 2, max_size=(order + 1) ** 2),
+            min_size=channels,
+            max_size=channels,
+        )
+    )
     sources = []
     for v in draw(st.lists(st.lists(st.floats(-1, 1), min_size=3, max_size=3), max_size=4)):
         if np.linalg.norm(v) > 0.1:
             d = np.asarray(v) / np.linalg.norm(v)
             irradiance = draw(st.lists(st.floats(0, 1e6), min_size=channels, max_size=channels))
             sources.append({"direction": d.tolist(), "irradiance": irradiance})
-    doc = {"format": "sparselight.lighting/1", "channels": channels, "sh": {"order": order, "coefficients": coef},
-           "sources": sources}
+    doc = {
+        "format": "sparselight.lighting/1",
+        "channels": channels,
+        "sh": {"order": order, "coefficients": coef},
+        "sources": sources,
+    }
     if draw(st.booleans()):
-        doc |= {"method": draw(st.text(max_size=5)),
-                "params": draw(st.dictionaries(st.text(max_size=4), _json_values(), max_size=2)),
-                "timings": draw(st.dictionaries(st.text(max_size=4), st.floats(0, 1e3), max_size=2))}
+        doc |= {
+            "method": draw(st.text(max_size=5)),
+            "params": draw(st.dictionaries(st.text(max_size=4), _json_values(), max_size=2)),
+            "timings": draw(st.dictionaries(st.text(max_size=4), st.floats(0, 1e3), max_size=2)),
+        }
     return doc
 
 
@@ -314,8 +374,11 @@ def test_every_generated_valid_lighting_file_loads_and_round_trips(folder, doc):
 
 
 @FUZZ
-@given(camera=_look_at(), rms=st.floats(0, 100),
-       pairs=st.lists(st.tuples(_vec, st.lists(st.floats(-1e4, 1e4), min_size=2, max_size=2)), max_size=8))
+@given(
+    camera=_look_at(),
+    rms=st.floats(0, 100),
+    pairs=st.lists(st.tuples(_vec, st.lists(st.floats(-1e4, 1e4), min_size=2, max_size=2)), max_size=8),
+)
 def test_every_generated_camera_and_points_file_loads(folder, camera, rms, pairs):
     cam = Camera.from_dict(camera)
     back = Camera.load(write_json_file(folder, "camera.json", {**cam.to_dict(), "reprojection_rms_px": rms}))
@@ -358,18 +421,38 @@ def test_render_with_a_bad_lighting_file_is_one_error_line_and_no_output(folder,
     _, parts, label = case
     path = write_json_file(folder, "cli_light.json", _mutated(LIGHT, parts, MUTATIONS[label]))
     out = folder / "cli_render.exr"
-    _assert_one_error_line(*_run(["render", "teacup", "--lighting", str(path), "--out", str(out), "--quiet",
-                                  "--no-cache", "--size", "8", "8", "--directions", "10"]))
+    _assert_one_error_line(
+        *_run(
+            [
+                "render",
+                "teacup",
+                "--lighting",
+                str(path),
+                "--out",
+                str(out),
+                "--quiet",
+                "--no-cache",
+                "--size",
+                "8",
+                "8",
+                "--directions",
+                "10",
+            ]
+        )
+    )
     assert not out.exists()
 
 
-@pytest.mark.parametrize("argv", [
-    ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "0", "10"],
-    ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "16", "8193"],
-    ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--spp", "3"],
-    ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--directions", "0"],
-    ["envmap", "LIGHT", "--out", "OUT.exr", "--width", "3"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "0", "10"],
+        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "16", "8193"],
+        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--spp", "3"],
+        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--directions", "0"],
+        ["envmap", "LIGHT", "--out", "OUT.exr", "--width", "3"],
+    ],
+)
 def test_options_out_of_range_are_one_error_line_and_no_output(folder, argv):
     light, out = write_json_file(folder, "opt_light.json", LIGHT), folder / "opt_out.exr"
     argv = [str(light) if a == "LIGHT" else str(out) if a == "OUT.exr" else a for a in argv]
@@ -378,10 +461,18 @@ def test_options_out_of_range_are_one_error_line_and_no_output(folder, argv):
 
 
 def test_a_bad_scene_file_in_a_real_process(folder):
-    path = write_json_file(folder, "proc.json", {"camera": {**LOOK, "fov_y": "wide"}, "objects": [{"builtin": ["ground"]}]})
+    path = write_json_file(
+        folder, "proc.json", {"camera": {**LOOK, "fov_y": "wide"}, "objects": [{"builtin": ["ground"]}]}
+    )
     out = folder / "proc_export"
     env = {**os.environ, "PYTHONPATH": str(Path(sparselight.__file__).parents[1])}
-    proc = subprocess.run([sys.executable, "-m", "sparselight.cli", "scene", str(path), "--export", str(out)],
-                          check=False, capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "sparselight.cli", "scene", str(path), "--export", str(out)],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     _assert_one_error_line(proc.returncode, proc.stderr)
     assert "camera.fov_y: expected a number" in proc.stderr and not out.exists() and proc.stdout == ""

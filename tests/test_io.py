@@ -33,7 +33,9 @@ def _write_rle_hdr(path, img):
     m = img.max(axis=2)
     e = np.where(m > 1e-32, np.floor(np.log2(np.maximum(m, 1e-32))) + 1, 0)
     mant = np.where(m[..., None] > 1e-32, img / np.exp2(e)[..., None] * 256, 0)
-    rgbe = np.concatenate([np.clip(mant, 0, 255).astype(np.uint8), np.where(m > 1e-32, e + 128, 0).astype(np.uint8)[..., None]], 2)
+    rgbe = np.concatenate(
+        [np.clip(mant, 0, 255).astype(np.uint8), np.where(m > 1e-32, e + 128, 0).astype(np.uint8)[..., None]], 2
+    )
     h, w = img.shape[:2]
     out = bytearray(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n" + f"-Y {h} +X {w}\n".encode())
     for row in rgbe:
@@ -318,8 +320,10 @@ def test_exif_orientation_identity_is_read_others_are_refused_in_one_line(tmp_pa
     for orientation, shown in ((6, "rotated 90° clockwise"), (3, "rotated 180°"), (2, "mirrored left-right")):
         path = tmp_path / f"turned{orientation}{ext}"
         Image.fromarray(rgb).save(path, exif=_exif(orientation))
-        with pytest.raises(InputError, match=f"turned{orientation}{ext}: its orientation tag \\({orientation}\\) "
-                                             f"asks to show the pixels {shown}") as info:
+        with pytest.raises(
+            InputError,
+            match=f"turned{orientation}{ext}: its orientation tag \\({orientation}\\) asks to show the pixels {shown}",
+        ) as info:
             read_image(path)
         assert "\n" not in str(info.value)
 
@@ -343,7 +347,9 @@ def test_float_and_16_bit_tiff_are_read_exactly(tmp_path, rng):
     u16 = rng.integers(0, 65536, size=(6, 10, 3), dtype=np.uint16)
     tifffile.imwrite(tmp_path / "u16.tif", u16, photometric="rgb")
     planes = np.moveaxis(u16, -1, 0)  # (3, H, W): one plane per sample
-    tifffile.imwrite(tmp_path / "u16p.tif", planes, photometric="rgb", planarconfig="separate", compression="zlib", predictor=True)
+    tifffile.imwrite(
+        tmp_path / "u16p.tif", planes, photometric="rgb", planarconfig="separate", compression="zlib", predictor=True
+    )
     g16 = rng.integers(0, 65536, size=(6, 10), dtype=np.uint16)
     Image.fromarray(g16).save(tmp_path / "g16.tif")  # Pillow's 16-bit gray TIFF
     u8 = rng.integers(0, 256, size=(6, 10, 4), dtype=np.uint8)
@@ -365,7 +371,9 @@ def test_palette_and_min_is_white_tiff_are_converted(tmp_path, rng):
 
     im = Image.fromarray(rng.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)).quantize(12)
     im.save(tmp_path / "pal8.tif")  # Pillow writes its 8-bit palette as c·256
-    assert np.array_equal(read_image(tmp_path / "pal8.tif", srgb=False), np.asarray(im.convert("RGB")) / np.float32(255))
+    assert np.array_equal(
+        read_image(tmp_path / "pal8.tif", srgb=False), np.asarray(im.convert("RGB")) / np.float32(255)
+    )
     cmap = rng.integers(0, 65536, size=(3, 256), dtype=np.uint16)
     index = rng.integers(0, 256, size=(5, 7), dtype=np.uint8)
     tifffile.imwrite(tmp_path / "pal16.tif", index, photometric="palette", colormap=cmap)
@@ -464,9 +472,12 @@ def test_16_bit_photo_excludes_pixels_at_the_scaled_thresholds(box_transport, tm
     flat[edge[5:]] = [515, 0, 0]  # one code above: kept
     _png16(tmp_path / "p16.png", codes)
     expected = {"mask": 0, "saturated": 30, "dark": 15, "albedo": 0}
-    for image, eight_bit in ((read_image(tmp_path / "p16.png"), None), (codes, None),
-                             (read_image(tmp_path / "p16.png", srgb=False), None),
-                             (read_image(tmp_path / "p16.png", srgb=False), "linear")):  # as `recover --linear`
+    for image, eight_bit in (
+        (read_image(tmp_path / "p16.png"), None),
+        (codes, None),
+        (read_image(tmp_path / "p16.png", srgb=False), None),
+        (read_image(tmp_path / "p16.png", srgb=False), "linear"),
+    ):  # as `recover --linear`
         prep = prepare_photo(T, image, eight_bit=eight_bit)
         assert prep.excluded == expected
         assert set(T.pixel_index[np.setdiff1d(np.arange(T.n_pixels), prep.rows)]) == set(sat) | set(dark)
@@ -501,16 +512,49 @@ def test_recover_accepts_a_16_bit_linear_png(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setenv("SPARSELIGHT_CACHE_DIR", str(tmp_path / "cache"))
     small = ["--size", "32", "32", "--directions", "120", "--spp", "1"]
-    assert main(["synth", "teacup", "--envmap", "pedestrian_overpass", "--out", str(tmp_path / "t.exr"), "--quiet", *small]) == 0
+    assert (
+        main(
+            ["synth", "teacup", "--envmap", "pedestrian_overpass", "--out", str(tmp_path / "t.exr"), "--quiet", *small]
+        )
+        == 0
+    )
     capsys.readouterr()
     truth = read_image(tmp_path / "t.exr")
     scale = 0.9 / truth.max()  # exposed so that nothing clips
     _png16(tmp_path / "t.png", np.rint(truth * scale * 65535).astype(np.uint16))
     light = tmp_path / "light.json"
-    code = main(["recover", "teacup", str(tmp_path / "t.png"), "--linear", "--method", "sh", "--out", str(light), "--json", *small])
+    code = main(
+        [
+            "recover",
+            "teacup",
+            str(tmp_path / "t.png"),
+            "--linear",
+            "--method",
+            "sh",
+            "--out",
+            str(light),
+            "--json",
+            *small,
+        ]
+    )
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["excluded"]["saturated"] == 0
     # The 16-bit quantisation costs nothing measurable: the fit is as good as on the float image.
-    assert main(["recover", "teacup", str(tmp_path / "t.exr"), "--method", "sh", "--out", str(tmp_path / "l2.json"), "--json", *small]) == 0
+    assert (
+        main(
+            [
+                "recover",
+                "teacup",
+                str(tmp_path / "t.exr"),
+                "--method",
+                "sh",
+                "--out",
+                str(tmp_path / "l2.json"),
+                "--json",
+                *small,
+            ]
+        )
+        == 0
+    )
     reference = json.loads(capsys.readouterr().out)
     assert summary["rms255"] == pytest.approx(reference["rms255"], rel=0.01, abs=0.01)

@@ -182,9 +182,7 @@ def test_history_and_counts_are_consistent(newton_solver):
     res = l1ls_nonneg(A_ANCHOR, Y_ANCHOR, 0.01, tol=1e-6, newton_solver=newton_solver)
     assert len(res.history) == res.n_newton + 1
     assert sum(h["pcg_iter"] for h in res.history) == res.n_pcg
-    assert {"gap", "rel_gap", "primal", "dual", "step", "pcg_iter", "pcg_flag", "t"} <= set(
-        res.history[0]
-    )
+    assert {"gap", "rel_gap", "primal", "dual", "step", "pcg_iter", "pcg_flag", "t"} <= set(res.history[0])
     duals = [h["dual"] for h in res.history]
     assert all(b >= a for a, b in zip(duals, duals[1:]))  # best dual so far is kept
     assert all(h["gap"] >= -1e-12 for h in res.history)
@@ -567,8 +565,11 @@ def test_validation_of_arrays(A, y, match):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(lam=-1.0), r"The 'lam' parameter of l1ls_nonneg must be a float in \[0, inf\)\. "
-                         r"Got -1\.0 instead\."),
+        (
+            dict(lam=-1.0),
+            r"The 'lam' parameter of l1ls_nonneg must be a float in \[0, inf\)\. "
+            r"Got -1\.0 instead\.",
+        ),
         (dict(lam=np.nan), "'lam' parameter"),
         (dict(lam=np.inf), "'lam' parameter"),
         (dict(lam="0.01"), "'lam' parameter"),

@@ -162,8 +162,11 @@ def test_iteration_limit_raises_with_violation():
     T = rng.random((100, 30))
     b = T @ rng.random(30)
     # One pivoting step solves on the empty passive set only: x = 0, far from optimal.
-    with pytest.raises(RuntimeError, match=r"KKT conditions violated after reaching max_iter=1: "
-                                           r"scaled violation [0-9.e+-]+ > kkt_tol=1e-08"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"KKT conditions violated after reaching max_iter=1: "
+        r"scaled violation [0-9.e+-]+ > kkt_tol=1e-08",
+    ):
         nnls(T, b, max_iter=1)
 
 

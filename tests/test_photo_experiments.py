@@ -39,8 +39,16 @@ def test_quick_run_is_quick_and_logs(quick_run):
 
 def test_writes_every_file(quick_run):
     out, cache, results, _, _ = quick_run
-    for name in ("report.md", "report.html", "results.json", "photos.png", "fig13_sparsity_chair2.png",
-                 "fig11_transfer_chair1_to_chair2.png", "fig11_transfer_chair2_to_chair1.png", "robust_weights.png"):
+    for name in (
+        "report.md",
+        "report.html",
+        "results.json",
+        "photos.png",
+        "fig13_sparsity_chair2.png",
+        "fig11_transfer_chair1_to_chair2.png",
+        "fig11_transfer_chair2_to_chair1.png",
+        "robust_weights.png",
+    ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     for obj in OBJECTS:
         assert (out / f"fig10_recovery_{obj}.png").is_file()
@@ -117,7 +125,13 @@ def test_registered_cameras_are_close_to_the_true_ones(quick_run):
     out, _, results, _, _ = quick_run
     for obj in OBJECTS:
         true = builtin_scene(obj, 64, 64)
-        cam = Camera.from_dict({k: v for k, v in json.loads((out / "photos" / obj / "CAMERA.json").read_text()).items() if k != "reprojection_rms_px"})
+        cam = Camera.from_dict(
+            {
+                k: v
+                for k, v in json.loads((out / "photos" / obj / "CAMERA.json").read_text()).items()
+                if k != "reprojection_rms_px"
+            }
+        )
         verts = np.concatenate([o.mesh.vertices for o in true.objects if o.name != "ground"])
         uv_true, _ = true.camera.project(verts)
         uv_reg, depth = cam.project(verts)
@@ -142,7 +156,9 @@ def test_rerun_is_deterministic_and_uses_the_cache(quick_run, tmp_path):
     lines = []
     again = run_photo_experiments(tmp_path, quick=True, cache=cache, progress=False, log=lines.append)
     assert again["config"]["all_renders_cached"]
-    assert (tmp_path / "photos" / "chair1" / "photo.jpg").read_bytes() == (out / "photos" / "chair1" / "photo.jpg").read_bytes()
+    assert (tmp_path / "photos" / "chair1" / "photo.jpg").read_bytes() == (
+        out / "photos" / "chair1" / "photo.jpg"
+    ).read_bytes()
     assert again["registration"] == results["registration"]
     a = {r["method"]: r["chair1"].get("rms255") for r in results["table4"]}
     b = {r["method"]: r["chair1"].get("rms255") for r in again["table4"]}

@@ -293,7 +293,9 @@ def test_refines_intrinsics_from_a_wrong_guess(chair):
 def test_initial_camera_is_used(chair):
     cam, X = chair
     uv, _ = cam.project(X)
-    near = Camera(K=cam.K, R=Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix() @ cam.R, t=cam.t + 0.05, width=128, height=128)
+    near = Camera(
+        K=cam.K, R=Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix() @ cam.R, t=cam.t + 0.05, width=128, height=128
+    )
     reg = register_camera(X, uv, cam.K, 128, 128, initial=near)
     assert max(pose_errors(cam, reg.camera)) < 1e-8
     with pytest.raises(InputError, match="initial must be a Camera"):

@@ -31,8 +31,19 @@ def bench(tmp_path):
 def test_loads_every_mesh_format_with_transforms(tmp_path, ext):
     box = trimesh.creation.box(extents=[1, 1, 1])
     box.export(tmp_path / f"m.{ext}")
-    doc = {"camera": CAMERA, "objects": [{"mesh": f"m.{ext}", "albedo": [0.2, 0.4, 0.6], "translate": [1, 2, 0.5], "rotate_deg": [0, 0, 90], "scale": 2},
-                                         {"builtin": "ground", "size": 20.0}]}
+    doc = {
+        "camera": CAMERA,
+        "objects": [
+            {
+                "mesh": f"m.{ext}",
+                "albedo": [0.2, 0.4, 0.6],
+                "translate": [1, 2, 0.5],
+                "rotate_deg": [0, 0, 90],
+                "scale": 2,
+            },
+            {"builtin": "ground", "size": 20.0},
+        ],
+    }
     scene = load_scene(_write(tmp_path, doc))
     obj = scene.objects[0]
     assert np.allclose(obj.mesh.bounds, [[0, 1, -0.5], [2, 3, 1.5]])
@@ -50,7 +61,9 @@ def test_builtin_scene_inside_a_scene_file(tmp_path):
 
 def test_camera_in_K_R_t_form(tmp_path):
     cam = Camera.look_at(CAMERA["eye"], CAMERA["target"], fov_y=40, width=32, height=24)
-    scene = load_scene(_write(tmp_path, {"camera": {**cam.to_dict(), "reprojection_rms_px": 0.3}, "objects": [{"builtin": "ground"}]}))
+    scene = load_scene(
+        _write(tmp_path, {"camera": {**cam.to_dict(), "reprojection_rms_px": 0.3}, "objects": [{"builtin": "ground"}]})
+    )
     assert np.allclose(scene.camera.R, cam.R) and np.allclose(scene.camera.K, cam.K)
 
 
@@ -105,7 +118,9 @@ def test_bad_scene_files_name_the_file_and_the_problem(bench, doc, match):
 def test_broken_empty_and_non_triangle_meshes(tmp_path):
     (tmp_path / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     (tmp_path / "empty.obj").write_text("# nothing\n")
-    (tmp_path / "points.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n")
+    (tmp_path / "points.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n"
+    )
     for name in ("broken.ply", "empty.obj", "points.ply"):
         with pytest.raises(InputError, match=name.split(".")[0]):
             load_scene(_write(tmp_path, {"camera": CAMERA, "objects": [{"mesh": name}]}))
@@ -129,7 +144,9 @@ def test_camera_projection_inverts_rays():
     assert np.allclose(back, uv) and np.all(depth > 0)
     # the centre pixel looks at the target; image y points down the world's up
     _, centre = cam.rays([[20.0, 15.0]])
-    assert np.allclose(centre[0], (np.array([0, 0, 0.5]) - [3, -4, 2]) / np.linalg.norm(np.array([0, 0, 0.5]) - [3, -4, 2]))
+    assert np.allclose(
+        centre[0], (np.array([0, 0, 0.5]) - [3, -4, 2]) / np.linalg.norm(np.array([0, 0, 0.5]) - [3, -4, 2])
+    )
     uv_top, _ = cam.project([[0, 0, 1.5]])
     assert uv_top[0, 1] < 15.0
 

@@ -21,10 +21,15 @@ from sparselight.scenes import BUILTIN_OBJECTS, BUILTIN_SCENES, primitives
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "schemas"
 LOOK = {"eye": [6, -6, 5], "target": [0, 0, 0.5], "up": [0, 0, 1], "fov_y": 40, "width": 32, "height": 24}
-LIGHT = {"format": "sparselight.lighting/1", "method": "sparse", "channels": 1,
-         "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
-         "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]}],
-         "params": {"lam": 0.1}, "timings": {"solve_s": 0.2}}
+LIGHT = {
+    "format": "sparselight.lighting/1",
+    "method": "sparse",
+    "channels": 1,
+    "sh": {"order": 1, "coefficients": [[0.5, 0.1, 0.2, -0.1]]},
+    "sources": [{"direction": [0.6, 0.0, 0.8], "irradiance": [2.0]}],
+    "params": {"lam": 0.1},
+    "timings": {"solve_s": 0.2},
+}
 
 
 @pytest.mark.parametrize("kind", sorted(schema.MODELS))
@@ -32,7 +37,8 @@ def test_published_schemas_are_up_to_date(kind):
     published = DOCS / f"{kind}.json"
     assert published.is_file(), f"{published} missing: run python -m sparselight.schema docs/schemas"
     assert json.loads(published.read_text()) == schema.json_schema(kind), (
-        f"{published} is stale: run python -m sparselight.schema docs/schemas")
+        f"{published} is stale: run python -m sparselight.schema docs/schemas"
+    )
 
 
 @pytest.mark.parametrize("kind", sorted(schema.MODELS))
@@ -47,10 +53,16 @@ def test_schema_command_prints_the_schema(kind):
 
 def test_published_schemas_agree_with_the_loader_on_examples():
     jsonschema = pytest.importorskip("jsonschema")  # the 'test' extra installs it
-    good = {"camera": LOOK,
-            "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.4, 0.6]}, {"builtin": "ground", "size": 5}]}
-    bad = [{**good, "camera": {**LOOK, "fov_y": True}}, {**good, "objects": [{"builtin": ["ground"]}]},
-           {**good, "objects": [{"mesh": "bench.obj", "albdo": 0.5}]}, {**good, "camera": {**LOOK, "width": 0}}]
+    good = {
+        "camera": LOOK,
+        "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.4, 0.6]}, {"builtin": "ground", "size": 5}],
+    }
+    bad = [
+        {**good, "camera": {**LOOK, "fov_y": True}},
+        {**good, "objects": [{"builtin": ["ground"]}]},
+        {**good, "objects": [{"mesh": "bench.obj", "albdo": 0.5}]},
+        {**good, "camera": {**LOOK, "width": 0}},
+    ]
     validator = jsonschema.Draft202012Validator(json.loads((DOCS / "scene.json").read_text()))
     jsonschema.Draft202012Validator.check_schema(validator.schema)
     assert not list(validator.iter_errors(good))
@@ -75,8 +87,14 @@ def _obj(**entry):
 
 def _mat(**changes):
     """A camera file in K/R/t form with ``changes``."""
-    return {"K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]], "R": np.eye(3).tolist(), "t": [0, 0, 5],
-            "width": 32, "height": 24, **changes}
+    return {
+        "K": [[50, 0, 16], [0, 50, 12], [0, 0, 1]],
+        "R": np.eye(3).tolist(),
+        "t": [0, 0, 5],
+        "width": 32,
+        "height": 24,
+        **changes,
+    }
 
 
 def _src(direction, irradiance):
@@ -90,8 +108,11 @@ def _src(direction, irradiance):
         ("scene", _cam(fov_y="40"), 'camera.fov_y: expected a number; got "40"'),
         ("scene", _cam(width=None), "camera.width: expected an integer; got null"),
         ("scene", _cam(height=[24]), "camera.height: expected an integer; got [24]"),
-        ("scene", {"camera": LOOK, "objects": [{"builtin": "ground"}, {"builtin": ["teacup"]}]},
-         "objects[1].builtin: expected a string"),
+        (
+            "scene",
+            {"camera": LOOK, "objects": [{"builtin": "ground"}, {"builtin": ["teacup"]}]},
+            "objects[1].builtin: expected a string",
+        ),
         ("scene", _obj(builtin={"a": 1}), "objects[0].builtin: expected a string"),
         ("scene", _cam(fov_y=True), "camera.fov_y: expected a number; got true"),
         ("scene", _obj(albedo=True), "objects[0].albedo: expected a number or 3 numbers in [0, 1]; got true"),
@@ -100,8 +121,11 @@ def _src(direction, irradiance):
         ("scene", _cam(fovy=40), "camera: unknown key 'fovy'; did you mean 'fov_y'?"),
         ("scene", _obj(albdo=0.5), "objects[0]: unknown key 'albdo'; did you mean 'albedo'?"),
         ("scene", _obj(builtin="grund"), "objects[0].builtin: unknown builtin 'grund'; did you mean 'ground'?"),
-        ("lighting", {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiant": [1.0]}]},
-         "sources[0]: unknown key 'irradiant'; did you mean 'irradiance'?"),
+        (
+            "lighting",
+            {**LIGHT, "sources": [{"direction": [0, 0, 1], "irradiant": [1.0]}]},
+            "sources[0]: unknown key 'irradiant'; did you mean 'irradiance'?",
+        ),
         ("points", {"pair": []}, "unknown key 'pair'; did you mean 'pairs'?"),
         # ranges, shapes and relations
         ("scene", _cam(fov_y=180), "camera.fov_y: expected a value < 180; got 180"),
@@ -118,26 +142,38 @@ def _src(direction, irradiance):
         ("scene", _obj(rotate_deg=[0, 0, 720]), "objects[0].rotate_deg[2]: expected a value <= 360"),
         ("scene", {"camera": LOOK}, "missing key 'objects'"),
         ("scene", [LOOK], "expected an object; got"),
-        ("camera", _mat(K=[[50, 0, 16], [0, -50, 12], [0, 0, 1]]),
-         "K: expected positive focal lengths; got fx=50, fy=-50"),
+        (
+            "camera",
+            _mat(K=[[50, 0, 16], [0, -50, 12], [0, 0, 1]]),
+            "K: expected positive focal lengths; got fx=50, fy=-50",
+        ),
         ("camera", _mat(K=[[50, 1, 16], [0, 50, 12], [0, 0, 1]]), "K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]"),
-        ("camera", _mat(R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.001]]),
-         "R: expected a rotation matrix (orthonormal within 1e-06, det +1)"),
+        (
+            "camera",
+            _mat(R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.001]]),
+            "R: expected a rotation matrix (orthonormal within 1e-06, det +1)",
+        ),
         ("camera", _mat(R=[[1, 0, 0], [0, 1, 0], [0, 0, -1]]), "R: expected a rotation matrix"),
         ("camera", {k: v for k, v in _mat().items() if k != "height"}, "missing key 'height'"),
         ("camera", 5, "expected an object: {eye, target, up, fov_y, width, height} or {K, R, t, width, height}; got 5"),
         ("lighting", {**LIGHT, "format": "sparselight.lighting/2"}, "format: expected 'sparselight.lighting/1'"),
         ("lighting", {**LIGHT, "channels": 2}, "channels: expected 1 or 3; got 2"),
         ("lighting", {**LIGHT, "channels": True}, "channels: expected an integer; got true"),
-        ("lighting", {**LIGHT, "sh": {"order": 2, "coefficients": [[0.5, 0.1, 0.2, -0.1]]}},
-         "sh.coefficients[0]: expected (L+1)² = 9 coefficients for sh.order 2; got 4"),
+        (
+            "lighting",
+            {**LIGHT, "sh": {"order": 2, "coefficients": [[0.5, 0.1, 0.2, -0.1]]}},
+            "sh.coefficients[0]: expected (L+1)² = 9 coefficients for sh.order 2; got 4",
+        ),
         ("lighting", {**LIGHT, "channels": 3}, "sh.coefficients: expected 3 lists (one per channel); got 1"),
         ("lighting", _src([0, 0, 0.9], [1.0]), "sources[0].direction: expected a unit vector"),
         ("lighting", _src([0, 0, 1], [-1.0]), "sources[0].irradiance[0]: expected a value >= 0; got -1.0"),
         ("lighting", _src([0, 0, 1], [1.0, 1.0, 1.0]), "sources[0].irradiance: expected 1 values (channels); got 3"),
         ("lighting", {**LIGHT, "timings": {"solve_s": -1}}, "timings.solve_s: expected a value >= 0"),
-        ("points", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1, True]]]},
-         "pairs[1][1][1]: expected a number; got true"),
+        (
+            "points",
+            {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1, True]]]},
+            "pairs[1][1][1]: expected a number; got true",
+        ),
         ("points", {"pairs": [[[0, 0, 0], [1, 2], [3, 4]]]}, "pairs[0]: expected at most 2 items; got 3"),
         ("objects", {"objects": []}, "objects: expected a non-empty list; got 0"),
     ],
@@ -180,13 +216,21 @@ def test_image_size_override_is_checked_not_dropped():
 
 def test_loaders_name_their_file(folder):
     cases = [
-        (load_scene, "scene.json", {"camera": LOOK, "objects": [{"mesh": "bench.obj", "scale": "x"}]},
-         "objects[0].scale"),
+        (
+            load_scene,
+            "scene.json",
+            {"camera": LOOK, "objects": [{"mesh": "bench.obj", "scale": "x"}]},
+            "objects[0].scale",
+        ),
         (load_objects, "objects.json", {"objects": [{"mesh": "bench.obj"}], "camera": LOOK}, "unknown key 'camera'"),
         (Lighting.load, "light.json", {**LIGHT, "sh": None}, "sh: expected an object; got null"),
         (Camera.load, "camera.json", {**LOOK, "eye": [1, 2]}, "eye: expected at least 3 items; got 2"),
-        (load_points, "points.json", {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1]]]},
-         "pairs[1][1]: expected at least 2"),
+        (
+            load_points,
+            "points.json",
+            {"pairs": [[[0, 0, 0], [1, 2]], [[0, 0, 0], [1]]]},
+            "pairs[1][1]: expected at least 2",
+        ),
     ]
     for loader, name, doc, expected in cases:
         path = write_json_file(folder, name, doc)
@@ -209,11 +253,22 @@ def test_builtin_scenes_load_identically_through_a_scene_file(name, tmp_path):
 
 def test_a_scene_file_loads_as_the_scene_built_in_code(folder):
     """Every key of a scene file against the same scene assembled from trimesh and Camera calls."""
-    doc = {"name": "mixed", "camera": {**LOOK, "fov_y": 35},
-           "objects": [{"mesh": "bench.obj", "albedo": [0.2, 0.5, 0.9], "translate": [1, 2, 0.25],
-                        "rotate_deg": [10, 20, 30], "scale": [1, 2, 0.5], "name": "b"},
-                       {"builtin": "ground", "size": 7.5, "albedo": 0.3},
-                       {"builtin": "teacup", "scale": 3}]}
+    doc = {
+        "name": "mixed",
+        "camera": {**LOOK, "fov_y": 35},
+        "objects": [
+            {
+                "mesh": "bench.obj",
+                "albedo": [0.2, 0.5, 0.9],
+                "translate": [1, 2, 0.25],
+                "rotate_deg": [10, 20, 30],
+                "scale": [1, 2, 0.5],
+                "name": "b",
+            },
+            {"builtin": "ground", "size": 7.5, "albedo": 0.3},
+            {"builtin": "teacup", "scale": 3},
+        ],
+    }
     loaded = load_scene(write_json_file(folder, "mixed.json", doc))
 
     def placed(mesh, scale, angles=(0, 0, 0), shift=(0, 0, 0)):
@@ -225,8 +280,10 @@ def test_a_scene_file_loads_as_the_scene_built_in_code(folder):
         return m
 
     bench = trimesh.load(folder / "bench.obj", force="mesh", process=True)
-    objects = [SceneObject("b", placed(bench, [1, 2, 0.5], [10, 20, 30], [1, 2, 0.25]), [0.2, 0.5, 0.9]),
-               SceneObject("ground", primitives.ground(7.5), 0.3)]
+    objects = [
+        SceneObject("b", placed(bench, [1, 2, 0.5], [10, 20, 30], [1, 2, 0.25]), [0.2, 0.5, 0.9]),
+        SceneObject("ground", primitives.ground(7.5), 0.3),
+    ]
     objects += [SceneObject(n, placed(m, 3), a) for n, m, a in BUILTIN_SCENES["teacup"].objects()]
     camera = Camera.look_at(LOOK["eye"], LOOK["target"], LOOK["up"], 35, 32, 24)
     assert [o.name for o in loaded.objects] == [o.name for o in objects]

@@ -73,7 +73,10 @@ def test_equirect_solid_angles_sum_to_4pi_and_directions_round_trip():
     w, h = 64, 32
     assert np.isclose(equirect_solid_angle(w, h).sum() * w, 4 * np.pi)
     dirs = equirect_directions(w, h)
-    assert np.allclose(dirs[0, 0], [np.sin(np.pi / 64) * np.cos(np.pi / 64), np.sin(np.pi / 64) * np.sin(np.pi / 64), np.cos(np.pi / 64)])
+    assert np.allclose(
+        dirs[0, 0],
+        [np.sin(np.pi / 64) * np.cos(np.pi / 64), np.sin(np.pi / 64) * np.sin(np.pi / 64), np.cos(np.pi / 64)],
+    )
     col, row = direction_to_equirect(dirs.reshape(-1, 3), w, h)
     rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     assert np.allclose(col, cc.ravel()) and np.allclose(row, rr.ravel())

@@ -142,7 +142,9 @@ def test_blocked_tracer_matches_plain_tracing_bit_for_bit(spp, block, exact_mask
 def test_occlusion_mask_of_free_occluded_and_skipped_rays(pole_transport):
     tracer = pole_transport._tracer
     up = np.array([[0.0, 0.0, 1.0]], np.float32)
-    origins = np.array([[3.0, 3.0, 0.01], [0.0, 0.0, -1.0], [3.0, 3.0, 0.01]], np.float32)  # free, under the plane, free
+    origins = np.array(
+        [[3.0, 3.0, 0.01], [0.0, 0.0, -1.0], [3.0, 3.0, 0.01]], np.float32
+    )  # free, under the plane, free
     tfar = np.array([1e37, 1e37, -1.0], np.float32)  # the last one skipped
     mask = tracer.occlusion_mask(origins, up, tfar)
     assert mask.dtype == np.int32 and mask.tolist() == [-1, 0, 0]

@@ -134,14 +134,16 @@ def read_manifest(path):
         except (OSError, UnicodeDecodeError, csv.Error) as exc:
             raise InputError(f"{path}: cannot read the manifest as CSV ({exc})") from None
         if "frame" not in fields:
-            raise InputError(f"{path}: the manifest's header must name a 'frame' column (and optionally 'camera', "
-                             f"'mask'); got {fields}")
+            raise InputError(
+                f"{path}: the manifest's header must name a 'frame' column (and optionally 'camera', "
+                f"'mask'); got {fields}"
+            )
         unknown = [k for k in fields if k not in _MANIFEST_KEYS]
     elif path.suffix.lower() == ".json":
         doc = read_json(path, "manifest")
         entries = doc.get("frames") if isinstance(doc, dict) else doc
         if not isinstance(entries, list):
-            raise InputError(f"{path}: the manifest must be a list of frames or {{\"frames\": [...]}}")
+            raise InputError(f'{path}: the manifest must be a list of frames or {{"frames": [...]}}')
         entries = [{"frame": e} if isinstance(e, str) else e for e in entries]
         unknown = sorted({k for e in entries if isinstance(e, dict) for k in e if k not in _MANIFEST_KEYS})
     else:
@@ -166,8 +168,7 @@ def _check_names(frames):
     seen = {}
     for f in frames:
         if f.name in seen and seen[f.name] != f.image:
-            raise InputError(f"frames {seen[f.name]} and {f.image} would both write lighting/{f.name}.json: "
-                             f"rename one")
+            raise InputError(f"frames {seen[f.name]} and {f.image} would both write lighting/{f.name}.json: rename one")
         seen[f.name] = f.image
 
 
@@ -176,8 +177,13 @@ def _check_names(frames):
 
 def _job_key(scene_hash, frame, spec):
     """The key a frame's lighting file must hold to be resumed (module docstring), hex."""
-    doc = {"version": __version__, "scene": scene_hash, "image": file_sha256(frame.image),
-           "mask": file_sha256(frame.mask) if frame.mask is not None else None, **spec}
+    doc = {
+        "version": __version__,
+        "scene": scene_hash,
+        "image": file_sha256(frame.image),
+        "mask": file_sha256(frame.mask) if frame.mask is not None else None,
+        **spec,
+    }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -186,12 +192,19 @@ def _summary_row(lighting):
     row = {}
     dominant = lighting.dominant_direction()
     if dominant is not None:
-        row.update(elevation_deg=dominant["elevation_deg"], azimuth_deg=dominant["azimuth_deg"],
-                   share=dominant["share"], irradiance=dominant["irradiance"])
+        row.update(
+            elevation_deg=dominant["elevation_deg"],
+            azimuth_deg=dominant["azimuth_deg"],
+            share=dominant["share"],
+            irradiance=dominant["irradiance"],
+        )
     strongest = lighting.strongest_source()
     if strongest is not None:
-        row.update(strongest_elevation_deg=strongest["elevation_deg"], strongest_azimuth_deg=strongest["azimuth_deg"],
-                   strongest_irradiance=float(np.mean(strongest["irradiance"])))
+        row.update(
+            strongest_elevation_deg=strongest["elevation_deg"],
+            strongest_azimuth_deg=strongest["azimuth_deg"],
+            strongest_irradiance=float(np.mean(strongest["irradiance"])),
+        )
     row["n_sources"] = lighting.n_sources
     return row
 
@@ -231,8 +244,14 @@ def fit_frame(transport, frame, spec, out_path, key):
             fitted = lighting.render(transport).reshape(transport.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape)
             rms = image_errors(prep.pixels, fitted)["rms255"]
         record = {"frame": frame.name, "image": str(frame.image), "key": key, "rms255": rms, "n_pixels": len(prep.rows)}
-        lighting = Lighting(lighting.sh, lighting.directions, lighting.irradiance, lighting.method,
-                            {**lighting.params, "batch": record}, lighting.timings)
+        lighting = Lighting(
+            lighting.sh,
+            lighting.directions,
+            lighting.irradiance,
+            lighting.method,
+            {**lighting.params, "batch": record},
+            lighting.timings,
+        )
         lighting.save(out_path)
         notes = sorted({f"{c.category.__name__}: {c.message}" for c in caught})
         row.update(status="ok", rms255=rms, n_pixels=len(prep.rows), error="; ".join(notes), **_summary_row(lighting))
@@ -255,8 +274,16 @@ def _resumed_row(frame, out_path, key):
     record = lighting.params.get("batch")
     if not isinstance(record, dict) or record.get("key") != key:
         return None
-    return {"frame": frame.name, "image": str(frame.image), "status": "resumed", "rms255": record.get("rms255"),
-            "n_pixels": record.get("n_pixels"), "seconds": 0.0, "error": "", **_summary_row(lighting)}
+    return {
+        "frame": frame.name,
+        "image": str(frame.image),
+        "status": "resumed",
+        "rms255": record.get("rms255"),
+        "n_pixels": record.get("n_pixels"),
+        "seconds": 0.0,
+        "error": "",
+        **_summary_row(lighting),
+    }
 
 
 # -- the cluster and the transports ------------------------------------------------------------------------------
@@ -279,9 +306,17 @@ def _client(scheduler, n_workers):
 
     n = int(n_workers) if n_workers else cpu_count()
     # Local only; the scheduler's HTTP server on a free port (its default, 8787, may be taken by another cluster).
-    with (LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                       dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster,
-          Client(cluster) as client):
+    with (
+        LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         yield client
 
 
@@ -301,14 +336,33 @@ def _transport(scene, spec, client, memory_limit, out_of_core, cache, log):
     _ = tr.projection  # TᵀT and the harmonic projection, computed here once and shipped with the transport
     tr.harmonic_images(2)
     cached = " (cached)" if tr.timings.get("cached") else ""
-    log(f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, {where}{cached}, "
-        f"{time.perf_counter() - t0:.1f} s")
+    log(
+        f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, {where}{cached}, "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     return tr
 
 
-def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=None, spp=None, cache=True,
-              scheduler=None, n_workers=None, memory_limit=None, out_of_core=False, linear=False, eight_bit=None,
-              force=False, progress=False, log=print):
+def run_batch(
+    scene,
+    frames,
+    out,
+    *,
+    method="sparse",
+    params=None,
+    n_directions=None,
+    spp=None,
+    cache=True,
+    scheduler=None,
+    n_workers=None,
+    memory_limit=None,
+    out_of_core=False,
+    linear=False,
+    eight_bit=None,
+    force=False,
+    progress=False,
+    log=print,
+):
     """Recover the lighting of every frame on a Dask cluster; write the lighting files, the table, the plot.
 
     Parameters
@@ -358,8 +412,14 @@ def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=
 
     # Absolute paths: the workers need not share this process's working directory (a remote cluster
     # must share the file system of the frames, masks, output folder and an out-of-core store).
-    frames = [Frame(f.image.absolute(), None if f.camera is None else f.camera.absolute(),
-                    None if f.mask is None else f.mask.absolute()) for f in frames]
+    frames = [
+        Frame(
+            f.image.absolute(),
+            None if f.camera is None else f.camera.absolute(),
+            None if f.mask is None else f.mask.absolute(),
+        )
+        for f in frames
+    ]
     if not frames:
         raise InputError("no frames to fit")
     _check_names(frames)
@@ -368,8 +428,14 @@ def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=
         get_method(method, **params).validate_params()
     except TypeError as exc:
         raise InputError(f"--param: {exc}") from None
-    spec = {"method": method, "params": params, "linear": bool(linear), "eight_bit": eight_bit,
-            "n_directions": int(n_directions or DEFAULT_DIRECTIONS), "spp": int(spp or DEFAULT_SPP)}
+    spec = {
+        "method": method,
+        "params": params,
+        "linear": bool(linear),
+        "eight_bit": eight_bit,
+        "n_directions": int(n_directions or DEFAULT_DIRECTIONS),
+        "spp": int(spp or DEFAULT_SPP),
+    }
     fit_spec = {k: spec[k] for k in ("method", "params", "linear", "eight_bit")}
     out = Path(out).absolute()
     (out / "lighting").mkdir(parents=True, exist_ok=True)
@@ -385,8 +451,13 @@ def run_batch(scene, frames, out, *, method="sparse", params=None, n_directions=
                 raise InputError(f"{frame.mask}: mask file not found")
             key = _job_key(cam_scene.content_hash, frame, spec)
         except (InputError, OSError) as exc:
-            rows[frame.name] = {"frame": frame.name, "image": str(frame.image), "status": "failed",
-                                "error": f"{type(exc).__name__}: {exc}", "seconds": 0.0}
+            rows[frame.name] = {
+                "frame": frame.name,
+                "image": str(frame.image),
+                "status": "failed",
+                "error": f"{type(exc).__name__}: {exc}",
+                "seconds": 0.0,
+            }
             continue
         resumed = None if force else _resumed_row(frame, out_path, key)
         if resumed is not None:
@@ -435,8 +506,13 @@ def _fit_all(client, pending, shipped, fit_spec, progress):
             try:
                 rows[frame.name] = fut.result()
             except Exception as exc:  # noqa: BLE001 - the worker died or the task could not run
-                rows[frame.name] = {"frame": frame.name, "image": str(frame.image), "status": "failed",
-                                    "error": f"{type(exc).__name__}: {exc}", "seconds": 0.0}
+                rows[frame.name] = {
+                    "frame": frame.name,
+                    "image": str(frame.image),
+                    "status": "failed",
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "seconds": 0.0,
+                }
             fut.release()
             bar.update(1)
     return rows
@@ -472,18 +548,35 @@ def _write_outputs(out, rows, spec, cluster_info, wall, n_fitted):
     atomic_write(parquet_path, lambda tmp: pq.write_table(table, tmp))
 
     def track(prefix):
-        return np.array([[np.nan if r[f"{prefix}elevation_deg"] is None else r[f"{prefix}elevation_deg"],
-                          np.nan if r[f"{prefix}azimuth_deg"] is None else r[f"{prefix}azimuth_deg"]] for r in rows])
+        return np.array(
+            [
+                [
+                    np.nan if r[f"{prefix}elevation_deg"] is None else r[f"{prefix}elevation_deg"],
+                    np.nan if r[f"{prefix}azimuth_deg"] is None else r[f"{prefix}azimuth_deg"],
+                ]
+                for r in rows
+            ]
+        )
 
     failed = [i for i, r in enumerate(rows) if r["status"] == "failed"]
-    plot_path = save_direction_track(out / "dominant_direction.png", [r["frame"] for r in rows],
-                                     {"dominant direction": track(""), "strongest source": track("strongest_")},
-                                     failed=failed, title=f"{len(rows)} frames, method {spec['method']}")
+    plot_path = save_direction_track(
+        out / "dominant_direction.png",
+        [r["frame"] for r in rows],
+        {"dominant direction": track(""), "strongest source": track("strongest_")},
+        failed=failed,
+        title=f"{len(rows)} frames, method {spec['method']}",
+    )
     counts = {s: sum(r["status"] == s for r in rows) for s in ("ok", "resumed", "failed")}
     fit_seconds = [r["seconds"] for r in rows if r["status"] == "ok"]
     summary = {
-        "frames": len(rows), **counts, "method": spec["method"], "params": spec["params"],
-        "n_directions": spec["n_directions"], "spp": spec["spp"], "cluster": cluster_info, "wall_s": wall,
+        "frames": len(rows),
+        **counts,
+        "method": spec["method"],
+        "params": spec["params"],
+        "n_directions": spec["n_directions"],
+        "spp": spec["spp"],
+        "cluster": cluster_info,
+        "wall_s": wall,
         # frames fitted per second of the fitting phase (after the cluster and the transports were ready)
         "frames_per_second": n_fitted / cluster_info["fit_wall_s"] if n_fitted else None,
         "median_task_s": float(np.median(fit_seconds)) if fit_seconds else None,

@@ -79,12 +79,15 @@ def _check_depth(depth, where):
     """(H, W) float64 depth with missing values as NaN; negative values refused."""
     z = np.array(depth, dtype=np.float64)
     if z.ndim != 2 or min(z.shape) < 2 or max(z.shape) > MAX_IMAGE_SIDE:
-        raise InputError(f"{where}: expected a depth map of shape (H, W), 2 <= H, W <= {MAX_IMAGE_SIDE}; "
-                         f"got shape {z.shape}")
+        raise InputError(
+            f"{where}: expected a depth map of shape (H, W), 2 <= H, W <= {MAX_IMAGE_SIDE}; got shape {z.shape}"
+        )
     negative = z < 0  # −inf included
     if np.any(negative):
-        raise InputError(f"{where}: depth must be >= 0 (0, NaN and inf mark missing depth); "
-                         f"{int(negative.sum())} values are negative, the smallest {z[negative].min():.6g}")
+        raise InputError(
+            f"{where}: depth must be >= 0 (0, NaN and inf mark missing depth); "
+            f"{int(negative.sum())} values are negative, the smallest {z[negative].min():.6g}"
+        )
     z[~np.isfinite(z) | (z == 0)] = np.nan
     return z
 
@@ -118,8 +121,9 @@ def _extend_to_edges(z, max_depth_jump):
     return zv
 
 
-def depth_mesh(depth, K, *, scale=1.0, up=CAMERA_UP, max_depth_jump=DEFAULT_MAX_DEPTH_JUMP, camera_height=None,
-               where="depth map"):
+def depth_mesh(
+    depth, K, *, scale=1.0, up=CAMERA_UP, max_depth_jump=DEFAULT_MAX_DEPTH_JUMP, camera_height=None, where="depth map"
+):
     """The height-field mesh of a depth map in its world frame, and the camera that took it.
 
     Parameters
@@ -177,8 +181,10 @@ def depth_mesh(depth, K, *, scale=1.0, up=CAMERA_UP, max_depth_jump=DEFAULT_MAX_
     faces = faces[keep]
     if len(faces) == 0:
         valid = int(np.isfinite(z).sum())
-        raise InputError(f"{where}: no triangle left: {valid} of {z.size} pixels have depth, and no three "
-                         f"neighbouring ones within a relative depth spread of {max_depth_jump:g} (max_depth_jump)")
+        raise InputError(
+            f"{where}: no triangle left: {valid} of {z.size} pixels have depth, and no three "
+            f"neighbouring ones within a relative depth spread of {max_depth_jump:g} (max_depth_jump)"
+        )
     used = np.unique(faces)
     cam_points = cam_points[used]
     faces = np.searchsorted(used, faces)

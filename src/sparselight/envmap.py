@@ -12,7 +12,14 @@ from .errors import InputError
 from .io import read_image
 from .sphere import equirect_directions, equirect_solid_angle, nearest_direction
 
-__all__ = ["read_envmap", "rotate_envmap", "downsample_envmap", "envmap_to_weights", "bundled_probe", "bundled_probe_names"]
+__all__ = [
+    "read_envmap",
+    "rotate_envmap",
+    "downsample_envmap",
+    "envmap_to_weights",
+    "bundled_probe",
+    "bundled_probe_names",
+]
 
 _DATA = Path(__file__).parent / "data"
 

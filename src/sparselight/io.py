@@ -19,7 +19,22 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["atomic_write", "file_sha256", "read_json", "write_json", "read_image", "read_image_codes", "read_depth", "PHOTO_EXTENSIONS", "write_image", "read_exr", "write_exr", "read_hdr", "srgb_to_linear", "linear_to_srgb"]
+__all__ = [
+    "atomic_write",
+    "file_sha256",
+    "read_json",
+    "write_json",
+    "read_image",
+    "read_image_codes",
+    "read_depth",
+    "PHOTO_EXTENSIONS",
+    "write_image",
+    "read_exr",
+    "write_exr",
+    "read_hdr",
+    "srgb_to_linear",
+    "linear_to_srgb",
+]
 
 # OpenEXR DWA compression leaves tiny negative values in dark texels of some probes
 # (shared/probes/README.md: interior.exr). Values above −1e-3 × the image maximum are taken as
@@ -75,7 +90,9 @@ def read_json(path, what):
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: {what} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+        raise InputError(
+            f"{path}: {what} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        ) from None
 
 
 def write_json(path, data):
@@ -179,7 +196,12 @@ def read_hdr(path):
     i = 0
     try:
         for row in range(height):
-            if 8 <= width < 32768 and buf[i] == 2 and buf[i + 1] == 2 and (int(buf[i + 2]) << 8 | int(buf[i + 3])) == width:
+            if (
+                8 <= width < 32768
+                and buf[i] == 2
+                and buf[i + 1] == 2
+                and (int(buf[i + 2]) << 8 | int(buf[i + 3])) == width
+            ):
                 i += 4
                 for c in range(4):  # each channel run-length encoded separately
                     x = 0
@@ -248,7 +270,8 @@ def _check_orientation(path, orientation):
         raise InputError(
             f"{path}: its orientation tag ({orientation}) asks to show the pixels {_ORIENTATIONS[orientation]}, "
             "and the scene's camera fits one pixel grid only: save the pixels in the orientation the camera "
-            "was calibrated in, with orientation 1 (exiftool -n -Orientation=1 keeps the stored pixels)")
+            "was calibrated in, with orientation 1 (exiftool -n -Orientation=1 keeps the stored pixels)"
+        )
 
 
 def _exif_orientation(exif):
@@ -365,8 +388,10 @@ def _read_tiff(path):
     if values.dtype.kind == "f" and photometric != P.MINISWHITE:
         return values, None
     if values.dtype.kind not in "ub":
-        raise InputError(f"{path}: {values.dtype} samples in a {kind} TIFF are not supported "
-                         "(use unsigned 8- or 16-bit integers or floats)")
+        raise InputError(
+            f"{path}: {values.dtype} samples in a {kind} TIFF are not supported "
+            "(use unsigned 8- or 16-bit integers or floats)"
+        )
     if photometric == P.PALETTE:
         # Colormap entries are 16-bit (TIFF 6.0, Sec. 5). Pillow writes 8-bit colours as c·256, and some
         # old writers c itself (libtiff's tools take a map of entries < 256 as 8-bit): both are read as
@@ -514,8 +539,7 @@ def read_image(path, *, srgb=True):
             raise InputError(f"{path}: an image must have 2 or 3 dimensions; got shape {img.shape}")
         return _validate(np.asarray(img, dtype=np.float32), path)
     if ext not in _PHOTO_READERS:
-        raise InputError(f"{path}: unsupported image type {ext or '(none)'} "
-                         "(use .exr, .hdr, .png, .jpg, .tif or .npy)")
+        raise InputError(f"{path}: unsupported image type {ext or '(none)'} (use .exr, .hdr, .png, .jpg, .tif or .npy)")
     values, full = read_image_codes(path)
     if full is None:
         return _validate(np.asarray(values, dtype=np.float32), path)
@@ -542,6 +566,7 @@ def write_image(path, image, *, bits=8, srgb=True):
     if ext == ".exr":
         return write_exr(path, image)
     if ext == ".npy":
+
         def write(tmp):
             with open(tmp, "wb") as f:
                 np.save(f, np.asarray(image, dtype=np.float32))

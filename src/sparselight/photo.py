@@ -65,7 +65,9 @@ def _load_albedo_image(albedo_image, shape):
     if a.ndim == 2:
         a = a[..., None]
     if a.ndim != 3 or a.shape[:2] != shape or a.shape[2] not in (1, 3):
-        raise InputError(f"{name} must have shape {shape} or {shape + (3,)} to match the photo; got {np.shape(albedo_image)}")
+        raise InputError(
+            f"{name} must have shape {shape} or {shape + (3,)} to match the photo; got {np.shape(albedo_image)}"
+        )
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name} has NaN or infinite values")
     if np.any(a < 0):

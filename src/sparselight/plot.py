@@ -15,8 +15,18 @@ from .errors import InputError
 from .io import atomic_write, linear_to_srgb
 from .lighting import Lighting
 
-__all__ = ["pyplot", "save_figure", "tonemap", "save_panels", "save_hemisphere_lights", "save_stems", "save_coefficients",
-           "save_direction_track", "save_observability", "plot_observability"]
+__all__ = [
+    "pyplot",
+    "save_figure",
+    "tonemap",
+    "save_panels",
+    "save_hemisphere_lights",
+    "save_stems",
+    "save_coefficients",
+    "save_direction_track",
+    "save_observability",
+    "plot_observability",
+]
 
 
 def pyplot():
@@ -79,7 +89,15 @@ def save_panels(path, truth, estimates, *, title="", mask=None, scale_note="RMS 
         errs = [np.where(mask, e, np.nan) for e in errs]
     vmax = max([np.nanpercentile(e, 99) for e in errs] + [1e-6])
     axes[1, 0].axis("off")
-    axes[1, 0].text(0.5, 0.5, f"|error| ×255/max(truth)\ncolour scale 0–{vmax:.0f}", ha="center", va="center", fontsize=8, transform=axes[1, 0].transAxes)
+    axes[1, 0].text(
+        0.5,
+        0.5,
+        f"|error| ×255/max(truth)\ncolour scale 0–{vmax:.0f}",
+        ha="center",
+        va="center",
+        fontsize=8,
+        transform=axes[1, 0].transAxes,
+    )
     for i, ((label, img, rms), err) in enumerate(zip(estimates, errs), start=1):
         _show(axes[0, i], img, white, f"{label}\nRMS {rms:.2f}")
         im = axes[1, i].imshow(err, cmap="magma", vmin=0, vmax=vmax, interpolation="nearest")
@@ -175,8 +193,9 @@ def save_direction_track(path, labels, tracks, *, errors=None, failed=(), title=
     plt = pyplot()
     n = len(labels)
     rows = 3 if errors else 2
-    fig, axes = plt.subplots(rows, 1, figsize=(max(6.0, min(14.0, 0.25 * n + 4.0)), 2.2 * rows), sharex=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        rows, 1, figsize=(max(6.0, min(14.0, 0.25 * n + 4.0)), 2.2 * rows), sharex=True, squeeze=False
+    )
     x = np.arange(n)
     markers = "os^dv"
     for i, (label, values) in enumerate(tracks.items()):
@@ -190,7 +209,9 @@ def save_direction_track(path, labels, tracks, *, errors=None, failed=(), title=
     axes[1, 0].set_yticks([0, 90, 180, 270, 360])
     if errors:
         for label, values in errors.items():
-            axes[2, 0].plot(x, np.asarray(values, dtype=np.float64), marker="o", markersize=4, linewidth=0.8, label=label)
+            axes[2, 0].plot(
+                x, np.asarray(values, dtype=np.float64), marker="o", markersize=4, linewidth=0.8, label=label
+            )
         axes[2, 0].set_ylabel("angle (°)", fontsize=8)
         axes[2, 0].set_ylim(bottom=0)
         axes[2, 0].legend(fontsize=7)
@@ -274,7 +295,9 @@ def plot_observability(transport, method_or_lighting=None, ax=None, *, projectio
         obs = transport.projection.observability
         lighting = method_or_lighting
         if lighting is not None and not isinstance(lighting, Lighting):
-            raise InputError(f"method_or_lighting must be a fitted SparseMethod, a Lighting or None; got {type(lighting).__name__}")
+            raise InputError(
+                f"method_or_lighting must be a fitted SparseMethod, a Lighting or None; got {type(lighting).__name__}"
+            )
     if ax is None:
         _, ax = plt.subplots(figsize=(5.5, 5) if projection == "equal-area" else (8, 3.6))
 
@@ -296,10 +319,14 @@ def plot_observability(transport, method_or_lighting=None, ax=None, *, projectio
     else:
         # Pad the zenith and horizon rows (nearest grid value) and wrap the azimuth seam.
         az = np.radians(np.arange(0.0, 361.0, 5.0))
-        pad = np.concatenate([np.column_stack([np.cos(az), np.sin(az), np.zeros_like(az)]),
-                              np.column_stack([1e-9 * np.cos(az), 1e-9 * np.sin(az), np.ones_like(az)])])
+        pad = np.concatenate(
+            [
+                np.column_stack([np.cos(az), np.sin(az), np.zeros_like(az)]),
+                np.column_stack([1e-9 * np.cos(az), 1e-9 * np.sin(az), np.ones_like(az)]),
+            ]
+        )
         x, y = xy(np.vstack([omega, pad]))
-        y[len(omega) + len(az):] = 90.0
+        y[len(omega) + len(az) :] = 90.0
         v = np.concatenate([obs, obs[np.argmax(pad @ omega.T, axis=1)]])
         x = np.concatenate([x, x - 360.0, x + 360.0])
         y = np.concatenate([y, y, y])

@@ -132,13 +132,17 @@ def _choose_variant(available, forced, probe):
     if forced:
         if forced not in available or not forced.endswith("_rgb"):
             rgb = ", ".join(sorted(v for v in available if v.endswith("_rgb")))
-            raise InputError(f"${VARIANT_ENV}={forced!r} is not an RGB variant of this Mitsuba build; choose one of {rgb}")
+            raise InputError(
+                f"${VARIANT_ENV}={forced!r} is not an RGB variant of this Mitsuba build; choose one of {rgb}"
+            )
         return forced
     for variant in _PREFERRED_VARIANTS:
         if variant in available and probe(variant):
             return variant
     if _FALLBACK_VARIANT not in available:
-        raise ImportError(f"this Mitsuba build has none of the variants {', '.join(_PREFERRED_VARIANTS + (_FALLBACK_VARIANT,))}")
+        raise ImportError(
+            f"this Mitsuba build has none of the variants {', '.join(_PREFERRED_VARIANTS + (_FALLBACK_VARIANT,))}"
+        )
     warnings.warn(
         "Mitsuba's LLVM variants do not work here (missing or incompatible libLLVM); falling back to the much slower scalar_rgb",
         RuntimeWarning,
@@ -472,7 +476,17 @@ def _check_spp(spp, sampler):
         raise InputError(f"sampler must be one of ldsampler, independent, stratified, multijitter; got {sampler!r}")
 
 
-def mitsuba_scene_dict(scene, *, envmap=None, envmap_bitmap=None, sources=None, bounces=1, spp=1024, sampler="ldsampler", envmap_supersample=2):
+def mitsuba_scene_dict(
+    scene,
+    *,
+    envmap=None,
+    envmap_bitmap=None,
+    sources=None,
+    bounces=1,
+    spp=1024,
+    sampler="ldsampler",
+    envmap_supersample=2,
+):
     """A Mitsuba scene dict (for ``mi.load_dict``) of our scene under an envmap and/or directional sources.
 
     Parameters
@@ -542,7 +556,9 @@ def mitsuba_scene_dict(scene, *, envmap=None, envmap_bitmap=None, sources=None, 
     bitmap = None
     if envmap is not None:
         if np.any(np.asarray(envmap) < 0):
-            raise InputError("envmap has negative radiance; Mitsuba's envmap needs radiance >= 0 (split it, as render_mitsuba_lighting does)")
+            raise InputError(
+                "envmap has negative radiance; Mitsuba's envmap needs radiance >= 0 (split it, as render_mitsuba_lighting does)"
+            )
         bitmap = envmap_to_mitsuba(envmap, envmap_supersample)
     elif envmap_bitmap is not None:
         bitmap = _check_bitmap(envmap_bitmap)
@@ -590,7 +606,18 @@ def _render_dict(doc, spp, seed):
     return (total / spp).astype(np.float32)
 
 
-def render_mitsuba(scene, *, envmap=None, envmap_bitmap=None, sources=None, spp=1024, bounces=1, seed=0, sampler="ldsampler", envmap_supersample=2):
+def render_mitsuba(
+    scene,
+    *,
+    envmap=None,
+    envmap_bitmap=None,
+    sources=None,
+    spp=1024,
+    bounces=1,
+    seed=0,
+    sampler="ldsampler",
+    envmap_supersample=2,
+):
     """Render our scene with Mitsuba 3 under an envmap and/or directional sources.
 
     Parameters
@@ -609,13 +636,21 @@ def render_mitsuba(scene, *, envmap=None, envmap_bitmap=None, sources=None, spp=
         Linear RGB radiance; pixels that see no geometry are 0.
     """
     doc = mitsuba_scene_dict(
-        scene, envmap=envmap, envmap_bitmap=envmap_bitmap, sources=sources, bounces=bounces, spp=spp, sampler=sampler,
+        scene,
+        envmap=envmap,
+        envmap_bitmap=envmap_bitmap,
+        sources=sources,
+        bounces=bounces,
+        spp=spp,
+        sampler=sampler,
         envmap_supersample=envmap_supersample,
     )
     return _render_dict(doc, spp, seed)[..., :3]
 
 
-def render_mitsuba_lighting(scene, lighting, *, envmap_width=256, spp=1024, bounces=1, seed=0, sampler="ldsampler", envmap_supersample=2):
+def render_mitsuba_lighting(
+    scene, lighting, *, envmap_width=256, spp=1024, bounces=1, seed=0, sampler="ldsampler", envmap_supersample=2
+):
     """Render one of our `Lighting` objects with Mitsuba: its SH part as an envmap, its sources as directional lights.
 
     The SH radiance is tabulated by ``Lighting.to_envmap(envmap_width)`` (sources excluded) and may

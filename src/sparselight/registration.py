@@ -226,8 +226,17 @@ def _solve(params0, X, x, K0, refine):
     def jac(p):
         return _jacobian(p, X, K0, refine)
 
-    return least_squares(fun, params0, jac=jac, method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,
-                         max_nfev=100 * len(params0))
+    return least_squares(
+        fun,
+        params0,
+        jac=jac,
+        method="trf",
+        x_scale="jac",
+        xtol=1e-10,
+        ftol=1e-10,
+        gtol=1e-10,
+        max_nfev=100 * len(params0),
+    )
 
 
 def _lm(p, X, x, K0, refine, n_iter=30):
@@ -278,7 +287,7 @@ def _pmul(p, q):
     """Products of polynomials, coefficients ascending: (k, a) × (k, b) → (k, a + b − 1)."""
     out = np.zeros((p.shape[0], p.shape[1] + q.shape[1] - 1))
     for i in range(p.shape[1]):
-        out[:, i:i + q.shape[1]] += p[:, i:i + 1] * q
+        out[:, i : i + q.shape[1]] += p[:, i : i + 1] * q
     return out
 
 
@@ -454,7 +463,13 @@ def _check_inputs(points3d, pixels, K, width, height, refine, where):
         what = "the pose and intrinsics (9 parameters)" if refine else "a camera pose (6 parameters)"
         raise InputError(f"{where}registration needs at least {need} point pairs to determine {what}; got {len(X)}")
     K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+    if (
+        K.shape != (3, 3)
+        or not np.all(np.isfinite(K))
+        or K[0, 0] <= 0
+        or K[1, 1] <= 0
+        or not np.allclose(K[2], [0, 0, 1])
+    ):
         raise InputError(
             f"K must be a finite 3×3 intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}"
         )
@@ -577,8 +592,20 @@ def _list(indices, at_most=8):
 # -- the solver --------------------------------------------------------------------------------------
 
 
-def register_camera(points3d, pixels, K, width, height, *, refine_intrinsics=False, initial=None, robust=True,
-                    click_sigma_px=CLICK_SIGMA_PX, seed=0, source=None):
+def register_camera(
+    points3d,
+    pixels,
+    K,
+    width,
+    height,
+    *,
+    refine_intrinsics=False,
+    initial=None,
+    robust=True,
+    click_sigma_px=CLICK_SIGMA_PX,
+    seed=0,
+    source=None,
+):
     """Register a pinhole camera to a photo from 2-D ↔ 3-D feature points (paper Sec. 6.3.2).
 
     Parameters
@@ -638,8 +665,11 @@ def register_camera(points3d, pixels, K, width, height, *, refine_intrinsics=Fal
     kept only when every point fits.
     """
     where = f"{source}: " if source is not None else ""
-    if isinstance(click_sigma_px, bool) or not isinstance(click_sigma_px, (int, float, np.integer, np.floating)) \
-            or not 0 < click_sigma_px < np.inf:
+    if (
+        isinstance(click_sigma_px, bool)
+        or not isinstance(click_sigma_px, (int, float, np.integer, np.floating))
+        or not 0 < click_sigma_px < np.inf
+    ):
         raise InputError(f"click_sigma_px (--click-sigma) must be a positive number of pixels; got {click_sigma_px!r}")
     sigma = float(click_sigma_px)
     X, x, K = _check_inputs(points3d, pixels, K, width, height, refine_intrinsics, where)
@@ -715,8 +745,9 @@ def register_camera(points3d, pixels, K, width, height, *, refine_intrinsics=Fal
     camera = Camera(K=K_fit, R=_nearest_rotation(R), t=t, width=int(width), height=int(height))
     err.setflags(write=False)
     mask.setflags(write=False)
-    return Registration(camera=camera, reprojection_rms_px=rms, residuals_px=err, inliers=mask,
-                        inlier_threshold_px=float(thr))
+    return Registration(
+        camera=camera, reprojection_rms_px=rms, residuals_px=err, inliers=mask, inlier_threshold_px=float(thr)
+    )
 
 
 def _nearest_rotation(M):

@@ -21,10 +21,13 @@ def write_html(path, title, sections):
 
     Text is escaped; Markdown tables (lines starting with '|') become HTML tables.
     """
-    parts = [f"<!doctype html><meta charset='utf-8'><title>{html.escape(title)}</title>",
-             "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;line-height:1.4}"
-             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 8px;text-align:right}"
-             "img{max-width:100%}</style>", f"<h1>{html.escape(title)}</h1>"]
+    parts = [
+        f"<!doctype html><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 8px;text-align:right}"
+        "img{max-width:100%}</style>",
+        f"<h1>{html.escape(title)}</h1>",
+    ]
     for heading, text, images in sections:
         parts.append(f"<h2>{html.escape(heading)}</h2>")
         table = []
@@ -35,8 +38,13 @@ def write_html(path, title, sections):
             if table:
                 rows = [r.strip("|").split("|") for r in table if not set(r) <= set("|-: ")]
                 head, body = rows[0], rows[1:]
-                parts.append("<table><tr>" + "".join(f"<th>{html.escape(c.strip())}</th>" for c in head) + "</tr>"
-                             + "".join("<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>" for c in r) + "</tr>" for r in body) + "</table>")
+                parts.append(
+                    "<table><tr>"
+                    + "".join(f"<th>{html.escape(c.strip())}</th>" for c in head)
+                    + "</tr>"
+                    + "".join("<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>" for c in r) + "</tr>" for r in body)
+                    + "</table>"
+                )
                 table = []
             if line.strip():
                 parts.append(f"<p>{html.escape(line)}</p>")

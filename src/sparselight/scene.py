@@ -87,7 +87,9 @@ class Scene:
         for obj in objects:
             _check_mesh(obj.mesh, f"scene {name!r}, object {obj.name!r}")
         # A number or 3 numbers in [0, 1], as in a scene file; stored as (3,) float64.
-        objects = tuple(SceneObject(o.name, o.mesh, _albedo(o.albedo, f"scene {name!r}, object {o.name!r}")) for o in objects)
+        objects = tuple(
+            SceneObject(o.name, o.mesh, _albedo(o.albedo, f"scene {name!r}, object {o.name!r}")) for o in objects
+        )
         self.objects = objects
         self.camera = camera
         self.name = name
@@ -228,8 +230,15 @@ def _depth_object(entry, where, base):
         values = read_depth(path)
     except InputError as exc:
         raise InputError(f"{where}.depth: {exc}") from None
-    mesh, camera = depth_mesh(values, entry.K, scale=entry.scale, up=entry.up, max_depth_jump=entry.max_depth_jump,
-                              camera_height=entry.camera_height, where=f"{where}.depth: {path}")
+    mesh, camera = depth_mesh(
+        values,
+        entry.K,
+        scale=entry.scale,
+        up=entry.up,
+        max_depth_jump=entry.max_depth_jump,
+        camera_height=entry.camera_height,
+        where=f"{where}.depth: {path}",
+    )
     albedo = _albedo(_DEFAULT_ALBEDO if entry.albedo is None else entry.albedo, where)
     return SceneObject(Path(entry.depth).stem if entry.name is None else entry.name, mesh, albedo), camera
 

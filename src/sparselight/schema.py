@@ -144,11 +144,13 @@ _TAGS = {"<number>", "<list>", "<K, R, t>", "<look-at>", "<depth>", "<mesh or bu
 
 _Albedo01 = _number("reflectance in [0, 1]", ge=0, le=1)
 _Albedo = _tagged(
-    (_Albedo01, "<number>"), (_vector(_Albedo01, 3, "RGB reflectance"), "<list>"),
+    (_Albedo01, "<number>"),
+    (_vector(_Albedo01, 3, "RGB reflectance"), "<list>"),
     error="expected a number or 3 numbers in [0, 1]",
 )
 _Scale = _tagged(
-    (_Length, "<number>"), (_vector(_Length, 3, "per-axis factors"), "<list>"),
+    (_Length, "<number>"),
+    (_vector(_Length, 3, "per-axis factors"), "<list>"),
     error=f"expected a number or 3 numbers in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]",
 )
 
@@ -204,8 +206,11 @@ class LookAtCamera(_Strict):
         return self
 
 
-_Intrinsics = _vector(_vector(_number("pixels", ge=-K_MAX, le=K_MAX), 3, "row"), 3,
-                      "intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels, fx > 0, fy > 0")
+_Intrinsics = _vector(
+    _vector(_number("pixels", ge=-K_MAX, le=K_MAX), 3, "row"),
+    3,
+    "intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels, fx > 0, fy > 0",
+)
 
 
 class MatrixCamera(_Strict):
@@ -227,7 +232,8 @@ class MatrixCamera(_Strict):
 
 
 CameraSpec = _tagged(
-    (LookAtCamera, "<look-at>"), (MatrixCamera, "<K, R, t>"),
+    (LookAtCamera, "<look-at>"),
+    (MatrixCamera, "<K, R, t>"),
     error="expected an object: {eye, target, up, fov_y, width, height} or {K, R, t, width, height}",
 )
 
@@ -260,8 +266,13 @@ def _builtin_enum(schema):
 
 
 _MeshPath = Annotated[str, Field(min_length=1, description="mesh file (OBJ, PLY, STL, ...), relative to this file")]
-_Builtin = Annotated[str, Field(description="a builtin object or a whole builtin scene (a name that is both means "
-                                            "the object)", json_schema_extra=_builtin_enum)]
+_Builtin = Annotated[
+    str,
+    Field(
+        description="a builtin object or a whole builtin scene (a name that is both means the object)",
+        json_schema_extra=_builtin_enum,
+    ),
+]
 
 
 class SceneObjectEntry(_Strict):
@@ -311,20 +322,41 @@ class DepthObjectEntry(_Strict):
     takes its camera from its first depth object: K, that frame and the depth map's size.
     """
 
-    depth: Annotated[str, Field(min_length=1, description="depth map (.npy, .png, .tif, .exr; one channel), relative "
-                                                          "to this file: per pixel the depth along the optical axis; "
-                                                          "0, NaN and inf mark pixels without depth")]
+    depth: Annotated[
+        str,
+        Field(
+            min_length=1,
+            description="depth map (.npy, .png, .tif, .exr; one channel), relative "
+            "to this file: per pixel the depth along the optical axis; "
+            "0, NaN and inf mark pixels without depth",
+        ),
+    ]
     K: _Intrinsics
-    scale: _number(f"scene units (metres) per stored depth value, e.g. 0.001 for a 16-bit PNG in millimetres, "
-                   f"in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]", ge=LENGTH_MIN, le=LENGTH_MAX)
+    scale: _number(
+        f"scene units (metres) per stored depth value, e.g. 0.001 for a 16-bit PNG in millimetres, "
+        f"in [{LENGTH_MIN:g}, {LENGTH_MAX:g}]",
+        ge=LENGTH_MIN,
+        le=LENGTH_MAX,
+    )
     albedo: _Albedo = None
     name: str = None
-    up: _vector(_CameraVector, 3, "world up in camera coordinates, not along the optical axis; default the "
-                                  "camera's -y (up in the image)") = [0.0, -1.0, 0.0]
-    max_depth_jump: _number("largest relative depth spread (z_max - z_min) / z_min of a kept triangle; wider "
-                            "triangles bridge a depth discontinuity and are dropped", gt=0, le=LENGTH_MAX) = 0.05
-    camera_height: _number("height of the camera centre above z = 0, scene units; default: the height that puts "
-                           "the lowest point of the depth map on z = 0", ge=-COORD_MAX, le=COORD_MAX) = None
+    up: _vector(
+        _CameraVector,
+        3,
+        "world up in camera coordinates, not along the optical axis; default the camera's -y (up in the image)",
+    ) = [0.0, -1.0, 0.0]
+    max_depth_jump: _number(
+        "largest relative depth spread (z_max - z_min) / z_min of a kept triangle; wider "
+        "triangles bridge a depth discontinuity and are dropped",
+        gt=0,
+        le=LENGTH_MAX,
+    ) = 0.05
+    camera_height: _number(
+        "height of the camera centre above z = 0, scene units; default: the height that puts "
+        "the lowest point of the depth map on z = 0",
+        ge=-COORD_MAX,
+        le=COORD_MAX,
+    ) = None
 
     @model_validator(mode="after")
     def _checks(self):
@@ -344,16 +376,18 @@ def _entry_kind(value):
 
 _Entry = Annotated[
     Annotated[SceneObjectEntry, Tag("<mesh or builtin>")] | Annotated[DepthObjectEntry, Tag("<depth>")],
-    Discriminator(_entry_kind, custom_error_type="wrong_type",
-                  custom_error_message="expected an object: {mesh or builtin, ...} or {depth, K, scale, ...}"),
+    Discriminator(
+        _entry_kind,
+        custom_error_type="wrong_type",
+        custom_error_message="expected an object: {mesh or builtin, ...} or {depth, K, scale, ...}",
+    ),
 ]
 _Objects = Annotated[list[_Entry], Field(min_length=1)]
 
 
 def _camera_or_depth(schema):
     """JSON Schema of SceneFile: ``camera`` is required unless an object is a depth map."""
-    schema["anyOf"] = [{"required": ["camera"]},
-                       {"properties": {"objects": {"contains": {"required": ["depth"]}}}}]
+    schema["anyOf"] = [{"required": ["camera"]}, {"properties": {"objects": {"contains": {"required": ["depth"]}}}}]
 
 
 class SceneFile(_Strict):
@@ -396,8 +430,10 @@ class Source(_Strict):
     """A directional source: unit direction toward the light, irradiance per channel."""
 
     direction: _vector(_Unit, 3, f"unit vector toward the light (|ω| = 1 within {UNIT_TOL:g})")
-    irradiance: Annotated[list[_number("irradiance (radiance × sr)", ge=0, le=RADIANCE_MAX)],
-                          Field(min_length=1, max_length=3, description="one value per channel, ≥ 0")]
+    irradiance: Annotated[
+        list[_number("irradiance (radiance × sr)", ge=0, le=RADIANCE_MAX)],
+        Field(min_length=1, max_length=3, description="one value per channel, ≥ 0"),
+    ]
 
     @field_validator("direction")
     @classmethod
@@ -415,8 +451,9 @@ def _channels_schema(schema):
 class LightingFile(_Strict):
     """A lighting file (format sparselight.lighting/1, DESIGN.md §5), as written by ``recover``."""
 
-    format: Annotated[str, Field(description=f"must be {LIGHTING_FORMAT!r}",
-                                 json_schema_extra={"const": LIGHTING_FORMAT})]
+    format: Annotated[
+        str, Field(description=f"must be {LIGHTING_FORMAT!r}", json_schema_extra={"const": LIGHTING_FORMAT})
+    ]
     method: str = "given"
     channels: Annotated[int, Field(description="1 (gray) or 3 (RGB)", json_schema_extra=_channels_schema)]
     sh: SHPart
@@ -445,12 +482,20 @@ class LightingFile(_Strict):
             raise _Problem(f"expected {self.channels} lists (one per channel); got {len(rows)}", "sh", "coefficients")
         for c, row in enumerate(rows):
             if len(row) != n:
-                raise _Problem(f"expected (L+1)² = {n} coefficients for sh.order {self.sh.order}; got {len(row)}",
-                               "sh", "coefficients", c)
+                raise _Problem(
+                    f"expected (L+1)² = {n} coefficients for sh.order {self.sh.order}; got {len(row)}",
+                    "sh",
+                    "coefficients",
+                    c,
+                )
         for k, source in enumerate(self.sources):
             if len(source.irradiance) != self.channels:
-                raise _Problem(f"expected {self.channels} values (channels); got {len(source.irradiance)}",
-                               "sources", k, "irradiance")
+                raise _Problem(
+                    f"expected {self.channels} values (channels); got {len(source.irradiance)}",
+                    "sources",
+                    k,
+                    "irradiance",
+                )
         return self
 
 
@@ -473,8 +518,13 @@ class PointsFile(_Strict):
     pairs: list[_Pair]
 
 
-MODELS = {"scene": SceneFile, "objects": ObjectsFile, "lighting": LightingFile, "camera": CameraFile,
-          "points": PointsFile}
+MODELS = {
+    "scene": SceneFile,
+    "objects": ObjectsFile,
+    "lighting": LightingFile,
+    "camera": CameraFile,
+    "points": PointsFile,
+}
 
 
 # -- errors --------------------------------------------------------------------------------------------
@@ -498,9 +548,16 @@ def _shown(value):
 
 
 _TYPE_WORDS = {
-    "float_type": "a number", "int_type": "an integer", "string_type": "a string", "list_type": "a list",
-    "tuple_type": "a list", "dict_type": "an object", "model_type": "an object", "model_attributes_type": "an object",
-    "finite_number": "a finite number", "string_too_short": "a non-empty string",
+    "float_type": "a number",
+    "int_type": "an integer",
+    "string_type": "a string",
+    "list_type": "a list",
+    "tuple_type": "a list",
+    "dict_type": "an object",
+    "model_type": "an object",
+    "model_attributes_type": "an object",
+    "finite_number": "a finite number",
+    "string_too_short": "a non-empty string",
 }
 _BOUNDS = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
 

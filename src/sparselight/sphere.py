@@ -213,7 +213,7 @@ def nonnegative_sh_lobes():
     axes = np.vstack([up, -up])
     lobes = [np.ones(len(dirs))] + [1.0 + dirs @ mu for mu in axes]
     for t in _LOBE_OFFSETS:
-        for mu in (up if t == 0 else axes):
+        for mu in up if t == 0 else axes:
             lobes.append((t + dirs @ mu) ** 2)
     lobes = np.array(lobes)  # (J, M) radiance at the quadrature nodes
     lobes /= (lobes @ weights)[:, None]  # unit power over the sphere

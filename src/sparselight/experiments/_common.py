@@ -12,8 +12,21 @@ from ..errors import InputError
 from ..io import atomic_write
 from ..transport import default_cache_dir
 
-__all__ = ["ExperimentConfig", "FitRunner", "StepTimer", "available_methods", "cache_folder", "cached_render", "cpu_count",
-           "fit_seconds", "floored", "loadavg", "probe_folder", "span_floor_image", "ENV_FLOOR"]
+__all__ = [
+    "ExperimentConfig",
+    "FitRunner",
+    "StepTimer",
+    "available_methods",
+    "cache_folder",
+    "cached_render",
+    "cpu_count",
+    "fit_seconds",
+    "floored",
+    "loadavg",
+    "probe_folder",
+    "span_floor_image",
+    "ENV_FLOOR",
+]
 
 # Mitsuba's envmap needs radiance ≥ 0; resampling a map with exact zeros next to very bright
 # texels (interior.exr) can leave round-off of −1e-14 × max. Lifting every texel to 1e-9 × the
@@ -70,7 +83,12 @@ def available_methods(log, tag):
         try:
             method_class(name)
         except Exception as exc:  # noqa: BLE001 - any import failure makes the method unavailable
-            info[label] = {"name": name, "params": params, "status": "unavailable", "reason": f"{type(exc).__name__}: {exc}"}
+            info[label] = {
+                "name": name,
+                "params": params,
+                "status": "unavailable",
+                "reason": f"{type(exc).__name__}: {exc}",
+            }
             log(f"[{tag}] method {label}: unavailable ({type(exc).__name__}: {exc})")
             continue
         methods.append((label, name, params))
@@ -184,9 +202,12 @@ def cached_render(path, shape, render, what):
                 return img.astype(np.float32), True
             raise ValueError(f"shape {img.shape} or non-finite values")
         except (OSError, ValueError) as exc:
-            warnings.warn(f"{what} cache entry {path.name} is unusable ({exc}); re-rendering", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"{what} cache entry {path.name} is unusable ({exc}); re-rendering", RuntimeWarning, stacklevel=3
+            )
     img = np.asarray(render(), dtype=np.float32)
     if path is not None:
+
         def write(tmp):
             with open(tmp, "wb") as f:
                 np.save(f, img)

@@ -50,7 +50,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ENVMAP_WIDTH", "ENVMAP_ROWS", "SPP_PER_ITERATION", "LEARNING_RATE", "WINDOW", "RTOL", "EnvmapFit", "PeerResult", "peer_status", "fit_envmap"]
+__all__ = [
+    "ENVMAP_WIDTH",
+    "ENVMAP_ROWS",
+    "SPP_PER_ITERATION",
+    "LEARNING_RATE",
+    "WINDOW",
+    "RTOL",
+    "EnvmapFit",
+    "PeerResult",
+    "peer_status",
+    "fit_envmap",
+]
 
 ENVMAP_WIDTH = 64  # columns of the fitted map (a 64 × 32 equirectangular map)
 ENVMAP_ROWS = ENVMAP_WIDTH // 2 + 1  # Mitsuba's rows sit on θ = π r/(rows − 1): 33, row 16 on the horizon
@@ -111,7 +122,10 @@ def peer_status():
     except Exception as exc:  # ImportError when not installed; anything else when no variant works
         return None, f"Mitsuba unavailable ({type(exc).__name__}: {exc})"
     if "_ad_" not in variant:
-        return None, f"the Mitsuba variant in use, {variant}, has no automatic differentiation (an *_ad_* variant is needed)"
+        return (
+            None,
+            f"the Mitsuba variant in use, {variant}, has no automatic differentiation (an *_ad_* variant is needed)",
+        )
     return variant, None
 
 
@@ -162,7 +176,9 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
     t0 = time.perf_counter()
     b = np.asarray(image, dtype=np.float64)
     if b.shape != (len(pixel_index),) or not np.all(np.isfinite(b)):
-        raise ValueError(f"image must hold one finite value per geometry pixel, shape ({len(pixel_index)},); got {b.shape}")
+        raise ValueError(
+            f"image must hold one finite value per geometry pixel, shape ({len(pixel_index)},); got {b.shape}"
+        )
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}")
     variant, why_not = peer_status()
@@ -176,9 +192,17 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
     n_texels = ENVMAP_ROWS * ENVMAP_WIDTH
     upper = np.zeros((ENVMAP_ROWS, ENVMAP_WIDTH), dtype=np.float32)
     upper[: ENVMAP_ROWS // 2 + 1] = 1.0  # rows 0..16: θ ≤ π/2
-    doc = mitsuba_scene_dict(scene, envmap_bitmap=np.repeat(upper[..., None], 3, axis=2), bounces=bounces,
-                             spp=SPP_PER_ITERATION, sampler="independent")
-    doc["integrator"] = {**doc["integrator"], "type": "prb"}  # the truth's max_depth and hidden emitters, differentiable
+    doc = mitsuba_scene_dict(
+        scene,
+        envmap_bitmap=np.repeat(upper[..., None], 3, axis=2),
+        bounces=bounces,
+        spp=SPP_PER_ITERATION,
+        sampler="independent",
+    )
+    doc["integrator"] = {
+        **doc["integrator"],
+        "type": "prb",
+    }  # the truth's max_depth and hidden emitters, differentiable
     mscene = mi.load_dict(doc)
     params = mi.traverse(mscene)
     index, data_shape = _data_index(mi)
@@ -209,11 +233,18 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
         # below. (Free, its samples drift: Mitsuba's envmap sampling weights row 0 by sin 0 = 0, so
         # a bright zenith is seldom sampled and its noise is heavy-tailed; measured: one zenith
         # sample reached 7500 L0, and the RMS 55.)
-        return mi.TensorXf(dr.select(pole, dr.mean(dr.gather(mi.Float, free, ring)), free), shape=(ENVMAP_ROWS, ENVMAP_WIDTH))
+        return mi.TensorXf(
+            dr.select(pole, dr.mean(dr.gather(mi.Float, free, ring)), free), shape=(ENVMAP_ROWS, ENVMAP_WIDTH)
+        )
 
     def state(stop):
-        return EnvmapFit(np.asarray(radiance(), dtype=np.float32), len(losses), time.perf_counter() - t0,
-                         float(np.mean(losses[-WINDOW:])), stop)
+        return EnvmapFit(
+            np.asarray(radiance(), dtype=np.float32),
+            len(losses),
+            time.perf_counter() - t0,
+            float(np.mean(losses[-WINDOW:])),
+            stop,
+        )
 
     def windows_flat():  # the stopping rule, checked at the end of each window
         n = len(losses)
@@ -238,7 +269,9 @@ def fit_envmap(scene, pixel_index, image, *, budget_s, max_iter, bounces=1, log=
         if converged or len(losses) >= max_iter:
             final = state("converged" if converged else "iteration cap")
             if budget is None:
-                budget = EnvmapFit(final.bitmap, final.iterations, final.wall_s, final.loss, f"{final.stop} before the budget")
+                budget = EnvmapFit(
+                    final.bitmap, final.iterations, final.wall_s, final.loss, f"{final.stop} before the budget"
+                )
             return PeerResult(budget, final, level, losses)
         if budget is None and time.perf_counter() - t0 >= budget_s:
             budget = state("budget")

@@ -5,8 +5,20 @@ import numpy as np
 from ..io import atomic_write
 from ..plot import pyplot, save_figure, save_panels
 from ..report import markdown_table, write_html
-from .photos import (BOUNCES, CLICK_SIGMA_PX, FIG13_OBJECT, JPEG_QUALITY, OBJECTS, PAPER_FIG13_REAL_PLATEAU, PAPER_TABLE4,
-                     PAPER_TABLE5, ROBUST_LOSS, TABLE_DESCRIPTION, TRANSFER_PAIRS, ORACLE_METHODS)
+from .photos import (
+    BOUNCES,
+    CLICK_SIGMA_PX,
+    FIG13_OBJECT,
+    JPEG_QUALITY,
+    OBJECTS,
+    PAPER_FIG13_REAL_PLATEAU,
+    PAPER_TABLE4,
+    PAPER_TABLE5,
+    ROBUST_LOSS,
+    TABLE_DESCRIPTION,
+    TRANSFER_PAIRS,
+    ORACLE_METHODS,
+)
 
 __all__ = ["write_figures", "write_report"]
 
@@ -24,10 +36,21 @@ def _fig_photos(path, shots, title):
         ax.imshow(s["jpeg"], interpolation="nearest")
         h, w = s["jpeg"].shape[:2]
         ax.plot(s["clicks"][:, 0] - 0.5, s["clicks"][:, 1] - 0.5, "r+", markersize=8, mew=1.2, label="clicked")
-        ax.plot(s["projected"][:, 0] - 0.5, s["projected"][:, 1] - 0.5, "o", mfc="none", mec="cyan", markersize=6, mew=1.0, label="registered camera")
+        ax.plot(
+            s["projected"][:, 0] - 0.5,
+            s["projected"][:, 1] - 0.5,
+            "o",
+            mfc="none",
+            mec="cyan",
+            markersize=6,
+            mew=1.0,
+            label="registered camera",
+        )
         ax.set_xlim(-0.5, w - 0.5)
         ax.set_ylim(h - 0.5, -0.5)
-        ax.set_title(f"{s['name']}: photo (JPEG q{JPEG_QUALITY})\nreprojection RMS {s['reprojection_px']:.2f} px", fontsize=9)
+        ax.set_title(
+            f"{s['name']}: photo (JPEG q{JPEG_QUALITY})\nreprojection RMS {s['reprojection_px']:.2f} px", fontsize=9
+        )
         ax.legend(fontsize=6, loc="lower right")
         ax.set_xticks([])
         ax.set_yticks([])
@@ -36,7 +59,10 @@ def _fig_photos(path, shots, title):
         over[s["saturated"]] = [1.0, 0.0, 1.0]
         over[s["dark"]] = [0.0, 0.4, 1.0]
         ax.imshow(over, interpolation="nearest")
-        ax.set_title(f"excluded: {int(s['saturated'].sum())} saturated (magenta),\n{int(s['dark'].sum())} dark (blue) of {s['n_pixels']} pixels", fontsize=9)
+        ax.set_title(
+            f"excluded: {int(s['saturated'].sum())} saturated (magenta),\n{int(s['dark'].sum())} dark (blue) of {s['n_pixels']} pixels",
+            fontsize=9,
+        )
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle(title, fontsize=10)
@@ -111,34 +137,75 @@ def _secs(v):
 def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13):
     """The experiment's PNG figures in ``out``: the photos, Figs. 9–11 and 13 analogs, the robust weights; their paths."""
     figs = []
-    figs.append(_fig_photos(out / "photos.png", shots,
-                            f"The synthesised photos: Mitsuba, glossy table, {BOUNCES} bounces, noise, 8-bit sRGB, JPEG; red +: clicked markers (σ = {CLICK_SIGMA_PX} px), cyan o: registered camera"))
+    figs.append(
+        _fig_photos(
+            out / "photos.png",
+            shots,
+            f"The synthesised photos: Mitsuba, glossy table, {BOUNCES} bounces, noise, 8-bit sRGB, JPEG; red +: clicked markers (σ = {CLICK_SIGMA_PX} px), cyan o: registered camera",
+        )
+    )
     for obj in OBJECTS:
         fd = fitdata[obj]
         truth_img = fd["transport"].to_image(fd["photo_gray"])
         mask = fd["prep"].keep_mask
         if recs["plain"].get(obj):
-            figs.append(save_panels(out / f"fig10_recovery_{obj}.png", truth_img, recs["plain"][obj], mask=mask,
-                                    title=f"Fig. 10 analog: {obj} photo (gray, linear) vs each method's re-rendering with the registered camera; error on the kept pixels"))
+            figs.append(
+                save_panels(
+                    out / f"fig10_recovery_{obj}.png",
+                    truth_img,
+                    recs["plain"][obj],
+                    mask=mask,
+                    title=f"Fig. 10 analog: {obj} photo (gray, linear) vs each method's re-rendering with the registered camera; error on the kept pixels",
+                )
+            )
         if recs["robust"].get(obj):
-            figs.append(save_panels(out / f"fig10_recovery_{obj}_robust.png", truth_img, [(f"{lab} robust", img, r) for lab, img, r in recs["robust"][obj]], mask=mask,
-                                    title=f"{obj}: each method inside RobustMethod ({ROBUST_LOSS}, {cfg.robust_iter} reweightings)"))
-    for (src, dst) in TRANSFER_PAIRS:
+            figs.append(
+                save_panels(
+                    out / f"fig10_recovery_{obj}_robust.png",
+                    truth_img,
+                    [(f"{lab} robust", img, r) for lab, img, r in recs["robust"][obj]],
+                    mask=mask,
+                    title=f"{obj}: each method inside RobustMethod ({ROBUST_LOSS}, {cfg.robust_iter} reweightings)",
+                )
+            )
+    for src, dst in TRANSFER_PAIRS:
         key = f"{src}->{dst}"
         fd = fitdata[dst]
         if transfer_imgs.get(key):
-            figs.append(save_panels(out / f"fig11_transfer_{src}_to_{dst}.png", fd["transport"].to_image(fd["photo_gray"]), transfer_imgs[key], mask=fd["prep"].keep_mask,
-                                    title=f"Fig. 11 analog: lighting recovered from the {src} photo, rendered on {dst} (its registered camera), vs the {dst} photo"))
+            figs.append(
+                save_panels(
+                    out / f"fig11_transfer_{src}_to_{dst}.png",
+                    fd["transport"].to_image(fd["photo_gray"]),
+                    transfer_imgs[key],
+                    mask=fd["prep"].keep_mask,
+                    title=f"Fig. 11 analog: lighting recovered from the {src} photo, rendered on {dst} (its registered camera), vs the {dst} photo",
+                )
+            )
     if weights:
         wl = "paper" if "paper" in weights else next(iter(weights))
-        figs.append(_fig_weights(out / "robust_weights.png", [(f"{obj}: {wl} robust", weights[wl][obj]) for obj in OBJECTS if obj in weights[wl]],
-                                 f"Where the robust fit ({ROBUST_LOSS}) stops trusting the photo: final IRLS weights of {wl} (excluded pixels 0)"))
+        figs.append(
+            _fig_weights(
+                out / "robust_weights.png",
+                [(f"{obj}: {wl} robust", weights[wl][obj]) for obj in OBJECTS if obj in weights[wl]],
+                f"Where the robust fit ({ROBUST_LOSS}) stops trusting the photo: final IRLS weights of {wl} (excluded pixels 0)",
+            )
+        )
     if fig13.get("status") == "ok":
-        figs.append(_fig13(out / "fig13_sparsity_chair2.png", fig13["ks"],
-                           [("RMS vs the chair2 photo (the paper's measure)", fig13["rms255"], "C0o-")],
-                           f"Fig. 13 right analog: chair2 photo, paper method (one ℓ1 solve, N = {fitdata[FIG13_OBJECT]['prep'].transport.n_directions}), k largest sources kept, SH refitted"))
-    figs.append(_fig_harmonics(out / "fig9_harmonic_images_chair1.png", fitdata["chair1"]["transport"],
-                               f"Fig. 9 analog: the nine harmonic images of chair1 (registered camera, N = {cfg.n_directions}), each scaled to its own range"))
+        figs.append(
+            _fig13(
+                out / "fig13_sparsity_chair2.png",
+                fig13["ks"],
+                [("RMS vs the chair2 photo (the paper's measure)", fig13["rms255"], "C0o-")],
+                f"Fig. 13 right analog: chair2 photo, paper method (one ℓ1 solve, N = {fitdata[FIG13_OBJECT]['prep'].transport.n_directions}), k largest sources kept, SH refitted",
+            )
+        )
+    figs.append(
+        _fig_harmonics(
+            out / "fig9_harmonic_images_chair1.png",
+            fitdata["chair1"]["transport"],
+            f"Fig. 9 analog: the nine harmonic images of chair1 (registered camera, N = {cfg.n_directions}), each scaled to its own range",
+        )
+    )
     return figs
 
 
@@ -180,27 +247,63 @@ def write_report(out, results, cfg):
     for r in t4:
         ours = [_cell_rms(r[o]) for o in OBJECTS]
         theirs = [paper4(r, o, 0) for o in OBJECTS]
-        rows.append([r["method"]] + [_f(v) for pair in zip(ours, theirs) for v in pair] + [_f(mean(ours)), _f(mean(theirs))])
+        rows.append(
+            [r["method"]] + [_f(v) for pair in zip(ours, theirs) for v in pair] + [_f(mean(ours)), _f(mean(theirs))]
+        )
     table4 = markdown_table(header, rows)
     header = ["method"] + [f"{o} fit (s)" for o in OBJECTS] + [f"paper {o} (s)" for o in OBJECTS]
-    table4_times = markdown_table(header, [[r["method"]] + [_secs(_cell_rms(r[o], "fit_s")) for o in OBJECTS] + [_secs(paper4(r, o, 1)) for o in OBJECTS] for r in t4])
+    table4_times = markdown_table(
+        header,
+        [
+            [r["method"]]
+            + [_secs(_cell_rms(r[o], "fit_s")) for o in OBJECTS]
+            + [_secs(paper4(r, o, 1)) for o in OBJECTS]
+            for r in t4
+        ],
+    )
 
     # robust fits
     trusted_plain = lambda c: c.get("rms255_trusted_pixels") if c.get("status") == "ok" else None  # noqa: E731
     robust_all = _pair_table(t4, t4r, _cell_rms, _cell_rms, ("plain", "robust"))
-    robust_trusted = _pair_table(t4, t4r, trusted_plain, lambda c: _cell_rms(c, "rms255_trusted_pixels"), ("plain", "robust"))
+    robust_trusted = _pair_table(
+        t4, t4r, trusted_plain, lambda c: _cell_rms(c, "rms255_trusted_pixels"), ("plain", "robust")
+    )
     ref = lambda c: _cell_rms(c, "rms255_vs_lambertian_reference")  # noqa: E731
     robust_ref = _pair_table(t4, t4r, ref, ref, ("plain", "robust"))
     header = ["method"] + [h for o in OBJECTS for h in (f"{o} robust fit (s)", "reweightings", "pixels < ½ weight")]
-    robust_cost = markdown_table(header, [[rr["method"]] + [v for o in OBJECTS for v in (_secs(_cell_rms(rr[o], "fit_s")), str(rr[o].get("n_reweighted", "—")),
-                                                                                       str(rr[o].get("n_downweighted", "—")))] for rr in t4r])
-    deltas = [(_cell_rms(rr[o]) - _cell_rms(r[o]), _cell_rms(rr[o], "rms255_trusted_pixels") - trusted_plain(r[o]), ref(rr[o]) - ref(r[o]))
-              for r, rr in zip(t4, t4r) for o in OBJECTS if _cell_rms(r[o]) is not None and _cell_rms(rr[o]) is not None]
+    robust_cost = markdown_table(
+        header,
+        [
+            [rr["method"]]
+            + [
+                v
+                for o in OBJECTS
+                for v in (
+                    _secs(_cell_rms(rr[o], "fit_s")),
+                    str(rr[o].get("n_reweighted", "—")),
+                    str(rr[o].get("n_downweighted", "—")),
+                )
+            ]
+            for rr in t4r
+        ],
+    )
+    deltas = [
+        (
+            _cell_rms(rr[o]) - _cell_rms(r[o]),
+            _cell_rms(rr[o], "rms255_trusted_pixels") - trusted_plain(r[o]),
+            ref(rr[o]) - ref(r[o]),
+        )
+        for r, rr in zip(t4, t4r)
+        for o in OBJECTS
+        if _cell_rms(r[o]) is not None and _cell_rms(rr[o]) is not None
+    ]
     if deltas:
         d = np.array(deltas)
-        delta_text = (f"Over {len(d)} (method, object) pairs, robust minus plain: vs the photo on all kept pixels {d[:, 0].mean():+.2f} on average "
-                      f"(range {d[:, 0].min():+.2f} … {d[:, 0].max():+.2f}); on the trusted pixels {d[:, 1].mean():+.2f} ({d[:, 1].min():+.2f} … {d[:, 1].max():+.2f}); "
-                      f"vs the Lambertian reference {d[:, 2].mean():+.2f} ({d[:, 2].min():+.2f} … {d[:, 2].max():+.2f}).")
+        delta_text = (
+            f"Over {len(d)} (method, object) pairs, robust minus plain: vs the photo on all kept pixels {d[:, 0].mean():+.2f} on average "
+            f"(range {d[:, 0].min():+.2f} … {d[:, 0].max():+.2f}); on the trusted pixels {d[:, 1].mean():+.2f} ({d[:, 1].min():+.2f} … {d[:, 1].max():+.2f}); "
+            f"vs the Lambertian reference {d[:, 2].mean():+.2f} ({d[:, 2].min():+.2f} … {d[:, 2].max():+.2f})."
+        )
     else:
         delta_text = "No method was fitted both ways."
 
@@ -210,68 +313,143 @@ def write_report(out, results, cfg):
     rows = []
     for r in t5:
         p = PAPER_TABLE5.get(r.get("paper_row") or "")
-        rows.append([r["method"]] + [v for i, k in enumerate(keys) for v in (_f(_cell_rms(r[k]["plain"])), _f(_cell_rms(r[k]["robust"])), _f(None if p is None else p[i]))])
+        rows.append(
+            [r["method"]]
+            + [
+                v
+                for i, k in enumerate(keys)
+                for v in (_f(_cell_rms(r[k]["plain"])), _f(_cell_rms(r[k]["robust"])), _f(None if p is None else p[i]))
+            ]
+        )
     table5 = markdown_table(header, rows)
 
     reg = results["registration"]
-    header = ["object", "markers", "reprojection RMS (px)", "camera centre error (mm)", "(% of distance)", "rotation error (°)",
-              "object points moved, RMS (px)", "max (px)"]
-    reg_table = markdown_table(header, [[o, str(r["n_points"]), r["reprojection_rms_px"], f"{1000 * r['centre_error']:.1f}",
-                                         f"{100 * r['centre_error_rel']:.2f}", f"{r['rotation_error_deg']:.3f}", r["displacement_rms_px"], r["displacement_max_px"]]
-                                        for o, r in reg.items()])
+    header = [
+        "object",
+        "markers",
+        "reprojection RMS (px)",
+        "camera centre error (mm)",
+        "(% of distance)",
+        "rotation error (°)",
+        "object points moved, RMS (px)",
+        "max (px)",
+    ]
+    reg_table = markdown_table(
+        header,
+        [
+            [
+                o,
+                str(r["n_points"]),
+                r["reprojection_rms_px"],
+                f"{1000 * r['centre_error']:.1f}",
+                f"{100 * r['centre_error_rel']:.2f}",
+                f"{r['rotation_error_deg']:.3f}",
+                r["displacement_rms_px"],
+                r["displacement_max_px"],
+            ]
+            for o, r in reg.items()
+        ],
+    )
     ph = results["photos"]
     header = ["object", "pixels", "kept", "saturated", "dark", "photo vs clean render", "photo vs Lambertian reference"]
-    photo_table = markdown_table(header, [[o, str(p["n_pixels"]), str(p["n_kept"]), f"{p['excluded']['saturated']} ({100 * p['saturated_fraction']:.2f}%)",
-                                           str(p["excluded"]["dark"]), p["rms255_photo_vs_clean_render"], p["rms255_photo_vs_lambertian_reference"]]
-                                          for o, p in ph.items()])
+    photo_table = markdown_table(
+        header,
+        [
+            [
+                o,
+                str(p["n_pixels"]),
+                str(p["n_kept"]),
+                f"{p['excluded']['saturated']} ({100 * p['saturated_fraction']:.2f}%)",
+                str(p["excluded"]["dark"]),
+                p["rms255_photo_vs_clean_render"],
+                p["rms255_photo_vs_lambertian_reference"],
+            ]
+            for o, p in ph.items()
+        ],
+    )
     eb = results["error_budget"]
     oracle = [lab for lab in ORACLE_METHODS if all(lab in eb[o] for o in OBJECTS)]
-    header = ["object", "photo noise (vs clean render)", "span floor, true camera", "span floor, registered"] + [f"{lab}: registered → true camera" for lab in oracle]
-    budget_table = markdown_table(header, [[o, ph[o]["rms255_photo_vs_clean_render"], eb[o]["floor_true_camera"], eb[o]["floor_registered"]] +
-                                           [f"{_f(eb[o][lab]['registered'])} → {_f(eb[o][lab]['true_camera'])}" for lab in oracle] for o in OBJECTS])
+    header = ["object", "photo noise (vs clean render)", "span floor, true camera", "span floor, registered"] + [
+        f"{lab}: registered → true camera" for lab in oracle
+    ]
+    budget_table = markdown_table(
+        header,
+        [
+            [o, ph[o]["rms255_photo_vs_clean_render"], eb[o]["floor_true_camera"], eb[o]["floor_registered"]]
+            + [f"{_f(eb[o][lab]['registered'])} → {_f(eb[o][lab]['true_camera'])}" for lab in oracle]
+            for o in OBJECTS
+        ],
+    )
 
     f13 = results["fig13"]
     if f13.get("status") == "ok":
-        fig13_table = markdown_table(["kept sources"] + [str(k) for k in f13["ks"]], [["RMS vs photo"] + [f"{v:.2f}" for v in f13["rms255"]]])
+        fig13_table = markdown_table(
+            ["kept sources"] + [str(k) for k in f13["ks"]], [["RMS vs photo"] + [f"{v:.2f}" for v in f13["rms255"]]]
+        )
         best = min(f13["rms255"])
-        flat = next(k for k, v in zip(f13["ks"], f13["rms255"]) if v <= best + 0.05 * (max(f13["rms255"]) - best) + 1e-9)
-        fig13_text = (f"One ℓ1 solve of the paper's method with all N = {cfg.n_directions} sources on the chair2 photo; for each k the k largest "
-                      f"x_k = s_k‖R_k‖ are kept and the SH part refitted (what max_sources = k does; check: k = 100 reproduces the Table-4 fit to RMS "
-                      f"{f13.get('check_k100_vs_table4_rms255', float('nan')):.2g}). {f13['n_nonzero']} x_k are positive before truncation (an interior-point solution: all positive, most tiny). "
-                      f"Ours is within 5% of its final drop from k = {flat} on, at RMS {best:.2f}; the paper's curve (right panel of its Fig. 13) falls from ≈ 12.5 to ≈ 7.5 "
-                      f"and stays flat after ≈ {PAPER_FIG13_REAL_PLATEAU} sources. Dropping sources without re-solving their irradiances "
-                      "(as max_sources does) need not lower the error monotonically. The paper's axis reads 'number of possible directional sources'; "
-                      "like the synthetic Fig. 13 of the paper experiments, we read it as the number kept.\n\n" + fig13_table)
+        flat = next(
+            k for k, v in zip(f13["ks"], f13["rms255"]) if v <= best + 0.05 * (max(f13["rms255"]) - best) + 1e-9
+        )
+        fig13_text = (
+            f"One ℓ1 solve of the paper's method with all N = {cfg.n_directions} sources on the chair2 photo; for each k the k largest "
+            f"x_k = s_k‖R_k‖ are kept and the SH part refitted (what max_sources = k does; check: k = 100 reproduces the Table-4 fit to RMS "
+            f"{f13.get('check_k100_vs_table4_rms255', float('nan')):.2g}). {f13['n_nonzero']} x_k are positive before truncation (an interior-point solution: all positive, most tiny). "
+            f"Ours is within 5% of its final drop from k = {flat} on, at RMS {best:.2f}; the paper's curve (right panel of its Fig. 13) falls from ≈ 12.5 to ≈ 7.5 "
+            f"and stays flat after ≈ {PAPER_FIG13_REAL_PLATEAU} sources. Dropping sources without re-solving their irradiances "
+            "(as max_sources does) need not lower the error monotonically. The paper's axis reads 'number of possible directional sources'; "
+            "like the synthetic Fig. 13 of the paper experiments, we read it as the number kept.\n\n" + fig13_table
+        )
     else:
         fig13_text = f"Not available: {f13.get('status')}"
 
-    unavailable = [f"{lab} ({info['reason']})" for lab, info in results["methods"].items() if info["status"] == "unavailable"]
-    failures = [f"{r['method']} on {o}: {r[o]['status']}" for tab in (t4, t4r) for r in tab for o in OBJECTS if r[o].get("status") != "ok"]
+    unavailable = [
+        f"{lab} ({info['reason']})" for lab, info in results["methods"].items() if info["status"] == "unavailable"
+    ]
+    failures = [
+        f"{r['method']} on {o}: {r[o]['status']}"
+        for tab in (t4, t4r)
+        for r in tab
+        for o in OBJECTS
+        if r[o].get("status") != "ok"
+    ]
     probe = results["probe"]
     load = results["machine"]
     setup = f"""We have no photographs of the paper's 3-D-printed objects, so the photos are synthesised to break the model the way photos do:
-- Renderer: Mitsuba 3 ({cf['mitsuba_variant']}), {cf['mitsuba_spp']} spp, {BOUNCES} surface interactions per path (interreflections included; the methods' model has none), {cfg.size}×{cfg.size} pixels.
+- Renderer: Mitsuba 3 ({cf["mitsuba_variant"]}), {cf["mitsuba_spp"]} spp, {BOUNCES} surface interactions per path (interreflections included; the methods' model has none), {cfg.size}×{cfg.size} pixels.
 - Table: the ground plane is slightly glossy ({TABLE_DESCRIPTION}), the objects Lambertian 0.8; the methods assume a Lambertian 0.8 table (paper Sec. 6.3.4: 'the ground plane ... may not be ideally Lambertian').
-- Light: probe {probe['name']} ({probe['source']}, {probe['size'][0]}×{probe['size'][1]}), turned {probe['rotate_deg']:+.0f}° about z so that its windows stand behind the objects; chair1, chair2 and the couch all under exactly the same light (Sec. 6.3.1).
-- Camera: one exposure for the shoot ({cf['exposure_percentile']:.0f}th percentile of chair1's linear values ↦ {cf['exposure_target']}), shot noise (variance {cf['shot_noise_var_per_unit']}·v) + read noise (σ {cf['read_noise_sigma']}), clipping, sRGB, 8 bits, JPEG quality {cf['jpeg_quality']} (Pillow, 4:2:0). Seeded; the Mitsuba renders are cached.
-- Registration (Sec. 6.3.2): markers (8 chair corners, 7 couch balls) clicked at their projections + N(0, {cf['click_sigma_px']}² px²) noise → POINTS.json → register_camera (6-parameter pose, known intrinsics) → CAMERA.json. The fitting transport (N = {cfg.n_directions}, {cfg.spp} sub-pixel samples) is built with the REGISTERED camera.
+- Light: probe {probe["name"]} ({probe["source"]}, {probe["size"][0]}×{probe["size"][1]}), turned {probe["rotate_deg"]:+.0f}° about z so that its windows stand behind the objects; chair1, chair2 and the couch all under exactly the same light (Sec. 6.3.1).
+- Camera: one exposure for the shoot ({cf["exposure_percentile"]:.0f}th percentile of chair1's linear values ↦ {cf["exposure_target"]}), shot noise (variance {cf["shot_noise_var_per_unit"]}·v) + read noise (σ {cf["read_noise_sigma"]}), clipping, sRGB, 8 bits, JPEG quality {cf["jpeg_quality"]} (Pillow, 4:2:0). Seeded; the Mitsuba renders are cached.
+- Registration (Sec. 6.3.2): markers (8 chair corners, 7 couch balls) clicked at their projections + N(0, {cf["click_sigma_px"]}² px²) noise → POINTS.json → register_camera (6-parameter pose, known intrinsics) → CAMERA.json. The fitting transport (N = {cfg.n_directions}, {cfg.spp} sub-pixel samples) is built with the REGISTERED camera.
 - Fitting: each JPEG read back (sRGB-decoded), prepare_photo drops saturated (any channel ≥ 254) and near-black pixels, images gray (mean of linear RGB) as the paper's. Every method of the comparison, with one parameter set, plainly and inside RobustMethod ({ROBUST_LOSS} IRLS, {cfg.robust_iter} reweightings).
 - RMS: the paper's metric, vs the photo's own linear values on the kept pixels (the paper compares against its photo), on the scale where the photo's maximum there is 255.
-- Times: a method's own timings (basis + solve; ray tracing excluded), on this machine's {load['cpus']} cores, shared with other developers' jobs (load average {load['loadavg_start'][0]:.1f} at the start, {load['loadavg_end'][0]:.1f} at the end), so they may be inflated; the paper's are MATLAB on a 1.73 GHz Core Duo.
-- Methods unavailable: {', '.join(unavailable) or 'none'}. Fits that failed: {', '.join(failures) or 'none'}."""
+- Times: a method's own timings (basis + solve; ray tracing excluded), on this machine's {load["cpus"]} cores, shared with other developers' jobs (load average {load["loadavg_start"][0]:.1f} at the start, {load["loadavg_end"][0]:.1f} at the end), so they may be inflated; the paper's are MATLAB on a 1.73 GHz Core Duo.
+- Methods unavailable: {", ".join(unavailable) or "none"}. Fits that failed: {", ".join(failures) or "none"}."""
 
-    robust_text = (f"Each method inside RobustMethod ({ROBUST_LOSS}, MAD scale, {cfg.robust_iter} reweightings). A robust fit gives up on highlights, edges "
-                   "misplaced by the registration and shadow boundaries on purpose, so against the photo on all kept pixels it can only lose; it is judged by the "
-                   "pixels it trusts (weight ≥ ½ in its final round; the same pixel set for both fits) and by the transfer (Table 5). " + delta_text +
-                   "\n\n(a) RMS vs the photo, all kept pixels\n\n" + robust_all + "\n\n(b) RMS vs the photo on the robust fit's trusted pixels\n\n" + robust_trusted +
-                   "\n\n(c) RMS vs the Lambertian direct-light reference (Mitsuba, same light and exposure, table Lambertian 0.8, no interreflections: the image the "
-                   "true light gives under the methods' own model; dominated by the interreflections every method folds into its light)\n\n" + robust_ref +
-                   "\n\n(d) cost\n\n" + robust_cost)
-    photo_text = ("Saturated pixels, and the photo's distance from its clean render (sensor noise + 8 bits + JPEG) and from the Lambertian direct-light reference "
-                  "(gloss + interreflections), as RMS on the 255 scale over the kept pixels.\n\n" + photo_table)
-    budget_text = ("Span floor: the least-squares image over any real lighting on the N grid directions (any sign), a lower bound for every method here. "
-                   "With the true camera it holds the model's misfit (gloss, interreflections, the transport's pixel sampling) and the noise; with the registered "
-                   "camera, the registration error as well. Right: the same methods refitted with the true camera's transport.\n\n" + budget_table)
+    robust_text = (
+        f"Each method inside RobustMethod ({ROBUST_LOSS}, MAD scale, {cfg.robust_iter} reweightings). A robust fit gives up on highlights, edges "
+        "misplaced by the registration and shadow boundaries on purpose, so against the photo on all kept pixels it can only lose; it is judged by the "
+        "pixels it trusts (weight ≥ ½ in its final round; the same pixel set for both fits) and by the transfer (Table 5). "
+        + delta_text
+        + "\n\n(a) RMS vs the photo, all kept pixels\n\n"
+        + robust_all
+        + "\n\n(b) RMS vs the photo on the robust fit's trusted pixels\n\n"
+        + robust_trusted
+        + "\n\n(c) RMS vs the Lambertian direct-light reference (Mitsuba, same light and exposure, table Lambertian 0.8, no interreflections: the image the "
+        "true light gives under the methods' own model; dominated by the interreflections every method folds into its light)\n\n"
+        + robust_ref
+        + "\n\n(d) cost\n\n"
+        + robust_cost
+    )
+    photo_text = (
+        "Saturated pixels, and the photo's distance from its clean render (sensor noise + 8 bits + JPEG) and from the Lambertian direct-light reference "
+        "(gloss + interreflections), as RMS on the 255 scale over the kept pixels.\n\n" + photo_table
+    )
+    budget_text = (
+        "Span floor: the least-squares image over any real lighting on the N grid directions (any sign), a lower bound for every method here. "
+        "With the true camera it holds the model's misfit (gloss, interreflections, the transport's pixel sampling) and the noise; with the registered "
+        "camera, the registration error as well. Right: the same methods refitted with the true camera's transport.\n\n"
+        + budget_table
+    )
     figs = results["figures"]
 
     def pick(prefix):
@@ -280,21 +458,51 @@ def write_report(out, results, cfg):
     sections = [
         ("Setup", setup, []),
         ("The photos", photo_text, pick("photos")),
-        ("Registration (Sec. 6.3.2)", "The registered camera against the true one (known only because we made the photos). 'Object points moved': "
-         "how far the objects' vertices project apart under the two cameras — the misregistration the fit sees. Few clicks fix the pose along the "
-         "viewing direction loosely, but the image barely moves.\n\n" + reg_table, []),
-        ("Table 4: recovery RMS, ours vs the paper's", "The paper's one NNL row is matched to NNL (100 DS) (Fig. 10: NNL uses 100 sources); "
-         "'paper' is the paper's 'Proposed'. Truth panels show the photo (gray, linear); error images only on the kept pixels.\n\n" + table4 +
-         "\n\nRun times (s)\n\n" + table4_times, [f for f in pick("fig10_recovery_") if not f.endswith("_robust.png")]),
+        (
+            "Registration (Sec. 6.3.2)",
+            "The registered camera against the true one (known only because we made the photos). 'Object points moved': "
+            "how far the objects' vertices project apart under the two cameras — the misregistration the fit sees. Few clicks fix the pose along the "
+            "viewing direction loosely, but the image barely moves.\n\n" + reg_table,
+            [],
+        ),
+        (
+            "Table 4: recovery RMS, ours vs the paper's",
+            "The paper's one NNL row is matched to NNL (100 DS) (Fig. 10: NNL uses 100 sources); "
+            "'paper' is the paper's 'Proposed'. Truth panels show the photo (gray, linear); error images only on the kept pixels.\n\n"
+            + table4
+            + "\n\nRun times (s)\n\n"
+            + table4_times,
+            [f for f in pick("fig10_recovery_") if not f.endswith("_robust.png")],
+        ),
         ("Where the error comes from", budget_text, []),
-        ("Table 4, robust fits", robust_text, [f for f in pick("fig10_recovery_") if f.endswith("_robust.png")] + pick("robust_weights")),
-        ("Table 5: transfer RMS, ours vs the paper's", "Lighting recovered from one photo, rendered on the other object with ITS registered camera, "
-         "compared with the other photo on its kept pixels.\n\n" + table5, pick("fig11_")),
+        (
+            "Table 4, robust fits",
+            robust_text,
+            [f for f in pick("fig10_recovery_") if f.endswith("_robust.png")] + pick("robust_weights"),
+        ),
+        (
+            "Table 5: transfer RMS, ours vs the paper's",
+            "Lighting recovered from one photo, rendered on the other object with ITS registered camera, "
+            "compared with the other photo on its kept pixels.\n\n" + table5,
+            pick("fig11_"),
+        ),
         ("Fig. 13 (right): RMS vs number of directional sources, chair2 photo", fig13_text, pick("fig13_")),
-        ("Fig. 9: harmonic images", "The nine harmonic images of chair1 (cast shadows included), each scaled to its own range [min, max].", pick("fig9_")),
-        ("Run", f"Wall time {results['wall_s']:.0f} s. Steps (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings_s"].items()) + ".", []),
+        (
+            "Fig. 9: harmonic images",
+            "The nine harmonic images of chair1 (cast shadows included), each scaled to its own range [min, max].",
+            pick("fig9_"),
+        ),
+        (
+            "Run",
+            f"Wall time {results['wall_s']:.0f} s. Steps (s): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in results["timings_s"].items())
+            + ".",
+            [],
+        ),
     ]
-    title = "sparselight: the paper's real-data experiments on synthesised photos (Sec. 6.3–6.4)" + (" — quick run" if cfg.quick else "")
+    title = "sparselight: the paper's real-data experiments on synthesised photos (Sec. 6.3–6.4)" + (
+        " — quick run" if cfg.quick else ""
+    )
     write_html(out / "report.html", title, sections)
     md = "\n\n".join(f"## {h}\n\n{txt}\n\n" + "\n".join(f"![{h}]({i})" for i in imgs) for h, txt, imgs in sections)
     atomic_write(out / "report.md", lambda tmp: tmp.write_text(f"# {title}\n\n{md}\n"))

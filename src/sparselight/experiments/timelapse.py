@@ -110,18 +110,32 @@ def solar_position(when, latitude_deg, longitude_deg):
     hour = t.hour + t.minute / 60 + (t.second + t.microsecond * 1e-6) / 3600
     gamma = 2 * np.pi / days * (t.timetuple().tm_yday - 1 + (hour - 12) / 24)  # fractional year, rad
     # Spencer's series: equation of time (minutes) and declination (rad)
-    eqtime = 229.18 * (0.000075 + 0.001868 * np.cos(gamma) - 0.032077 * np.sin(gamma)
-                       - 0.014615 * np.cos(2 * gamma) - 0.040849 * np.sin(2 * gamma))
-    decl = (0.006918 - 0.399912 * np.cos(gamma) + 0.070257 * np.sin(gamma) - 0.006758 * np.cos(2 * gamma)
-            + 0.000907 * np.sin(2 * gamma) - 0.002697 * np.cos(3 * gamma) + 0.00148 * np.sin(3 * gamma))
+    eqtime = 229.18 * (
+        0.000075
+        + 0.001868 * np.cos(gamma)
+        - 0.032077 * np.sin(gamma)
+        - 0.014615 * np.cos(2 * gamma)
+        - 0.040849 * np.sin(2 * gamma)
+    )
+    decl = (
+        0.006918
+        - 0.399912 * np.cos(gamma)
+        + 0.070257 * np.sin(gamma)
+        - 0.006758 * np.cos(2 * gamma)
+        + 0.000907 * np.sin(2 * gamma)
+        - 0.002697 * np.cos(3 * gamma)
+        + 0.00148 * np.sin(3 * gamma)
+    )
     true_solar_minutes = hour * 60 + eqtime + 4 * longitude_deg  # UTC: no time-zone term
     ha = np.radians(true_solar_minutes / 4 - 180)  # hour angle, 0 at solar noon, > 0 in the afternoon
     lat = np.radians(latitude_deg)
-    direction = np.array([
-        -np.cos(decl) * np.sin(ha),  # east
-        np.sin(decl) * np.cos(lat) - np.cos(decl) * np.sin(lat) * np.cos(ha),  # north
-        np.sin(decl) * np.sin(lat) + np.cos(decl) * np.cos(lat) * np.cos(ha),  # up: cos of the zenith angle
-    ])
+    direction = np.array(
+        [
+            -np.cos(decl) * np.sin(ha),  # east
+            np.sin(decl) * np.cos(lat) - np.cos(decl) * np.sin(lat) * np.cos(ha),  # north
+            np.sin(decl) * np.sin(lat) + np.cos(decl) * np.cos(lat) * np.cos(ha),  # up: cos of the zenith angle
+        ]
+    )
     direction /= np.linalg.norm(direction)
     elevation = float(np.degrees(np.arcsin(np.clip(direction[2], -1.0, 1.0))))
     azimuth = float(np.degrees(np.arctan2(direction[0], direction[1])) % 360.0)
@@ -194,25 +208,47 @@ def run_timelapse(out, *, quick=False, cache=True, progress=False, log=print, sc
     sky_map = np.full((64, 128, 3), cfg.sky_radiance, dtype=np.float32)
     renders = cache_folder(cache, "timelapse")
     frames = []
-    log(f"[timelapse] {cfg.scene} {cfg.size}², {len(times)} frames on {cfg.date} at {cfg.latitude_deg}° N, "
-        f"{cfg.longitude_deg}° E, Mitsuba {cfg.mitsuba_spp} spp")
+    log(
+        f"[timelapse] {cfg.scene} {cfg.size}², {len(times)} frames on {cfg.date} at {cfg.latitude_deg}° N, "
+        f"{cfg.longitude_deg}° E, Mitsuba {cfg.mitsuba_spp} spp"
+    )
     for k, (t, (enu, el, az)) in enumerate(zip(times, suns)):
         w = _scene_direction(enu)
-        key = hashlib.sha256(json.dumps([scene.content_hash, w.tolist(), cfg.sun_irradiance, cfg.sky_radiance,
-                                         cfg.mitsuba_spp, k]).encode()).hexdigest()[:24]
-        image, cached = cached_render(None if renders is None else renders / f"{key}.npy", (cfg.size, cfg.size, 3),
-                                      lambda w=w, k=k: render_mitsuba(scene, envmap=sky_map,
-                                                                      sources=[(w, cfg.sun_irradiance)],
-                                                                      spp=cfg.mitsuba_spp, seed=k), "time-lapse render")
+        key = hashlib.sha256(
+            json.dumps(
+                [scene.content_hash, w.tolist(), cfg.sun_irradiance, cfg.sky_radiance, cfg.mitsuba_spp, k]
+            ).encode()
+        ).hexdigest()[:24]
+        image, cached = cached_render(
+            None if renders is None else renders / f"{key}.npy",
+            (cfg.size, cfg.size, 3),
+            lambda w=w, k=k: render_mitsuba(
+                scene, envmap=sky_map, sources=[(w, cfg.sun_irradiance)], spp=cfg.mitsuba_spp, seed=k
+            ),
+            "time-lapse render",
+        )
         path = out / "frames" / f"t{t:%H%M}.exr"
         write_image(path, image)
         frames.append(Frame(path))
-        log(f"[timelapse]   {t:%H:%M} UTC: sun elevation {el:.1f}°, azimuth {az:.1f}° from north"
-            + (" (cached render)" if cached else ""))
+        log(
+            f"[timelapse]   {t:%H:%M} UTC: sun elevation {el:.1f}°, azimuth {az:.1f}° from north"
+            + (" (cached render)" if cached else "")
+        )
     t_render = time.perf_counter() - t0
 
-    result = run_batch(scene, frames, out / "batch", method="sparse", n_directions=cfg.n_directions, spp=cfg.spp,
-                       cache=cache, scheduler=scheduler, n_workers=n_workers, progress=progress, log=log)
+    result = run_batch(
+        scene,
+        frames,
+        out / "batch",
+        method="sparse",
+        n_directions=cfg.n_directions,
+        spp=cfg.spp,
+        cache=cache,
+        scheduler=scheduler,
+        n_workers=n_workers,
+        progress=progress,
+        log=log,
+    )
 
     # The true lighting's dominant direction (sun + uniform sky, DESIGN.md §9), for the batch's own column.
     sky_sh = np.zeros((1, 9))
@@ -224,19 +260,27 @@ def run_timelapse(out, *, quick=False, cache=True, progress=False, log=print, sc
         ok = row["status"] != "failed" and row["strongest_elevation_deg"] is not None
         sun = _direction(row["strongest_elevation_deg"], row["strongest_azimuth_deg"]) if ok else None
         dom = _direction(row["elevation_deg"], row["azimuth_deg"]) if ok and row["elevation_deg"] is not None else None
-        rows.append({
-            "frame": row["frame"], "time_utc": t.isoformat(), "status": row["status"],
-            "true_elevation_deg": el, "true_azimuth_deg": float(np.degrees(np.arctan2(w[1], w[0])) % 360.0),
-            "recovered_elevation_deg": row["strongest_elevation_deg"],
-            "recovered_azimuth_deg": row["strongest_azimuth_deg"],
-            "sun_error_deg": _angle_deg(sun, w) if sun is not None else None,
-            "dominant_error_deg": _angle_deg(dom, truth["direction"]) if dom is not None else None,
-            "rms255": row["rms255"],
-        })
+        rows.append(
+            {
+                "frame": row["frame"],
+                "time_utc": t.isoformat(),
+                "status": row["status"],
+                "true_elevation_deg": el,
+                "true_azimuth_deg": float(np.degrees(np.arctan2(w[1], w[0])) % 360.0),
+                "recovered_elevation_deg": row["strongest_elevation_deg"],
+                "recovered_azimuth_deg": row["strongest_azimuth_deg"],
+                "sun_error_deg": _angle_deg(sun, w) if sun is not None else None,
+                "dominant_error_deg": _angle_deg(dom, truth["direction"]) if dom is not None else None,
+                "rms255": row["rms255"],
+            }
+        )
     errors = np.array([r["sun_error_deg"] for r in rows if r["sun_error_deg"] is not None])
     dom_errors = np.array([r["dominant_error_deg"] for r in rows if r["dominant_error_deg"] is not None])
-    worst = rows[int(np.nanargmax([np.nan if r["sun_error_deg"] is None else r["sun_error_deg"] for r in rows]))] \
-        if len(errors) else None
+    worst = (
+        rows[int(np.nanargmax([np.nan if r["sun_error_deg"] is None else r["sun_error_deg"] for r in rows]))]
+        if len(errors)
+        else None
+    )
 
     def write_table(tmp):
         with open(tmp, "w", newline="", encoding="utf-8") as f:
@@ -251,22 +295,31 @@ def run_timelapse(out, *, quick=False, cache=True, progress=False, log=print, sc
         return [[np.nan if r[el_key] is None else r[el_key], np.nan if r[az_key] is None else r[az_key]] for r in rows]
 
     plot = save_direction_track(
-        out / "sun_path.png", labels,
-        {"true sun": track("true_elevation_deg", "true_azimuth_deg"),
-         "recovered (strongest source)": track("recovered_elevation_deg", "recovered_azimuth_deg")},
+        out / "sun_path.png",
+        labels,
+        {
+            "true sun": track("true_elevation_deg", "true_azimuth_deg"),
+            "recovered (strongest source)": track("recovered_elevation_deg", "recovered_azimuth_deg"),
+        },
         errors={"sun: recovered vs true": [np.nan if r["sun_error_deg"] is None else r["sun_error_deg"] for r in rows]},
         failed=[i for i, r in enumerate(rows) if r["status"] == "failed"],
-        title=f"{cfg.scene} {cfg.size}², {cfg.date} at {cfg.latitude_deg}° N {cfg.longitude_deg}° E (UTC times)")
+        title=f"{cfg.scene} {cfg.size}², {cfg.date} at {cfg.latitude_deg}° N {cfg.longitude_deg}° E (UTC times)",
+    )
     summary = {
         "config": asdict(cfg),
         "convention": "scene +x east, +y north, +z up; azimuths in the table from +x toward +y",
         "sun_position": "NOAA General Solar Position Calculations (Spencer 1971 series), no refraction",
         "frames": rows,
-        "sun_error_deg": {"median": float(np.median(errors)) if len(errors) else None,
-                          "worst": float(errors.max()) if len(errors) else None,
-                          "worst_frame": worst["frame"] if worst else None, "n": int(len(errors))},
-        "dominant_error_deg": {"median": float(np.median(dom_errors)) if len(dom_errors) else None,
-                               "worst": float(dom_errors.max()) if len(dom_errors) else None},
+        "sun_error_deg": {
+            "median": float(np.median(errors)) if len(errors) else None,
+            "worst": float(errors.max()) if len(errors) else None,
+            "worst_frame": worst["frame"] if worst else None,
+            "n": int(len(errors)),
+        },
+        "dominant_error_deg": {
+            "median": float(np.median(dom_errors)) if len(dom_errors) else None,
+            "worst": float(dom_errors.max()) if len(dom_errors) else None,
+        },
         "failed": result.n_failed,
         "batch": {k: result.summary[k] for k in ("ok", "resumed", "failed", "frames_per_second", "cluster")},
         "timings_s": {"render": t_render, "total": time.perf_counter() - t0},
@@ -277,8 +330,10 @@ def run_timelapse(out, *, quick=False, cache=True, progress=False, log=print, sc
     _write_report(out / "report.md", cfg, rows, summary)
     e = summary["sun_error_deg"]
     if len(errors):
-        log(f"[timelapse] sun direction error over {e['n']} frames: median {e['median']:.2f}°, worst {e['worst']:.2f}° "
-            f"({e['worst_frame']}) -> {out}")
+        log(
+            f"[timelapse] sun direction error over {e['n']} frames: median {e['median']:.2f}°, worst {e['worst']:.2f}° "
+            f"({e['worst_frame']}) -> {out}"
+        )
     return summary
 
 
@@ -307,8 +362,10 @@ def _write_report(path, cfg, rows, summary):
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['time_utc'][11:16]} | {r['true_elevation_deg']:.1f} | {r['true_azimuth_deg']:.1f} | "
-                     f"{_fmt(r['recovered_elevation_deg'])} | {_fmt(r['recovered_azimuth_deg'])} | "
-                     f"{_fmt(r['sun_error_deg'], '.2f')} | {_fmt(r['rms255'], '.2f')} |")
+        lines.append(
+            f"| {r['time_utc'][11:16]} | {r['true_elevation_deg']:.1f} | {r['true_azimuth_deg']:.1f} | "
+            f"{_fmt(r['recovered_elevation_deg'])} | {_fmt(r['recovered_azimuth_deg'])} | "
+            f"{_fmt(r['sun_error_deg'], '.2f')} | {_fmt(r['rms255'], '.2f')} |"
+        )
     lines += ["", "![sun path](sun_path.png)", ""]
     atomic_write(path, lambda tmp: tmp.write_text("\n".join(lines), encoding="utf-8"))

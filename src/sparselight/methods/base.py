@@ -84,16 +84,26 @@ class Method:
             constraints = self._parameter_constraints.get(key, [])
             if constraints and not any(c.accepts(value) for c in constraints):
                 allowed = " or ".join(str(c) for c in constraints)
-                raise InputError(f"The {key!r} parameter of {type(self).__name__} must be {allowed}. Got {value!r} instead.")
+                raise InputError(
+                    f"The {key!r} parameter of {type(self).__name__} must be {allowed}. Got {value!r} instead."
+                )
 
     @staticmethod
     def _pixels(transport, image):
         """Geometry-pixel values (d, C) of a full image or a pixel vector, divided by albedo chroma."""
         img = np.asarray(image)
-        if img.ndim >= 2 and img.shape[:2] == transport.image_shape and not (img.ndim == 2 and img.shape[0] == transport.n_pixels):
+        if (
+            img.ndim >= 2
+            and img.shape[:2] == transport.image_shape
+            and not (img.ndim == 2 and img.shape[0] == transport.n_pixels)
+        ):
             b = transport.from_image(img)
         else:
-            if img.ndim not in (1, 2) or img.shape[0] != transport.n_pixels or (img.ndim == 2 and img.shape[1] not in (1, 3)):
+            if (
+                img.ndim not in (1, 2)
+                or img.shape[0] != transport.n_pixels
+                or (img.ndim == 2 and img.shape[1] not in (1, 3))
+            ):
                 h, w = transport.image_shape
                 raise InputError(
                     f"image must have shape ({h}, {w}[, 3]) or ({transport.n_pixels},[ 3]) (d geometry pixels); got {img.shape}"
@@ -125,8 +135,12 @@ class Method:
         with threadpool_limits(limits=1, user_api="blas"):  # see sparselight.solvers._threads
             lighting = self._fit(transport, b)
         lighting = Lighting(
-            lighting.sh, lighting.directions, lighting.irradiance, self.name,
-            {**_jsonable(self.get_params()), **lighting.params}, dict(self.timings_),
+            lighting.sh,
+            lighting.directions,
+            lighting.irradiance,
+            self.name,
+            {**_jsonable(self.get_params()), **lighting.params},
+            dict(self.timings_),
         )
         self.lighting_ = lighting
         return lighting
@@ -149,4 +163,3 @@ def top_k(x, k):
     """Indices of the k largest entries of a non-negative (N,) vector, ignoring zeros; sorted descending."""
     order = np.argsort(-x, kind="stable")[: int(k)]
     return order[x[order] > 0]
-

@@ -74,7 +74,17 @@ class PaperMethod(Method):
         "random_state": [Interval(Integral, 0, None)],
     }
 
-    def __init__(self, lam=0.01, *, max_sources=100, n_components="auto", projection="pca", tol=1e-3, newton_solver="auto", random_state=0):
+    def __init__(
+        self,
+        lam=0.01,
+        *,
+        max_sources=100,
+        n_components="auto",
+        projection="pca",
+        tol=1e-3,
+        newton_solver="auto",
+        random_state=0,
+    ):
         self.lam = lam
         self.max_sources = max_sources
         self.n_components = n_components
@@ -112,7 +122,12 @@ class PaperMethod(Method):
         self.n_iter_ = n_newton
         self.n_pcg_ = n_pcg
         keep = np.any(s > 0, axis=1)
-        params = {"n_components_used": int(m), "solver_status": status, "newton_iterations": n_newton, "pcg_iterations": n_pcg}
+        params = {
+            "n_components_used": int(m),
+            "solver_status": status,
+            "newton_iterations": n_newton,
+            "pcg_iterations": n_pcg,
+        }
         return Lighting(sh, transport.omega[keep], s[keep], params=params)
 
     def _components(self, basis):
@@ -121,7 +136,9 @@ class PaperMethod(Method):
         if self.n_components == "auto":
             return basis.auto_components()
         if self.n_components >= N:
-            raise InputError(f"The 'n_components' parameter of PaperMethod must be < N = {N} (paper Sec. 4.3). Got {self.n_components}.")
+            raise InputError(
+                f"The 'n_components' parameter of PaperMethod must be < N = {N} (paper Sec. 4.3). Got {self.n_components}."
+            )
         return int(self.n_components)
 
 

@@ -46,16 +46,21 @@ class SceneSpec:
     markers: np.ndarray | None = None
 
 
-def _spec(name: str, module, objects: Callable[[], ObjectList] | None = None,
-          description: str | None = None) -> SceneSpec:
+def _spec(
+    name: str, module, objects: Callable[[], ObjectList] | None = None, description: str | None = None
+) -> SceneSpec:
     """SceneSpec from a scene module's DESCRIPTION, CAMERA, objects and (optional) MARKERS."""
     markers = getattr(module, "MARKERS", None)
     if markers is not None:
         markers = np.array(markers, dtype=np.float64)
         markers.flags.writeable = False
-    return SceneSpec(name=name, description=description or module.DESCRIPTION,
-                     camera=copy.deepcopy(module.CAMERA), objects=objects or module.objects,
-                     markers=markers)
+    return SceneSpec(
+        name=name,
+        description=description or module.DESCRIPTION,
+        camera=copy.deepcopy(module.CAMERA),
+        objects=objects or module.objects,
+        markers=markers,
+    )
 
 
 #: Builtin scenes by name (the names a scene file's ``builtin`` or the CLI accept).
@@ -63,12 +68,19 @@ BUILTIN_SCENES: dict[str, SceneSpec] = {
     "flagpole": _spec("flagpole", flagpole),
     "teacup": _spec("teacup", teacup),
     "table-chairs": _spec("table-chairs", table_chairs),
-    "chair1": _spec("chair1", chair, functools.partial(chair.objects, chair.N_BARS_CHAIR1),
-                    f"chair1: a chair whose backrest has {chair.N_BARS_CHAIR1} vertical bars "
-                    "(paper Sec. 6.3.1, Fig. 8)."),
-    "chair2": _spec("chair2", chair, functools.partial(chair.objects, chair.N_BARS_CHAIR2),
-                    f"chair2: chair1 with {chair.N_BARS_CHAIR2} backrest bars instead of "
-                    f"{chair.N_BARS_CHAIR1} (paper Sec. 6.3.1, Fig. 8)."),
+    "chair1": _spec(
+        "chair1",
+        chair,
+        functools.partial(chair.objects, chair.N_BARS_CHAIR1),
+        f"chair1: a chair whose backrest has {chair.N_BARS_CHAIR1} vertical bars (paper Sec. 6.3.1, Fig. 8).",
+    ),
+    "chair2": _spec(
+        "chair2",
+        chair,
+        functools.partial(chair.objects, chair.N_BARS_CHAIR2),
+        f"chair2: chair1 with {chair.N_BARS_CHAIR2} backrest bars instead of "
+        f"{chair.N_BARS_CHAIR1} (paper Sec. 6.3.1, Fig. 8).",
+    ),
     "couch": _spec("couch", couch),
 }
 

@@ -6,8 +6,7 @@ import trimesh
 
 from . import primitives
 
-DESCRIPTION = ("A thin 6 m pole on a ground plane, seen from almost straight above "
-               "(paper Sec. 3, Fig. 1).")
+DESCRIPTION = "A thin 6 m pole on a ground plane, seen from almost straight above (paper Sec. 3, Fig. 1)."
 
 #: Pole height (m). At light elevation 45° its shadow is this long.
 POLE_HEIGHT = 6.0

@@ -20,7 +20,6 @@ __all__ = [
 ]
 
 
-
 def look_at_camera(eye, target, fov_y, size=128):
     """A builtin scene's camera as scene-file data: a ``size`` × ``size`` look-at camera with z up.
 
@@ -33,8 +32,15 @@ def look_at_camera(eye, target, fov_y, size=128):
     size : int, default=128
         Image width and height, pixels.
     """
-    return {"eye": list(eye), "target": list(target), "up": [0.0, 0.0, 1.0], "fov_y": float(fov_y),
-            "width": int(size), "height": int(size)}
+    return {
+        "eye": list(eye),
+        "target": list(target),
+        "up": [0.0, 0.0, 1.0],
+        "fov_y": float(fov_y),
+        "width": int(size),
+        "height": int(size),
+    }
+
 
 def _as_point(p, name: str) -> np.ndarray:
     """Return ``p`` as a finite float64 array of shape (3,), or raise naming ``name``."""
@@ -79,8 +85,7 @@ def ground(size: float = 20.0) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
 
 
-def box(extents: Sequence[float] = (1.0, 1.0, 1.0),
-        center: Sequence[float] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:
+def box(extents: Sequence[float] = (1.0, 1.0, 1.0), center: Sequence[float] = (0.0, 0.0, 0.0)) -> trimesh.Trimesh:
     """Axis-aligned closed box.
 
     Parameters
@@ -99,13 +104,15 @@ def box(extents: Sequence[float] = (1.0, 1.0, 1.0),
     if np.any(ext <= 0.0):
         raise ValueError(f"extents must all be > 0; got {extents!r}")
     c = _as_point(center, "center")
-    return trimesh.creation.box(extents=ext,
-                                transform=trimesh.transformations.translation_matrix(c))
+    return trimesh.creation.box(extents=ext, transform=trimesh.transformations.translation_matrix(c))
 
 
-def rounded_box(extents: Sequence[float] = (1.0, 1.0, 1.0),
-                center: Sequence[float] = (0.0, 0.0, 0.0), radius: float = 0.1,
-                subdivisions: int = 2) -> trimesh.Trimesh:
+def rounded_box(
+    extents: Sequence[float] = (1.0, 1.0, 1.0),
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    radius: float = 0.1,
+    subdivisions: int = 2,
+) -> trimesh.Trimesh:
     """Axis-aligned box with edges and corners rounded to ``radius`` (no sharp corners).
 
     Built as the convex hull of eight spheres of radius ``radius`` inset from the corners, so it
@@ -138,8 +145,12 @@ def rounded_box(extents: Sequence[float] = (1.0, 1.0, 1.0),
     return _outward(trimesh.convex.convex_hull(points))
 
 
-def rod(p0: Sequence[float] = (0.0, 0.0, 0.0), p1: Sequence[float] = (0.0, 0.0, 1.0),
-        radius: float = 0.05, sections: int = 16) -> trimesh.Trimesh:
+def rod(
+    p0: Sequence[float] = (0.0, 0.0, 0.0),
+    p1: Sequence[float] = (0.0, 0.0, 1.0),
+    radius: float = 0.05,
+    sections: int = 16,
+) -> trimesh.Trimesh:
     """Closed circular cylinder whose axis runs from ``p0`` to ``p1``.
 
     Parameters
@@ -161,13 +172,13 @@ def rod(p0: Sequence[float] = (0.0, 0.0, 0.0), p1: Sequence[float] = (0.0, 0.0, 
         raise ValueError(f"p0 and p1 must differ; got p0={p0!r}, p1={p1!r}")
     if int(sections) < 3:
         raise ValueError(f"sections must be >= 3; got {sections!r}")
-    mesh = trimesh.creation.cylinder(radius=_positive(radius, "radius"), segment=np.stack([a, b]),
-                                     sections=int(sections))
+    mesh = trimesh.creation.cylinder(
+        radius=_positive(radius, "radius"), segment=np.stack([a, b]), sections=int(sections)
+    )
     return _outward(mesh)
 
 
-def sphere(center: Sequence[float] = (0.0, 0.0, 0.0), radius: float = 1.0,
-           subdivisions: int = 2) -> trimesh.Trimesh:
+def sphere(center: Sequence[float] = (0.0, 0.0, 0.0), radius: float = 1.0, subdivisions: int = 2) -> trimesh.Trimesh:
     """Closed icosphere.
 
     Parameters
@@ -184,14 +195,14 @@ def sphere(center: Sequence[float] = (0.0, 0.0, 0.0), radius: float = 1.0,
     trimesh.Trimesh
         Watertight, outward normals.
     """
-    mesh = trimesh.creation.icosphere(subdivisions=int(subdivisions),
-                                      radius=_positive(radius, "radius"))
+    mesh = trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=_positive(radius, "radius"))
     mesh.apply_translation(_as_point(center, "center"))
     return mesh
 
 
-def ellipsoid(center: Sequence[float], radii: Sequence[float], subdivisions: int = 3,
-              rotation_z_deg: float = 0.0) -> trimesh.Trimesh:
+def ellipsoid(
+    center: Sequence[float], radii: Sequence[float], subdivisions: int = 3, rotation_z_deg: float = 0.0
+) -> trimesh.Trimesh:
     """Closed ellipsoid: an icosphere scaled by ``radii`` along x, y, z, then turned about z.
 
     Parameters
@@ -247,8 +258,9 @@ def lathe(profile: Sequence[Sequence[float]], sections: int = 64) -> trimesh.Tri
     return _outward(mesh)
 
 
-def _rotation_minimizing_frames(points: np.ndarray, normal_hint: np.ndarray | None
-                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rotation_minimizing_frames(
+    points: np.ndarray, normal_hint: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tangents, normals, binormals (each (n, 3)) along a polyline, by double reflection.
 
     Wang, Jüttler, Zheng & Liu, "Computation of rotation minimizing frames", ACM TOG 27(1), 2008.
@@ -282,8 +294,12 @@ def _rotation_minimizing_frames(points: np.ndarray, normal_hint: np.ndarray | No
     return tangents, normals, binormals
 
 
-def tube(path: Sequence[Sequence[float]], radius: float | Sequence[float], sections: int = 12,
-         normal_hint: Sequence[float] | None = None) -> trimesh.Trimesh:
+def tube(
+    path: Sequence[Sequence[float]],
+    radius: float | Sequence[float],
+    sections: int = 12,
+    normal_hint: Sequence[float] | None = None,
+) -> trimesh.Trimesh:
     """Closed tube swept along a polyline, with flat end caps (handles, bent bars).
 
     Parameters
@@ -322,17 +338,18 @@ def tube(path: Sequence[Sequence[float]], radius: float | Sequence[float], secti
     elif r.shape == (n,):
         r = np.stack([r, r], axis=1)
     if r.shape != (n, 2) or np.any(~np.isfinite(r)) or np.any(r <= 0.0):
-        raise ValueError(f"radius must be > 0 with shape (), (2,), (n,) or (n, 2), n={n}; "
-                         f"got {np.shape(radius)}")
+        raise ValueError(f"radius must be > 0 with shape (), (2,), (n,) or (n, 2), n={n}; got {np.shape(radius)}")
     hint = None if normal_hint is None else _as_point(normal_hint, "normal_hint")
     _, nor, bin_ = _rotation_minimizing_frames(pts, hint)
 
     theta = 2.0 * np.pi * np.arange(m) / m
     cos, sin = np.cos(theta), np.sin(theta)
     # ring vertex (i, j) = p_i + a_i cos θ_j N_i + b_i sin θ_j B_i; (N, B, T) is right-handed
-    rings = (pts[:, None, :]
-             + (r[:, 0, None] * cos)[:, :, None] * nor[:, None, :]
-             + (r[:, 1, None] * sin)[:, :, None] * bin_[:, None, :])
+    rings = (
+        pts[:, None, :]
+        + (r[:, 0, None] * cos)[:, :, None] * nor[:, None, :]
+        + (r[:, 1, None] * sin)[:, :, None] * bin_[:, None, :]
+    )
     vertices = np.concatenate([rings.reshape(-1, 3), pts[[0, -1]]])
     i = np.arange(n - 1)[:, None]
     j = np.arange(m)[None, :]
@@ -340,8 +357,7 @@ def tube(path: Sequence[Sequence[float]], radius: float | Sequence[float], secti
     b = i * m + (j + 1) % m
     c = (i + 1) * m + (j + 1) % m
     d = (i + 1) * m + j
-    side = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
-                           np.stack([a, c, d], -1).reshape(-1, 3)])
+    side = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     start, end = n * m, n * m + 1
     jj = np.arange(m)
     cap0 = np.stack([np.full(m, start), (jj + 1) % m, jj], axis=1)
@@ -374,5 +390,4 @@ def merge(meshes: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:
         vertices.append(np.asarray(mesh.vertices, dtype=np.float64))
         faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
         offset += len(mesh.vertices)
-    return trimesh.Trimesh(vertices=np.concatenate(vertices), faces=np.concatenate(faces),
-                           process=False)
+    return trimesh.Trimesh(vertices=np.concatenate(vertices), faces=np.concatenate(faces), process=False)

@@ -7,17 +7,19 @@ import trimesh
 
 from . import chair, primitives
 
-DESCRIPTION = ("A table and four chairs with thin legs on a ground plane, seen obliquely from "
-               "above; the legs cast thin shadows (paper Sec. 6.2.1, Figs. 4, 6).")
+DESCRIPTION = (
+    "A table and four chairs with thin legs on a ground plane, seen obliquely from "
+    "above; the legs cast thin shadows (paper Sec. 6.2.1, Figs. 4, 6)."
+)
 
 # Table dimensions (m).
-TABLE_LENGTH = 1.20      # along x
-TABLE_WIDTH = 0.80       # along y
-TABLE_TOP = 0.75         # height of the top face
+TABLE_LENGTH = 1.20  # along x
+TABLE_WIDTH = 0.80  # along y
+TABLE_TOP = 0.75  # height of the top face
 TOP_THICK = 0.03
-LEG_RADIUS = 0.02        # round legs, 4 cm thick
-LEG_INSET = 0.07         # from the top's edges to the leg axes
-APRON_HEIGHT = 0.07      # rails under the top joining the legs
+LEG_RADIUS = 0.02  # round legs, 4 cm thick
+LEG_INSET = 0.07  # from the top's edges to the leg axes
+APRON_HEIGHT = 0.07  # rails under the top joining the legs
 APRON_THICK = 0.02
 #: Chair backrest bars.
 CHAIR_BARS = 3
@@ -30,14 +32,15 @@ GROUND_SIZE = 16.0
 
 def table() -> trimesh.Trimesh:
     """Table at the origin (metres): top, four round legs, apron rails (closed shells)."""
-    top = primitives.box([TABLE_LENGTH, TABLE_WIDTH, TOP_THICK],
-                         [0.0, 0.0, TABLE_TOP - 0.5 * TOP_THICK])
+    top = primitives.box([TABLE_LENGTH, TABLE_WIDTH, TOP_THICK], [0.0, 0.0, TABLE_TOP - 0.5 * TOP_THICK])
     x = 0.5 * TABLE_LENGTH - LEG_INSET
     y = 0.5 * TABLE_WIDTH - LEG_INSET
     leg_top = TABLE_TOP - TOP_THICK + 0.002
-    legs = [primitives.rod([sx * x, sy * y, 0.0], [sx * x, sy * y, leg_top], LEG_RADIUS,
-                           sections=16)
-            for sx in (-1, 1) for sy in (-1, 1)]
+    legs = [
+        primitives.rod([sx * x, sy * y, 0.0], [sx * x, sy * y, leg_top], LEG_RADIUS, sections=16)
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     z = TABLE_TOP - TOP_THICK - 0.5 * APRON_HEIGHT + 0.001
     h = APRON_HEIGHT + 0.002
     # rails between the leg axes, their outer faces 15 mm inside the legs' outer sides
@@ -61,7 +64,7 @@ def chairs() -> list[tuple[str, trimesh.Trimesh]]:
     dy = 0.5 * TABLE_WIDTH + CHAIR_GAP + 0.5 * chair.SEAT_DEPTH
     dx = 0.5 * TABLE_LENGTH + CHAIR_GAP + 0.5 * chair.SEAT_DEPTH
     return [
-        ("chair_south", _placed_chair(180.0, (0.0, -dy))),   # front (+y) faces the table
+        ("chair_south", _placed_chair(180.0, (0.0, -dy))),  # front (+y) faces the table
         ("chair_north", _placed_chair(0.0, (0.0, dy))),
         ("chair_west", _placed_chair(90.0, (-dx, 0.0))),
         ("chair_east", _placed_chair(-90.0, (dx, 0.0))),
@@ -76,5 +79,8 @@ def objects() -> list[tuple[str, trimesh.Trimesh, float]]:
     ``chair_south``, ``chair_north``, ``chair_west``, ``chair_east`` and ``ground``; gray albedo 0.8
     each.
     """
-    return ([("table", table(), 0.8)] + [(n, m, 0.8) for n, m in chairs()]
-            + [("ground", primitives.ground(GROUND_SIZE), 0.8)])
+    return (
+        [("table", table(), 0.8)]
+        + [(n, m, 0.8) for n, m in chairs()]
+        + [("ground", primitives.ground(GROUND_SIZE), 0.8)]
+    )

@@ -258,7 +258,11 @@ def _pivots(S, qbb, k):
     """
     b = len(qbb)
     U, info = dpotrf(S, lower=0, clean=1)  # LAPACK directly: np.linalg.cholesky's wrapping costs more at b ≤ 64
-    if info == 0 and np.all(qbb > 0) and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb):
+    if (
+        info == 0
+        and np.all(qbb > 0)
+        and np.all(U.diagonal() ** 2 > _PIVOT_FACTOR * (k + 1 + np.arange(b)) * _EPS * qbb)
+    ):
         return np.ones(b, dtype=bool), U
     ok = np.zeros(b, dtype=bool)
     acc, Lc = [], np.zeros((0, 0))
@@ -404,8 +408,11 @@ class ActiveSet:
             else:  # Murty's rule: exchange only the infeasible index of largest number
                 j = max(int(v) for v in np.concatenate([fac.indices[neg], fac.indices[back], out]))
                 p = fac.pos[j]
-                neg, back, out = (np.array([p]) if p >= 0 and free[p] else neg[:0], np.array([p]) if p >= 0 and not free[p] else back[:0],
-                                  np.array([j]) if p < 0 else out[:0])
+                neg, back, out = (
+                    np.array([p]) if p >= 0 and free[p] else neg[:0],
+                    np.array([p]) if p >= 0 and not free[p] else back[:0],
+                    np.array([j]) if p < 0 else out[:0],
+                )
             self.held[neg] = True
             self.held[back] = False
             # Held positions at the end of the factor (typically indices that just entered with a
@@ -574,6 +581,9 @@ def solve_nonneg_lasso_gram(Q, q, lam, x0=None):
         raise ValueError(f"Q must be (N, N) and q (N,); got {Q.shape} and {q.shape}")
     if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(q))):
         raise ValueError("Q and q must be finite")
-    x, kkt = nnls_columns(0.5 * (Q + Q.T), (q - float(lam))[:, None], None if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 1))
+    x, kkt = nnls_columns(
+        0.5 * (Q + Q.T),
+        (q - float(lam))[:, None],
+        None if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 1),
+    )
     return x[:, 0], kkt
-

@@ -20,7 +20,9 @@ def cvxpy():
     try:
         import cvxpy as cp
     except ImportError as exc:  # pragma: no cover - cvxpy is a declared dependency
-        raise ImportError("the 'sdp' and 'haar' methods need cvxpy with Clarabel or SCS: pip install cvxpy clarabel") from exc
+        raise ImportError(
+            "the 'sdp' and 'haar' methods need cvxpy with Clarabel or SCS: pip install cvxpy clarabel"
+        ) from exc
     return cp
 
 

@@ -164,18 +164,14 @@ def _check_real_param(value, name: str, low: float, *, low_open: bool = False) -
         or (float(value) <= low if low_open else float(value) < low)
     )
     if bad:
-        raise ValueError(
-            f"The {name!r} parameter of l1ls_nonneg must be a float in {interval}. "
-            f"Got {value!r} instead."
-        )
+        raise ValueError(f"The {name!r} parameter of l1ls_nonneg must be a float in {interval}. Got {value!r} instead.")
     return float(value)
 
 
 def _check_int_param(value, name: str, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < low:
         raise ValueError(
-            f"The {name!r} parameter of l1ls_nonneg must be an int in [{low}, inf). "
-            f"Got {value!r} instead."
+            f"The {name!r} parameter of l1ls_nonneg must be an int in [{low}, inf). Got {value!r} instead."
         )
     return int(value)
 
@@ -444,8 +440,7 @@ class _Factor:
                 return x
             self.system.float64 = True
         if self.factor64 is None:
-            self.factor64 = scipy.linalg.cho_factor(self.exact64(), lower=True, overwrite_a=True,
-                                                    check_finite=False)
+            self.factor64 = scipy.linalg.cho_factor(self.exact64(), lower=True, overwrite_a=True, check_finite=False)
             self.n_iter = -1
         return scipy.linalg.cho_solve(self.factor64, b, check_finite=False)
 
@@ -597,9 +592,7 @@ def l1ls_nonneg(
             raise ValueError(f"x0 must have shape (n,), n={n}; got {x.shape}")
         _check_finite(x, "x0")
         if not np.all(x > 0):
-            raise ValueError(
-                f"x0 must be strictly positive (an interior point); got min(x0)={x.min()!r}"
-            )
+            raise ValueError(f"x0 must be strictly positive (an interior point); got min(x0)={x.min()!r}")
         x = x.copy()
     if gram is not None:
         gram = _as_float_array(gram, "gram")
@@ -614,10 +607,10 @@ def l1ls_nonneg(
     # x = 0 is optimal (Notes): return it exactly, with a zero duality gap.
     if lam >= lam_max:
         yy = float(y @ y)
-        hist = [dict(primal=yy, dual=yy, gap=0.0, rel_gap=0.0, t=math.nan, step=math.nan,
-                     pcg_iter=0, pcg_flag=-1)]
-        return L1LSResult(x=np.zeros(n), status="solved", n_newton=0, n_pcg=0, gap=0.0,
-                          history=hist, newton_solver=newton_solver)
+        hist = [dict(primal=yy, dual=yy, gap=0.0, rel_gap=0.0, t=math.nan, step=math.nan, pcg_iter=0, pcg_flag=-1)]
+        return L1LSResult(
+            x=np.zeros(n), status="solved", n_newton=0, n_pcg=0, gap=0.0, history=hist, newton_solver=newton_solver
+        )
 
     if newton_solver == "pcg":
         # Jacobi preconditioner: true diagonal of the Hessian 2AᵀA (unit columns would give 2).
@@ -661,8 +654,9 @@ def l1ls_nonneg(
             rel_gap = gap / abs(dual_best)
         else:
             rel_gap = math.inf
-        entry = dict(primal=primal, dual=dual_best, gap=gap, rel_gap=rel_gap, t=math.nan,
-                     step=math.nan, pcg_iter=0, pcg_flag=-1)
+        entry = dict(
+            primal=primal, dual=dual_best, gap=gap, rel_gap=rel_gap, t=math.nan, step=math.nan, pcg_iter=0, pcg_flag=-1
+        )
         history.append(entry)
         if rel_gap < tol:
             status = "solved"
@@ -702,11 +696,14 @@ def l1ls_nonneg(
             if k != 0 and pcg_iter == 0:
                 pcg_rtol *= 0.1
             if gram is None:
+
                 def hess_mv(v):
                     return 2.0 * (At @ (A @ v)) + d1 * v
             else:
+
                 def hess_mv(v):
                     return 2.0 * (gram @ v) + d1 * v
+
             dx, pcg_iter, pcg_flag = _pcg(hess_mv, -grad, dx, lambda r: inv_precond * r, pcg_rtol, max_pcg)
             n_pcg_total += pcg_iter
 
@@ -724,8 +721,7 @@ def l1ls_nonneg(
         for _ in range(_LS_MAX_ITER):
             new_x = x + s * dx
             if float(new_x.min()) > 0.0:
-                dphi = (s * (2.0 * zAdx + lam * sum_dx) + s * s * AdxAdx
-                        - float(np.log1p(s * dx_rel).sum()) / t)
+                dphi = s * (2.0 * zAdx + lam * sum_dx) + s * s * AdxAdx - float(np.log1p(s * dx_rel).sum()) / t
                 if dphi <= _LS_ALPHA * s * gdx:
                     accepted = True
                     break
@@ -748,19 +744,34 @@ def l1ls_nonneg(
             status = "stalled"
         floor = f"its round-off floor for this problem is about {gap_floor:.2g}"
         if status == "stalled":
-            message = (f"relative duality gap stalled at {rel_gap:.3g} > tol {tol:g} after {n_newton} Newton "
-                       f"steps, at its round-off floor (about {gap_floor:.2g} for this problem): x is as "
-                       "close to optimal as float64 can certify")
+            message = (
+                f"relative duality gap stalled at {rel_gap:.3g} > tol {tol:g} after {n_newton} Newton "
+                f"steps, at its round-off floor (about {gap_floor:.2g} for this problem): x is as "
+                "close to optimal as float64 can certify"
+            )
         elif status == "failed":
-            message = (f"line search found no decrease in {_LS_MAX_ITER} steps at relative duality gap "
-                       f"{rel_gap:.3g} > tol {tol:g} after {n_newton} Newton steps; {floor}")
+            message = (
+                f"line search found no decrease in {_LS_MAX_ITER} steps at relative duality gap "
+                f"{rel_gap:.3g} > tol {tol:g} after {n_newton} Newton steps; {floor}"
+            )
         else:
-            message = (f"max_newton={max_newton} Newton steps taken, relative duality gap {rel_gap:.3g} "
-                       f"> tol {tol:g}; {floor}")
-    return L1LSResult(x=x, status=status, n_newton=n_newton, n_pcg=n_pcg_total, gap=rel_gap,
-                      history=history, newton_solver=newton_solver, n_refine=n_refine_total,
-                      n_float64=n_float64, n_correct=n_correct_total, gap_floor=gap_floor,
-                      message=message)
+            message = (
+                f"max_newton={max_newton} Newton steps taken, relative duality gap {rel_gap:.3g} > tol {tol:g}; {floor}"
+            )
+    return L1LSResult(
+        x=x,
+        status=status,
+        n_newton=n_newton,
+        n_pcg=n_pcg_total,
+        gap=rel_gap,
+        history=history,
+        newton_solver=newton_solver,
+        n_refine=n_refine_total,
+        n_float64=n_float64,
+        n_correct=n_correct_total,
+        gap_floor=gap_floor,
+        message=message,
+    )
 
 
 def _gap_floor(abs_A, y, x, dual):
@@ -823,11 +834,13 @@ def kkt_violation(A, y, lam, x) -> float:
     """
     A, y = _validate_problem(A, y)
     n = A.shape[1]
-    if isinstance(lam, bool) or not isinstance(lam, numbers.Real) or not (float(lam) >= 0) \
-            or not math.isfinite(float(lam)):
-        raise ValueError(
-            f"The 'lam' parameter of kkt_violation must be a float in [0, inf). Got {lam!r} instead."
-        )
+    if (
+        isinstance(lam, bool)
+        or not isinstance(lam, numbers.Real)
+        or not (float(lam) >= 0)
+        or not math.isfinite(float(lam))
+    ):
+        raise ValueError(f"The 'lam' parameter of kkt_violation must be a float in [0, inf). Got {lam!r} instead.")
     lam = float(lam)
     x = _as_float_array(x, "x")
     if x.shape != (n,):

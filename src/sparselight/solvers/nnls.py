@@ -77,12 +77,12 @@ def _symmetrize_inplace(G: np.ndarray, tile: int = 512) -> float:
     asym = 0.0
     for i in range(0, n, tile):
         for j in range(i, n, tile):
-            upper = G[i:i + tile, j:j + tile]
-            lower_t = G[j:j + tile, i:i + tile].T
+            upper = G[i : i + tile, j : j + tile]
+            lower_t = G[j : j + tile, i : i + tile].T
             asym = max(asym, float(np.abs(upper - lower_t).max()))
             mean = 0.5 * (upper + lower_t)
-            G[i:i + tile, j:j + tile] = mean
-            G[j:j + tile, i:i + tile] = mean.T
+            G[i : i + tile, j : j + tile] = mean
+            G[j : j + tile, i : i + tile] = mean.T
     return asym
 
 
@@ -177,31 +177,24 @@ def nnls_gram(G, c, *, max_iter=None, kkt_tol=_KKT_TOL) -> NNLSResult:
     g_max = float(np.abs(G).max())
     asym = _symmetrize_inplace(G)
     if asym > _SYM_RTOL * g_max:
-        raise ValueError(
-            f"G must be symmetric; got max|G - G.T| = {asym:.3g} (max|G| = {g_max:.3g})"
-        )
+        raise ValueError(f"G must be symmetric; got max|G - G.T| = {asym:.3g} (max|G| = {g_max:.3g})")
     if float(np.diag(G).min()) < 0.0:
         raise ValueError(f"G must be positive semidefinite; got min(diag(G)) = {np.diag(G).min():.3g}")
     if max_iter is None:
         max_iter = max(3 * N, 100)
     elif isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
         raise ValueError(
-            f"The 'max_iter' parameter of nnls_gram must be an int in [1, inf) or None. "
-            f"Got {max_iter!r} instead."
+            f"The 'max_iter' parameter of nnls_gram must be an int in [1, inf) or None. Got {max_iter!r} instead."
         )
     if isinstance(kkt_tol, bool) or not isinstance(kkt_tol, numbers.Real) or not kkt_tol > 0:
-        raise ValueError(
-            f"The 'kkt_tol' parameter of nnls_gram must be a float in (0, inf). Got {kkt_tol!r} instead."
-        )
+        raise ValueError(f"The 'kkt_tol' parameter of nnls_gram must be a float in (0, inf). Got {kkt_tol!r} instead.")
     solver = ActiveSet(G, np.ascontiguousarray(c)[:, None])
     solver.solve([1.0], max_iter=max_iter)
     x = solver.x()
     kkt = _kkt(G, c, x)
     if kkt > kkt_tol:
         why = f" after reaching max_iter={max_iter}" if solver.n_iter >= max_iter else ""
-        raise RuntimeError(
-            f"nnls_gram: KKT conditions violated{why}: scaled violation {kkt:.3g} > kkt_tol={kkt_tol:g}"
-        )
+        raise RuntimeError(f"nnls_gram: KKT conditions violated{why}: scaled violation {kkt:.3g} > kkt_tol={kkt_tol:g}")
     return NNLSResult(x=x, n_iter=solver.n_iter, kkt=kkt)
 
 
@@ -251,10 +244,10 @@ def nnls(T, b, *, max_iter=None, kkt_tol=_KKT_TOL) -> NNLSResult:
     G = np.zeros((N, N))
     c = np.zeros(N)
     for start in range(0, d, _GRAM_BLOCK_ROWS):
-        block = np.asarray(T[start:start + _GRAM_BLOCK_ROWS], dtype=np.float64)
+        block = np.asarray(T[start : start + _GRAM_BLOCK_ROWS], dtype=np.float64)
         _check_finite(block, "T")
         G += block.T @ block
-        c += block.T @ b[start:start + _GRAM_BLOCK_ROWS]
+        c += block.T @ b[start : start + _GRAM_BLOCK_ROWS]
     return nnls_gram(G, c, max_iter=max_iter, kkt_tol=kkt_tol)
 
 

@@ -13,8 +13,15 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["MEMORY_ENV", "LIMIT_FRACTION", "available_memory", "memory_limit", "primary_bytes", "transport_bytes",
-           "check_memory"]
+__all__ = [
+    "MEMORY_ENV",
+    "LIMIT_FRACTION",
+    "available_memory",
+    "memory_limit",
+    "primary_bytes",
+    "transport_bytes",
+    "check_memory",
+]
 
 MEMORY_ENV = "SPARSELIGHT_MAX_MEMORY"
 LIMIT_FRACTION = 0.5  # of the available memory
@@ -76,8 +83,9 @@ def memory_limit():
     if env:
         m = re.fullmatch(r"(\d+(?:\.\d*)?)\s*([KMGT]?)B?", env, flags=re.IGNORECASE)
         if not m:
-            raise InputError(f"${MEMORY_ENV}={env!r}: expected a number of bytes, optionally with K, M, G or T "
-                             "(e.g. 8G)")
+            raise InputError(
+                f"${MEMORY_ENV}={env!r}: expected a number of bytes, optionally with K, M, G or T (e.g. 8G)"
+            )
         return float(m.group(1)) * _SUFFIX[m.group(2).upper()], f"set by ${MEMORY_ENV}"
     avail = available_memory()
     if avail is None:
@@ -114,5 +122,7 @@ def check_memory(need, detail, what):
     limit, how = memory_limit()
     if limit is None or need <= limit:
         return
-    raise InputError(f"{what} needs about {_gb(need)} of memory ({detail}), more than the {_gb(limit)} allowed "
-                     f"({how}); lower the image size (--size), the directions N (--directions) or spp (--spp)")
+    raise InputError(
+        f"{what} needs about {_gb(need)} of memory ({detail}), more than the {_gb(limit)} allowed "
+        f"({how}); lower the image size (--size), the directions N (--directions) or spp (--spp)"
+    )

@@ -50,8 +50,14 @@ from . import DEFAULT_DIRECTIONS, DEFAULT_SPP, Transport, _check_directions, _ch
 from ._embree import EmbreeTracer, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir
 
-__all__ = ["BlockedTransport", "OutOfCoreMatrix", "build_blocked_transport", "block_rows", "default_memory_limit",
-           "incore_bytes"]
+__all__ = [
+    "BlockedTransport",
+    "OutOfCoreMatrix",
+    "build_blocked_transport",
+    "block_rows",
+    "default_memory_limit",
+    "incore_bytes",
+]
 
 VERSION = "sparselight.transport.zarr/1"
 _ROW_COPIES = 16  # bytes per row of T and direction: float32 chunk, its copy out of zarr, float64 conversion
@@ -98,8 +104,10 @@ def block_rows(n_directions, spp, memory_limit):
     rows = (int(memory_limit) - fixed) // per_row
     if rows < 1:
         need = fixed + per_row
-        raise InputError(f"memory limit {int(memory_limit)} bytes is too small for N = {N} directions: one row of T "
-                         f"and the N x N Gram matrices need {need} bytes ({need / 2**20:.1f} MiB)")
+        raise InputError(
+            f"memory limit {int(memory_limit)} bytes is too small for N = {N} directions: one row of T "
+            f"and the N x N Gram matrices need {need} bytes ({need / 2**20:.1f} MiB)"
+        )
     return int(rows - rows % _ADJOINT_ROWS if rows >= _ADJOINT_ROWS else rows)
 
 
@@ -166,8 +174,11 @@ def _pack_samples(samples):
 
 
 def _unpack_samples(packed):
-    return {"origin": np.ascontiguousarray(packed[:, 0:3]), "normal": np.ascontiguousarray(packed[:, 3:6]),
-            "weight": np.ascontiguousarray(packed[:, 6])}
+    return {
+        "origin": np.ascontiguousarray(packed[:, 0:3]),
+        "normal": np.ascontiguousarray(packed[:, 3:6]),
+        "weight": np.ascontiguousarray(packed[:, 6]),
+    }
 
 
 _WRITABLE = {}  # per process: the arrays of the store being built, opened once
@@ -240,8 +251,17 @@ def _store_path(scene, omega, spp, cache):
     return entry.npz.with_suffix(".zarr")
 
 
-def build_blocked_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True,
-                            memory_limit=None, client=None, progress=False):
+def build_blocked_transport(
+    scene,
+    n_directions=DEFAULT_DIRECTIONS,
+    spp=DEFAULT_SPP,
+    *,
+    omega=None,
+    cache=True,
+    memory_limit=None,
+    client=None,
+    progress=False,
+):
     """Ray trace (or open from the cache) a scene's light transport out of core, in blocks of pixel rows.
 
     Parameters
@@ -314,11 +334,20 @@ def build_blocked_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_
             del G_block
         t2 = time.perf_counter()
         group.create_array("gram", data=G, chunks=(N, N), compressors=[_zstd()])
-        group.attrs.update({
-            "version": VERSION, "scene": scene.name, "scene_hash": scene.content_hash, "n_directions": N,
-            "spp": int(spp), "shape": [int(cam.height), int(cam.width)], "n_pixels": d, "block_rows": rows,
-            "timings": {"primary_s": t1 - t0, "shadow_s": t2 - t1}, "complete": True,
-        })
+        group.attrs.update(
+            {
+                "version": VERSION,
+                "scene": scene.name,
+                "scene_hash": scene.content_hash,
+                "n_directions": N,
+                "spp": int(spp),
+                "shape": [int(cam.height), int(cam.width)],
+                "n_pixels": d,
+                "block_rows": rows,
+                "timings": {"primary_s": t1 - t0, "shadow_s": t2 - t1},
+                "complete": True,
+            }
+        )
         shutil.rmtree(path, ignore_errors=True)
         os.replace(tmp, path)
     except BaseException:
@@ -368,8 +397,11 @@ def _open_store(path, scene, rows, check=True):
         transport.timings = {**meta.get("timings", {}), "cached": True}
         return transport
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        warnings.warn(f"out-of-core transport store {Path(path).name} is unusable ({exc}); rebuilding it",
-                      RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"out-of-core transport store {Path(path).name} is unusable ({exc}); rebuilding it",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
 
 
@@ -398,8 +430,10 @@ class OutOfCoreMatrix:
         return f"OutOfCoreMatrix(shape={self.shape}, dtype=float32)"
 
     def __array__(self, dtype=None, copy=None):
-        raise TypeError("the out-of-core transport's T does not fit in memory: use T @ W, T[rows] or the transport's "
-                        "block-wise gram/adjoint/render_weights")
+        raise TypeError(
+            "the out-of-core transport's T does not fit in memory: use T @ W, T[rows] or the transport's "
+            "block-wise gram/adjoint/render_weights"
+        )
 
     def __matmul__(self, W):
         W = np.asarray(W)
@@ -511,8 +545,10 @@ class BlockedTransport(Transport):
                 try:
                     arrays[name] = self._group[name][a * per : b * per]
                 except Exception as exc:  # a chunk that fails its checksum or cannot be read
-                    raise RuntimeError(f"out-of-core transport store {self.path}: cannot read {name} rows {a}-{b} "
-                                       f"({type(exc).__name__}: {exc}); delete the store to rebuild it") from exc
+                    raise RuntimeError(
+                        f"out-of-core transport store {self.path}: cannot read {name} rows {a}-{b} "
+                        f"({type(exc).__name__}: {exc}); delete the store to rebuild it"
+                    ) from exc
             yield a, b, arrays
 
     def _blocks(self, names=("T",), rows=None):
@@ -638,8 +674,9 @@ class BlockedTransport(Transport):
                 raise ValueError(f"weights must be finite, non-negative and of shape {rows.shape}; got {w.shape}")
             sqrt_w = np.sqrt(w) if sqrt_w is None else sqrt_w * np.sqrt(w)
         stored = rows if self._rows is None else self._rows[rows]
-        sub = BlockedTransport(self.scene, self.path, spp=self.spp, block_rows=self.block_rows, rows=stored,
-                               sqrt_weight=sqrt_w)
+        sub = BlockedTransport(
+            self.scene, self.path, spp=self.spp, block_rows=self.block_rows, rows=stored, sqrt_weight=sqrt_w
+        )
         sub._owner = self._owner
         if "_tracer" in self.__dict__:
             sub.__dict__["_tracer"] = self._tracer

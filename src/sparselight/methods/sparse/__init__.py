@@ -199,8 +199,20 @@ class SparseMethod(Method):
         "lambda_ratio": [Interval(Real, 0, 1, closed="right"), Options(None)],
     }
 
-    def __init__(self, lambda_rule="noise", *, cv_folds=5, block_fraction=0.125, cv_rule="min", refine=True,
-                 refine_sources=3, max_traces=150, merge_radius=1.5, random_state=0, lambda_ratio=None):
+    def __init__(
+        self,
+        lambda_rule="noise",
+        *,
+        cv_folds=5,
+        block_fraction=0.125,
+        cv_rule="min",
+        refine=True,
+        refine_sources=3,
+        max_traces=150,
+        merge_radius=1.5,
+        random_state=0,
+        lambda_ratio=None,
+    ):
         self.lambda_rule = lambda_rule
         self.cv_folds = cv_folds
         self.block_fraction = block_fraction
@@ -284,8 +296,16 @@ class SparseMethod(Method):
         if self.refine and len(S) and self.refine_sources and self.max_traces:
             with self._timed("refine_s"):
                 directions, s, lobes, source_obs, refined, kkt_r, self.n_traces_ = refine(
-                    transport, b, Utb, S, s, lobes, refine_sources=self.refine_sources, max_traces=self.max_traces,
-                    merge_radius=self.merge_radius)
+                    transport,
+                    b,
+                    Utb,
+                    S,
+                    s,
+                    lobes,
+                    refine_sources=self.refine_sources,
+                    max_traces=self.max_traces,
+                    merge_radius=self.merge_radius,
+                )
             kkt = max(kkt, kkt_r)
         sh = (g @ lobes).T  # (C, 9): non-negative radiance on the whole sphere
         keep = np.any(s > 0, axis=1)
@@ -299,9 +319,13 @@ class SparseMethod(Method):
             "lambda": float(self.lambda_),
             "lambda_ratio": float(self.lambda_ratio_),
             "lambda_max": float(lam_max),
-            "lambda_rule": ("fixed ratio to lambda_max (lambda_ratio parameter)" if self.lambda_ratio is not None
-                            else f"{K}-fold block cross-validation of the refit model, rule {self.cv_rule!r}" if K
-                            else "scaled lasso: lambda = sigma * sqrt(2 log N max_k ||(I-P)T_k||^2) / d, sigma the residual RMS"),
+            "lambda_rule": (
+                "fixed ratio to lambda_max (lambda_ratio parameter)"
+                if self.lambda_ratio is not None
+                else f"{K}-fold block cross-validation of the refit model, rule {self.cv_rule!r}"
+                if K
+                else "scaled lasso: lambda = sigma * sqrt(2 log N max_k ||(I-P)T_k||^2) / d, sigma the residual RMS"
+            ),
             "noise_sigma": self.noise_sigma_,
             "cv_path": [[float(v) for v in row] for row in self.cv_path_],
             "n_support": int(len(S)),

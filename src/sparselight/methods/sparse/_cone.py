@@ -84,8 +84,11 @@ def nnls_with_lobes(Q, F, n_sources, *, x0=None, sources=None):
         z = np.zeros(len(Q))
         for _ in range(_MAX_OUTER):
             cols = np.concatenate([allowed, n + np.asarray(lobes, dtype=np.int64)])
-            x = _solve_with_exchange(Q[np.ix_(cols, cols)], f[cols],
-                                     np.flatnonzero(np.isin(cols, np.concatenate([support, n + np.asarray(lobes, dtype=np.int64)]))))
+            x = _solve_with_exchange(
+                Q[np.ix_(cols, cols)],
+                f[cols],
+                np.flatnonzero(np.isin(cols, np.concatenate([support, n + np.asarray(lobes, dtype=np.int64)]))),
+            )
             z = np.zeros(len(Q))
             z[cols] = x
             support = allowed[z[allowed] > 0]

@@ -167,14 +167,22 @@ def cross_validate(projection, fold, y, u_y, u_ho, lam_max, ratios, block_fracti
         tr = fd.train
         u_tr = u_y - u_ho[:, f]
         y_ho = y[fold == f]
-        states.append({
-            "fd": fd, "solver": ActiveSet(tr.Q, np.column_stack([tr.project(u_tr), np.ones(N)]), _held_out_block(G, tr)),
-            "h_tr": Y_omega.T @ u_tr, "u_ho": u_ho[:, f], "h_ho": Y_omega.T @ u_ho[:, f], "yy": float(y_ho @ y_ho),
-            "d_tr": d - fd.n_pixels,
-        })
+        states.append(
+            {
+                "fd": fd,
+                "solver": ActiveSet(tr.Q, np.column_stack([tr.project(u_tr), np.ones(N)]), _held_out_block(G, tr)),
+                "h_tr": Y_omega.T @ u_tr,
+                "u_ho": u_ho[:, f],
+                "h_ho": Y_omega.T @ u_ho[:, f],
+                "yy": float(y_ho @ y_ho),
+                "d_tr": d - fd.n_pixels,
+            }
+        )
     if len(states) < 2:
-        raise InputError(f"cross-validation needs pixels in at least 2 of the {len(folds)} folds; "
-                         f"the image is too small for block_fraction={block_fraction}")
+        raise InputError(
+            f"cross-validation needs pixels in at least 2 of the {len(folds)} folds; "
+            f"the image is too small for block_fraction={block_fraction}"
+        )
     path, supports, best, since_best = [], [], np.inf, 0
     for j, ratio in enumerate(ratios):
         errs, union = [], []
@@ -188,8 +196,13 @@ def cross_validate(projection, fold, y, u_y, u_ho, lam_max, ratios, block_fracti
                 z = np.zeros(solver.fac.k)
             idx, k = solver.fac.indices, solver.fac.k
             c = np.linalg.solve(tr.HtH, st["h_tr"] - tr.HtT[:, idx] @ z)
-            err = (st["yy"] - 2.0 * (c @ st["h_ho"] + z @ st["u_ho"][idx]) + c @ fd.HtH @ c
-                   + 2.0 * c @ (fd.HtT[:, idx] @ z) + z @ (solver.fac.blk[:k, :k] @ z))
+            err = (
+                st["yy"]
+                - 2.0 * (c @ st["h_ho"] + z @ st["u_ho"][idx])
+                + c @ fd.HtH @ c
+                + 2.0 * c @ (fd.HtT[:, idx] @ z)
+                + z @ (solver.fac.blk[:k, :k] @ z)
+            )
             errs.append(max(err, 0.0) / fd.n_pixels)
         errs = np.array(errs)
         path.append((float(np.mean(errs)), float(np.std(errs, ddof=1) / np.sqrt(len(errs)))))

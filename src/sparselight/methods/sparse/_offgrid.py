@@ -110,8 +110,9 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         free = np.concatenate([near, np.ones(len(A), dtype=bool)])
         fixed = np.concatenate([far, np.zeros(len(A), dtype=bool)])
         X_try = np.vstack([E_try[idx], A])
-        X_loc, kkt_i = nnls_with_lobes(Q[np.ix_(free, free)], q[free] - Q[np.ix_(free, fixed)] @ X_try[fixed],
-                                       int(near.sum()), x0=X_try[free])
+        X_loc, kkt_i = nnls_with_lobes(
+            Q[np.ix_(free, free)], q[free] - Q[np.ix_(free, fixed)] @ X_try[fixed], int(near.sum()), x0=X_try[free]
+        )
         kkt = max(kkt, kkt_i)
         X_after = X_try.copy()
         X_after[free] = X_loc
@@ -122,20 +123,22 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         if accepted:
             E = E_try
             E[idx] = X_after[: len(idx)]
-            A = X_after[len(idx):]
+            A = X_after[len(idx) :]
         else:
             E = E_before
-        refined.append({
-            "accepted": bool(accepted),
-            "residual_reduction": float((obj_before - obj) / max(abs(obj_before), 1e-300)),
-            "from_direction": [float(v) for v in cols.directions[i]],
-            "start_direction": [float(v) for v in start],
-            "direction": [float(v) for v in omega],
-            "moved_deg": float(np.degrees(np.arccos(np.clip(omega @ cols.directions[i], -1, 1)))),
-            "merged_grid_sources": int(len(members)),
-            "fragments_kept": int(np.sum(E[members].mean(axis=1) > 0)) if accepted else int(len(members)),
-            "traces": int(n_traces),
-        })
+        refined.append(
+            {
+                "accepted": bool(accepted),
+                "residual_reduction": float((obj_before - obj) / max(abs(obj_before), 1e-300)),
+                "from_direction": [float(v) for v in cols.directions[i]],
+                "start_direction": [float(v) for v in start],
+                "direction": [float(v) for v in omega],
+                "moved_deg": float(np.degrees(np.arccos(np.clip(omega @ cols.directions[i], -1, 1)))),
+                "merged_grid_sources": int(len(members)),
+                "fragments_kept": int(np.sum(E[members].mean(axis=1) > 0)) if accepted else int(len(members)),
+                "traces": int(n_traces),
+            }
+        )
     active = np.flatnonzero(E.mean(axis=1) > 0)
     if any(r["accepted"] for r in refined):
         # The moves were kept on local refits; one global refit (warm-started) lets every
@@ -144,7 +147,7 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         X, kkt_g = nnls_with_lobes(Q, q, len(active), x0=np.vstack([E[active], A]))
         kkt = max(kkt, kkt_g)
         E[:] = 0.0
-        E[active], A = X[: len(active)], X[len(active):]
+        E[active], A = X[: len(active)], X[len(active) :]
         active = np.flatnonzero(E.mean(axis=1) > 0)
     BtB, HtB, _, _ = cols.gram(active)
     # ‖(I − P) B_k‖² per source, over the largest on the grid (`observability`).
