@@ -16,7 +16,8 @@ pixels with the true normals (I_p = b·n_p, direction b/‖b‖).
 The cast-shadow half (``--cast``) runs the same lights (every third) on the builtin teacup and
 table-chairs with their own (Lambertian) materials, where shadows carry the direction.
 
-    python benchmarks/bench_convex.py [--size 128] [--directions 1000] [--mitsuba-spp 256] [--methods sparse,nnl,...] [--cast]
+    python benchmarks/bench_convex.py [--size 128] [--directions 1000] [--mitsuba-spp 256]
+        [--methods sparse,nnl,...] [--cast]
 """
 
 import argparse
@@ -78,7 +79,10 @@ def light_directions():
 
 
 def blob_mesh():
-    """A unit-radius sphere with low-frequency bumps: r(ω) = 1 + 0.08 (ω_x ω_y + 0.7 ω_z² − 0.4 ω_x), centred at z = 1."""
+    """A unit-radius sphere with low-frequency bumps, centred at z = 1.
+
+    r(ω) = 1 + 0.08 (ω_x ω_y + 0.7 ω_z² − 0.4 ω_x).
+    """
     m = trimesh.creation.icosphere(subdivisions=4)
     v = m.vertices / np.linalg.norm(m.vertices, axis=1, keepdims=True)
     r = 1.0 + 0.08 * (v[:, 0] * v[:, 1] + 0.7 * v[:, 2] ** 2 - 0.4 * v[:, 0])
@@ -140,9 +144,9 @@ def lambertian_reference(scene, image):
     """
     _, pixel_index, _, samples = primary_samples(scene, 1)
     n = samples["normal"].astype(np.float64)
-    I = image.reshape(-1, image.shape[-1]).mean(axis=1)[pixel_index]
-    lit = I > 0.05 * I.max()  # well above the noise floor (read noise ≈ 0.2% of full scale)
-    b, *_ = np.linalg.lstsq(n[lit], I[lit], rcond=None)
+    intensity = image.reshape(-1, image.shape[-1]).mean(axis=1)[pixel_index]
+    lit = intensity > 0.05 * intensity.max()  # well above the noise floor (read noise ≈ 0.2% of full scale)
+    b, *_ = np.linalg.lstsq(n[lit], intensity[lit], rcond=None)
     return b
 
 

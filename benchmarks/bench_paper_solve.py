@@ -40,7 +40,8 @@ def main():
     args = ap.parse_args()
     env = bundled_probe(args.probe)
     print(
-        f"{'size':>5s} {'N':>5s} {'m':>5s} {'solver':>8s} {'time (s)':>9s} {'objective':>12s} {'excess':>9s} {'KKT':>9s} {'status':>10s}"
+        f"{'size':>5s} {'N':>5s} {'m':>5s} {'solver':>8s} {'time (s)':>9s} {'objective':>12s} {'excess':>9s} "
+        f"{'KKT':>9s} {'status':>10s}"
     )
     for size in args.sizes:
         scene = builtin_scene("teacup", size, size)
@@ -61,7 +62,8 @@ def main():
                 rows = compare_solvers(A, y, 0.01, repeats=args.repeats, solvers=args.solvers)
             for row in rows:
                 print(
-                    f"{size:5d} {n:5d} {m:5d} {row['solver']:>8s} {row['time_s']:9.3f} {row['objective']:12.6g} {row['excess']:9.2e} {row['kkt']:9.2e} {str(row['status']):>10s}"
+                    f"{size:5d} {n:5d} {m:5d} {row['solver']:>8s} {row['time_s']:9.3f} {row['objective']:12.6g} "
+                    f"{row['excess']:9.2e} {row['kkt']:9.2e} {str(row['status']):>10s}"
                 )
             print(f"{'':17s} basis (Gram, PCA, projection): {t_basis:.2f} s")
 

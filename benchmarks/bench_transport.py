@@ -73,10 +73,12 @@ def main():
     args = ap.parse_args()
     omega, _ = fibonacci_hemisphere(args.directions)
     print(
-        f"{args.size}², N = {args.directions}, {THREADS} threads, best of {args.repeat}; load average {os.getloadavg()[0]:.2f} at start"
+        f"{args.size}², N = {args.directions}, {THREADS} threads, best of {args.repeat}; load average "
+        f"{os.getloadavg()[0]:.2f} at start"
     )
     print(
-        f"{'scene':14s} {'spp':>4s} {'rays (M)':>9s} {'build (s)':>10s} {'build Mrays/s':>14s} {'raw Mrays/s':>12s} {'ratio':>6s} {'rounds':>10s} {'cpu':>5s}  target {TARGET:.2f}"
+        f"{'scene':14s} {'spp':>4s} {'rays (M)':>9s} {'build (s)':>10s} {'build Mrays/s':>14s} {'raw Mrays/s':>12s} "
+        f"{'ratio':>6s} {'rounds':>10s} {'cpu':>5s}  target {TARGET:.2f}"
     )
     failed = 0
     for name in args.scenes:
@@ -99,8 +101,9 @@ def main():
             verdict = "PASS" if ratio >= TARGET else "FAIL"
             failed += verdict == "FAIL"
             print(
-                f"{name:14s} {spp:4d} {rays / 1e6:9.1f} {build:10.2f} {rays / build / 1e6:14.1f} {rays / raw / 1e6:12.1f} "
-                f"{ratio:6.2f} {min(rounds):5.2f}-{max(rounds):4.2f} {raw_cpu / build_cpu:5.2f}  {verdict}",
+                f"{name:14s} {spp:4d} {rays / 1e6:9.1f} {build:10.2f} {rays / build / 1e6:14.1f} "
+                f"{rays / raw / 1e6:12.1f} {ratio:6.2f} {min(rounds):5.2f}-{max(rounds):4.2f} "
+                f"{raw_cpu / build_cpu:5.2f}  {verdict}",
                 flush=True,
             )
     print(f"load average {os.getloadavg()[0]:.2f} at end; {failed} row(s) below target")

@@ -141,8 +141,11 @@ def test_rotate_envmap_whole_and_fractional_texels(rng):
 def test_downsample_preserves_power(rng):
     env = rng.random((32, 64, 3)).astype(np.float32)
     small = downsample_envmap(env, 4)
-    p = lambda e: (e * equirect_solid_angle(e.shape[1], e.shape[0])[:, None, None]).sum((0, 1))
-    assert np.allclose(p(small), p(env), rtol=1e-5)
+
+    def power(e):
+        return (e * equirect_solid_angle(e.shape[1], e.shape[0])[:, None, None]).sum((0, 1))
+
+    assert np.allclose(power(small), power(env), rtol=1e-5)
 
 
 # -- photographs, written by other libraries (or by hand) and read with read_image -------------------------

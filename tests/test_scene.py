@@ -119,7 +119,8 @@ def test_broken_empty_and_non_triangle_meshes(tmp_path):
     (tmp_path / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     (tmp_path / "empty.obj").write_text("# nothing\n")
     (tmp_path / "points.ply").write_text(
-        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n"
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+        "0 0 0\n1 1 1\n"
     )
     for name in ("broken.ply", "empty.obj", "points.ply"):
         with pytest.raises(InputError, match=name.split(".")[0]):

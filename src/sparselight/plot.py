@@ -176,7 +176,9 @@ def save_coefficients(path, transport, lightings, *, title=""):
 
 
 def save_direction_track(path, labels, tracks, *, errors=None, failed=(), title=""):
-    """Directions over a sequence of frames: elevation (top) and azimuth (middle) per frame, one marker series per track.
+    """Directions over a sequence of frames.
+
+    Elevation (top) and azimuth (middle) per frame, one marker series per track.
 
     Parameters
     ----------

@@ -128,7 +128,10 @@ def _probe_variant(variant):
 
 
 def _choose_variant(available, forced, probe):
-    """The variant to use: ``forced`` if given (validated), else the first preferred one ``probe`` accepts, else scalar_rgb."""
+    """The variant to use.
+
+    ``forced`` if given (validated), else the first preferred one ``probe`` accepts, else scalar_rgb.
+    """
     if forced:
         if forced not in available or not forced.endswith("_rgb"):
             rgb = ", ".join(sorted(v for v in available if v.endswith("_rgb")))
@@ -144,7 +147,8 @@ def _choose_variant(available, forced, probe):
             f"this Mitsuba build has none of the variants {', '.join(_PREFERRED_VARIANTS + (_FALLBACK_VARIANT,))}"
         )
     warnings.warn(
-        "Mitsuba's LLVM variants do not work here (missing or incompatible libLLVM); falling back to the much slower scalar_rgb",
+        "Mitsuba's LLVM variants do not work here (missing or incompatible libLLVM); falling back to the much slower "
+        "scalar_rgb",
         RuntimeWarning,
         stacklevel=3,
     )
@@ -557,7 +561,8 @@ def mitsuba_scene_dict(
     if envmap is not None:
         if np.any(np.asarray(envmap) < 0):
             raise InputError(
-                "envmap has negative radiance; Mitsuba's envmap needs radiance >= 0 (split it, as render_mitsuba_lighting does)"
+                "envmap has negative radiance; Mitsuba's envmap needs radiance >= 0 (split it, as "
+                "render_mitsuba_lighting does)"
             )
         bitmap = envmap_to_mitsuba(envmap, envmap_supersample)
     elif envmap_bitmap is not None:

@@ -471,7 +471,8 @@ def _check_inputs(points3d, pixels, K, width, height, refine, where):
         or not np.allclose(K[2], [0, 0, 1])
     ):
         raise InputError(
-            f"K must be a finite 3×3 intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}"
+            "K must be a finite 3×3 intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got "
+            f"{K.tolist()}"
         )
     for name, v in (("width", width), ("height", height)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:

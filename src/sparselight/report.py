@@ -10,7 +10,10 @@ __all__ = ["write_html", "markdown_table"]
 
 def markdown_table(header, rows, fmt="{:.2f}"):
     """A Markdown table; floats formatted with ``fmt``."""
-    cell = lambda v: fmt.format(v) if isinstance(v, float) else str(v)
+
+    def cell(v):
+        return fmt.format(v) if isinstance(v, float) else str(v)
+
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
     return "\n".join(lines)

@@ -95,7 +95,10 @@ class Scene:
         self.name = name
 
     def __repr__(self):
-        return f"Scene({self.name!r}, {len(self.objects)} objects, {self.n_triangles} triangles, {self.camera.width}x{self.camera.height})"
+        return (
+            f"Scene({self.name!r}, {len(self.objects)} objects, {self.n_triangles} triangles, "
+            f"{self.camera.width}x{self.camera.height})"
+        )
 
     def with_camera(self, camera):
         """The same objects seen through another camera."""

@@ -71,9 +71,9 @@ def _legendre_norm(order):
     from math import lgamma
 
     K = np.zeros((order + 1, order + 1))
-    for l in range(order + 1):
-        for m in range(l + 1):
-            K[l, m] = np.sqrt((2 * l + 1) / (4 * np.pi) * np.exp(lgamma(l - m + 1) - lgamma(l + m + 1)))
+    for ell in range(order + 1):
+        for m in range(ell + 1):
+            K[ell, m] = np.sqrt((2 * ell + 1) / (4 * np.pi) * np.exp(lgamma(ell - m + 1) - lgamma(ell + m + 1)))
     return K
 
 
@@ -111,17 +111,17 @@ def real_sh(order, omega):
     for m in range(order):
         P[m + 1, m] = (2 * m + 1) * z * P[m, m]
     for m in range(order + 1):
-        for l in range(m + 2, order + 1):
-            P[l, m] = ((2 * l - 1) * z * P[l - 1, m] - (l + m - 1) * P[l - 2, m]) / (l - m)
+        for ell in range(m + 2, order + 1):
+            P[ell, m] = ((2 * ell - 1) * z * P[ell - 1, m] - (ell + m - 1) * P[ell - 2, m]) / (ell - m)
 
     K = _legendre_norm(order)
     Y = np.empty((n, sh_count(order)))
     sqrt2 = np.sqrt(2.0)
-    for l in range(order + 1):
-        Y[:, l * l + l] = K[l, 0] * P[l, 0]
-        for m in range(1, l + 1):
-            Y[:, l * l + l + m] = sqrt2 * K[l, m] * np.cos(m * phi) * P[l, m]
-            Y[:, l * l + l - m] = sqrt2 * K[l, m] * np.sin(m * phi) * P[l, m]
+    for ell in range(order + 1):
+        Y[:, ell * ell + ell] = K[ell, 0] * P[ell, 0]
+        for m in range(1, ell + 1):
+            Y[:, ell * ell + ell + m] = sqrt2 * K[ell, m] * np.cos(m * phi) * P[ell, m]
+            Y[:, ell * ell + ell - m] = sqrt2 * K[ell, m] * np.sin(m * phi) * P[ell, m]
     return Y
 
 
@@ -205,8 +205,9 @@ def nonnegative_sh_lobes():
     non-negative a + b·ω with ‖b‖ below ~0.98 a is an exact combination), and (t + μ·ω)² for
     t ∈ {0, ½, 1, 2}, for unit axes μ on a Fibonacci spiral of 50 directions per hemisphere (both
     hemispheres but for t = 0: a lobe whose axis is below the horizon still lights the upper
-    hemisphere). Each lobe is scaled to unit power over the whole sphere. The projection onto the 9 real SH (module conventions) is exact: the integrands are
-    polynomials of degree ≤ 4, integrated by a Gauss–Legendre × uniform product rule.
+    hemisphere). Each lobe is scaled to unit power over the whole sphere. The projection onto the
+    9 real SH (module conventions) is exact: the integrands are polynomials of degree ≤ 4,
+    integrated by a Gauss–Legendre × uniform product rule.
     """
     dirs, weights = _gauss_sphere()
     up, _ = fibonacci_hemisphere(_LOBE_AXES)

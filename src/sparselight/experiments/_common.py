@@ -182,7 +182,10 @@ def probe_folder(probes):
 
 
 def cache_folder(cache, sub=None):
-    """The experiment's render cache: None for ``cache`` False/None, else the transport cache folder (or ``cache``), / ``sub``."""
+    """The experiment's render cache folder.
+
+    None for ``cache`` False/None, else the transport cache folder (or ``cache``), / ``sub``.
+    """
     if cache is False or cache is None:
         return None
     folder = default_cache_dir() if cache is True else Path(cache)

@@ -199,7 +199,10 @@ def _recovery_table(cells, probes, labels, paper):
 
 
 def _transfer_table(cells, labels, paper):
-    """Markdown (Table 3): per method, transfer RMS (rel. L2) in both directions beside the paper's (``paper``: PAPER_TABLE3)."""
+    """Markdown (Table 3): per method, transfer RMS (rel. L2) in both directions beside the paper's.
+
+    ``paper`` is PAPER_TABLE3.
+    """
     header = ["method", "teacup → table-chairs: ours", "paper", "table-chairs → teacup: ours", "paper"]
     rows = []
     for label in labels:
@@ -275,7 +278,8 @@ def write_figures(
         Fig. 1's results (``elevation_deg`` is quoted), [(label, (H, W) flagpole image)] and
         [(label, (n,) PCA variances, line style)].
     fig2 : dict
-        Fig. 2's results: coefficients ``x_l1``, ``x_l2`` (and ``x_l1_matched``), (N,) each, their RMS, λ's and supports.
+        Fig. 2's results: coefficients ``x_l1``, ``x_l2`` (and ``x_l1_matched``), (N,) each, their RMS,
+        λ's and supports.
     fig12_imgs : tuple or None
         ((H, W) truth, [(label, (H, W) recovery, RMS)]) of Fig. 12 under probe ``f12key``.
     fig13 : dict
@@ -291,8 +295,8 @@ def write_figures(
             out / "fig1_flagpole.png",
             fig1_images,
             spectra,
-            f"Fig. 1: flagpole under n equal directional sources at {fig1['elevation_deg']:.0f}° elevation (total irradiance fixed; shared tone map). "
-            "Bottom: PCA spectra of mean-subtracted source images",
+            f"Fig. 1: flagpole under n equal directional sources at {fig1['elevation_deg']:.0f}° elevation (total "
+            "irradiance fixed; shared tone map). Bottom: PCA spectra of mean-subtracted source images",
         )
     )
     sup = lambda key: f"{fig2[key][0]} above 1% of max, {fig2[key][1]} hold 99% of Σx"  # noqa: E731
@@ -305,20 +309,23 @@ def write_figures(
     if fig2["matched"] == "l2":
         coeffs.append(
             (
-                f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (bisected to equal RMS), RMS {fig2['rms_l2']:.2f}\n{sup('support_l2')}",
+                f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (bisected to equal RMS), RMS "
+                f"{fig2['rms_l2']:.2f}\n{sup('support_l2')}",
                 fig2["x_l2"],
             )
         )
     else:
         coeffs.append(
             (
-                f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (its least RMS), RMS {fig2['rms_l2']:.2f}\n{sup('support_l2')}",
+                f"(b) ℓ2-regularised LS, λ₂ = {fig2['lambda_l2']:.3g} (its least RMS), RMS {fig2['rms_l2']:.2f}\n"
+                f"{sup('support_l2')}",
                 fig2["x_l2"],
             )
         )
         coeffs.append(
             (
-                f"(c) ℓ1, λ = {fig2['lambda_l1_matched']:.3g} (raised to equal (b)'s RMS), RMS {fig2['rms_l1_matched']:.2f}\n{sup('support_l1_matched')}",
+                f"(c) ℓ1, λ = {fig2['lambda_l1_matched']:.3g} (raised to equal (b)'s RMS), RMS "
+                f"{fig2['rms_l1_matched']:.2f}\n{sup('support_l1_matched')}",
                 fig2["x_l1_matched"],
             )
         )
@@ -328,14 +335,18 @@ def write_figures(
             coeffs,
             ylabel="coefficient x_k",
             panel_size=(5.2, 3.2),
-            title=f"Fig. 2: coefficients x of the PCA-reduced problem (Eq. 7, m={fig2['n_components']}), teacup under {fig2['probe']}, N={fit['teacup'].n_directions}, in-model image; non-negative fits",
+            title=(
+                f"Fig. 2: coefficients x of the PCA-reduced problem (Eq. 7, m={fig2['n_components']}), teacup under "
+                f"{fig2['probe']}, N={fit['teacup'].n_directions}, in-model image; non-negative fits"
+            ),
         )
     )
     figs.append(
         _fig4(
             out / "fig4_harmonic_images.png",
             [(name, tr.to_image(tr.harmonic_images(2)), tr.mask) for name, tr in fit.items()],
-            f"Fig. 4: the nine harmonic images (cast shadows included) from N={cfg.n_directions} source images, each scaled to its own range [min, max]",
+            f"Fig. 4: the nine harmonic images (cast shadows included) from N={cfg.n_directions} source images, each "
+            "scaled to its own range [min, max]",
         )
     )
     for name, fig_no in (("teacup", 5), ("table-chairs", 6)):
@@ -349,7 +360,8 @@ def write_figures(
                 _overview(
                     out / f"fig{fig_no}_{name}.png",
                     rows,
-                    f"Fig. {fig_no}: {name}, truth ({'Mitsuba' if variant else 'fallback'}) and each method's recovery, one probe per row (tone map shared along a row)",
+                    f"Fig. {fig_no}: {name}, truth ({'Mitsuba' if variant else 'fallback'}) and each method's "
+                    "recovery, one probe per row (tone map shared along a row)",
                 )
             )
         for key in pkeys:
@@ -359,7 +371,10 @@ def write_figures(
                         out / f"fig{fig_no}_{name}_{key}.png",
                         fit[name].to_image(truth["renderer"][name][key]),
                         recs[name][key],
-                        title=f"Fig. {fig_no}: {name} under {key} — truth ({'Mitsuba' if variant else 'fallback'}) vs recovery",
+                        title=(
+                            f"Fig. {fig_no}: {name} under {key} — truth ({'Mitsuba' if variant else 'fallback'}) vs "
+                            "recovery"
+                        ),
                         mask=fit[name].mask,
                     )
                 )
@@ -457,9 +472,14 @@ def write_report(out, results, probe_list, labels, variant, renderer_label, cfg,
     paper, peer_labels = results["paper"], results["peer"]["labels"]
     floors, noise = results["truth"]["floor"], results["truth"]["noise_rms255"]
     pkeys = [p["spec"].key for p in probe_list]
+
+    def role(spec):
+        if spec.paper and spec.paper != spec.key:
+            return "stands in for the paper's " + spec.paper
+        return "the paper's own" if spec.paper else "extra, no counterpart in the paper"
+
     probe_lines = "\n".join(
-        f"- {p['spec'].key} ({'stands in for the paper' + chr(39) + 's ' + p['spec'].paper if p['spec'].paper and p['spec'].paper != p['spec'].key else 'the paper' + chr(39) + 's own' if p['spec'].paper else 'extra, no counterpart in the paper'}): "
-        f"{p['source']}, {p['env'].shape[1]}×{p['env'].shape[0]}"
+        f"- {p['spec'].key} ({role(p['spec'])}): {p['source']}, {p['env'].shape[1]}×{p['env'].shape[0]}"
         for p in probe_list
     )
     notes = "\n".join(f"- {n}" for n in results["probe_notes"]) or "- all five probes found"
@@ -473,21 +493,32 @@ def write_report(out, results, probe_list, labels, variant, renderer_label, cfg,
         for lab, n in results["skipped"].items()
     )
     failures = "".join(f"\n- {lab}: {len(v)} fit(s) failed, first: {v[0]}" for lab, v in results["failures"].items())
-    setup = f"""Scenes: builtin teacup (Tables 1, Fig. 5) and table-chairs (Table 2, Fig. 6), {cfg.size}×{cfg.size} pixels, gray images (mean of RGB), albedo 0.8.
-Methods fit a transport of N = {cfg.n_directions} directions (Fibonacci spiral on the upper hemisphere, Ω = 2π/N), {cfg.spp} sub-pixel samples per pixel.
-Ground truth: {renderer_label}. Direct light only: the paper's model (Eq. 1) has no interreflections, so the truth has none either.
-In-model variant: the truth is the fitting transport's own image under the probe (probe integrated into the N cells); it shows the error of the method alone. The renderer variant adds what discretising the light into N cells and our pixel sampling cost (section "Gap, floor and renderer noise").
-RMS is the paper's metric on the scale where the truth's maximum over geometry pixels is 255; in parentheses the relative L2 error ||I − I'|| / ||I||.
-Times: fit (s) = all of a method's own timings (basis projections + solve), solve (s) = the optimisation alone, averaged over the probes; ray tracing of the transport is excluded, as in the paper. The paper's times are MATLAB 7.4 on a 1.73 GHz Core Duo laptop. This machine's {results["machine"]["cpus"]} cores are shared with other developers' jobs, so wall times may be inflated.
-Probes:
-{probe_lines}
-Notes on probes:
-{notes}
-One parameter set for every scene and probe (no per-table tuning): sparselight.methods.COMPARISON, plus `sparse` when registered:
-{params}{skipped}{failures}
-- {" and ".join(peer_labels)}: the modern peer, differentiable rendering (section "The modern peer")""" + (
-        f" — UNAVAILABLE: {results['peer']['reason']}" if results["peer"]["status"] == "unavailable" else ""
-    )
+    setup = (
+        "Scenes: builtin teacup (Tables 1, Fig. 5) and table-chairs (Table 2, Fig. 6), "
+        f"{cfg.size}×{cfg.size} pixels, gray images (mean of RGB), albedo 0.8.\n"
+        f"Methods fit a transport of N = {cfg.n_directions} directions (Fibonacci spiral on the upper hemisphere, "
+        f"Ω = 2π/N), {cfg.spp} sub-pixel samples per pixel.\n"
+        f"Ground truth: {renderer_label}. Direct light only: the paper's model (Eq. 1) has no interreflections, "
+        "so the truth has none either.\n"
+        "In-model variant: the truth is the fitting transport's own image under the probe (probe integrated into "
+        "the N cells); it shows the error of the method alone. The renderer variant adds what discretising the "
+        'light into N cells and our pixel sampling cost (section "Gap, floor and renderer noise").\n'
+        "RMS is the paper's metric on the scale where the truth's maximum over geometry pixels is 255; in "
+        "parentheses the relative L2 error ||I − I'|| / ||I||.\n"
+        "Times: fit (s) = all of a method's own timings (basis projections + solve), solve (s) = the optimisation "
+        "alone, averaged over the probes; ray tracing of the transport is excluded, as in the paper. The paper's "
+        "times are MATLAB 7.4 on a 1.73 GHz Core Duo laptop. "
+        f"This machine's {results['machine']['cpus']} cores are shared with other developers' jobs, so wall "
+        "times may be inflated.\n"
+        "Probes:\n"
+        f"{probe_lines}\n"
+        "Notes on probes:\n"
+        f"{notes}\n"
+        "One parameter set for every scene and probe (no per-table tuning): sparselight.methods.COMPARISON, plus "
+        "`sparse` when registered:\n"
+        f"{params}{skipped}{failures}\n"
+        f'- {" and ".join(peer_labels)}: the modern peer, differentiable rendering (section "The modern peer")'
+    ) + (f" — UNAVAILABLE: {results['peer']['reason']}" if results["peer"]["status"] == "unavailable" else "")
 
     def floor_table():
         header = ["scene"] + [f"{p['spec'].column}" for p in probe_list]
@@ -523,9 +554,9 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
                         _fmt_cell(c["random"]),
                     ]
                 )
-        return (
-            markdown_table(header, rows)
-            + f"\n\nThe paper reports RMS {paper['fig12_teacup_rms']} for the teacup with a random projection (probe not stated)."
+        return markdown_table(header, rows) + (
+            f"\n\nThe paper reports RMS {paper['fig12_teacup_rms']} for the teacup with a random projection "
+            "(probe not stated)."
         )
 
     f13 = results["fig13"]
@@ -549,9 +580,9 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
     def transfer_all_text():
         ta = t["transfer_all_probes"]
         lines = [
-            f"Lighting recovered from one scene under each probe, rendered on the other, against that scene's truth ({'Mitsuba' if variant else 'fallback truth'}) "
-            "under the same probe; each cell reads teacup → table-chairs / table-chairs → teacup, RMS on the 255 scale. "
-            "The kitchen column repeats Table 3.",
+            "Lighting recovered from one scene under each probe, rendered on the other, against that scene's truth "
+            f"({'Mitsuba' if variant else 'fallback truth'}) under the same probe; each cell reads teacup → "
+            "table-chairs / table-chairs → teacup, RMS on the 255 scale. The kitchen column repeats Table 3.",
             "",
             _transfer_all_table(ta["renderer"], probe_list, labels, ta["mean"]),
             "",
@@ -562,9 +593,11 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
                 lines.append(f"- Mean {what} RMS sparse / paper: not available (no case where both have an RMS).")
             else:
                 lines.append(
-                    f"- **Mean {what} RMS sparse / paper = {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.2f}** over {r['cases']} cases "
-                    f"({'both scenes, every probe, ' if what == 'recovery' else 'both directions, every probe, '}truth {'Mitsuba' if variant else 'FALLBACK'}): "
-                    f"target {target} (issue #8) {'holds' if r['holds'] else 'does NOT hold'}."
+                    f"- **Mean {what} RMS sparse / paper = {r['mean_a']:.2f} / {r['mean_b']:.2f} = "
+                    f"{r['ratio']:.2f}** over {r['cases']} cases "
+                    f"({'both scenes, every probe, ' if what == 'recovery' else 'both directions, every probe, '}truth "
+                    f"{'Mitsuba' if variant else 'FALLBACK'}): target {target} (issue #8) "
+                    f"{'holds' if r['holds'] else 'does NOT hold'}."
                 )
         return "\n".join(lines)
 
@@ -572,16 +605,21 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
         info = results["peer"]
         pr = info["params"]
         head = (
-            f"What a user would pick today: Mitsuba 3 ({variant or 'unavailable'}) differentiating its own path tracer, Adam on a {pr['envmap']} environment map "
-            f"(non-negative as {pr['parametrisation']}, the upper hemisphere only, the zenith row tied to the ring below; start: the uniform sky whose render has the image's mean), "
-            f"loss = squared error over the geometry pixels of the gray render, decorrelated (two independent renders of {pr['spp_per_iteration'] // 2} spp per iteration, fresh seeds), "
-            f"learning rate {pr['learning_rate']} on u (a relative step), prb integrator, direct light. The same parameters for every scene and probe "
-            f"(`sparselight.experiments.peer`). One trajectory per scene and probe: **budget** = the map when {pr['budget_s']:g} s of wall clock had passed "
-            f"(set-up and kernel compilation included); **converged** = the same run continued until the mean loss over {pr['window']} iterations improved by less than "
-            f"{100 * pr['rtol']:g}% on the {pr['window']} before, or {pr['max_iter']} iterations. Each map is rendered back with Mitsuba on both scenes "
-            f"({pr['eval_spp']} spp {pr['eval_sampler']}, one render, a seed the truth does not use), never through our Lighting, and compared with the same truth "
-            f'as every method (RMS, 255 scale). Its rows in the in-model tables are "—": its forward model is Mitsuba, not our transport, so an in-model truth would '
-            f"only add the transport's own gap to its error; its Mitsuba rows are its in-model rows (up to the truth's noise)."
+            f"What a user would pick today: Mitsuba 3 ({variant or 'unavailable'}) differentiating its own path "
+            f"tracer, Adam on a {pr['envmap']} environment map (non-negative as {pr['parametrisation']}, the upper "
+            "hemisphere only, the zenith row tied to the ring below; start: the uniform sky whose render has the "
+            "image's mean), loss = squared error over the geometry pixels of the gray render, decorrelated (two "
+            f"independent renders of {pr['spp_per_iteration'] // 2} spp per iteration, fresh seeds), learning rate "
+            f"{pr['learning_rate']} on u (a relative step), prb integrator, direct light. The same parameters for "
+            "every scene and probe (`sparselight.experiments.peer`). One trajectory per scene and probe: **budget** "
+            f"= the map when {pr['budget_s']:g} s of wall clock had passed (set-up and kernel compilation included); "
+            f"**converged** = the same run continued until the mean loss over {pr['window']} iterations improved by "
+            f"less than {100 * pr['rtol']:g}% on the {pr['window']} before, or {pr['max_iter']} iterations. Each map "
+            f"is rendered back with Mitsuba on both scenes ({pr['eval_spp']} spp {pr['eval_sampler']}, one render, a "
+            "seed the truth does not use), never through our Lighting, and compared with the same truth as every "
+            'method (RMS, 255 scale). Its rows in the in-model tables are "—": its forward model is Mitsuba, not our '
+            "transport, so an in-model truth would only add the transport's own gap to its error; its Mitsuba rows "
+            "are its in-model rows (up to the truth's noise)."
         )
         if info["status"] == "unavailable":
             return head + f"\n\nUNAVAILABLE here: {info['reason']}."
@@ -618,8 +656,10 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
     fig1_text = (
         "Deepest shadow, 1 − darkest pixel / lit ground (off the pole's own pixels), against its bound 1/n: "
         + ", ".join(f"{n} DS {d:.3f} (1/n = {1 / n:.3f})" for n, d in zip(f1["counts"], f1["shadow_depth"]))
-        + " — the pole's shadow is about a pixel wide, so one source's shadow covers only part of any pixel and is not black. "
-        "RMS contrast of the ground relative to one source, against 1/√n for disjoint shadows: "
+        + (
+            " — the pole's shadow is about a pixel wide, so one source's shadow covers only part of any pixel and is "
+            "not black. RMS contrast of the ground relative to one source, against 1/√n for disjoint shadows: "
+        )
         + ", ".join(f"{n} DS {c:.2f} ({n**-0.5:.2f})" for n, c in zip(f1["counts"], f1["contrast_relative"]))
         + ". Components needed for 90% / 99% of the variance: "
         + "; ".join(
@@ -629,19 +669,28 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
     )
     sup = lambda key: f"{f2[key][0]} coefficients above 1% of the largest, {f2[key][1]} holding 99% of Σx"  # noqa: E731
     fig2_text = (
-        f"Teacup under {f2['probe']}, in-model image, PCA dimension m = {f2['n_components']} of N. Coefficients are the paper's x (image scaled to max 1, unit-norm residual images); "
-        f"RMS of the rendered recovery (all coefficients kept). (a) ℓ1, λ = {f2['lambda_l1']}: RMS {f2['rms_l1']:.2f}, {sup('support_l1')}. "
-        f"(b) non-negative ridge min ||A*x − b*||² + λ₂||x||² (semi-smooth Newton on its dual, KKT-checked), λ₂ = {f2['lambda_l2']:.3g}: RMS {f2['rms_l2']:.2f}, {sup('support_l2')}. "
+        f"Teacup under {f2['probe']}, in-model image, PCA dimension m = {f2['n_components']} of N. Coefficients are "
+        "the paper's x (image scaled to max 1, unit-norm residual images); RMS of the rendered recovery (all "
+        f"coefficients kept). (a) ℓ1, λ = {f2['lambda_l1']}: RMS {f2['rms_l1']:.2f}, {sup('support_l1')}. (b) "
+        "non-negative ridge min ||A*x − b*||² + λ₂||x||² (semi-smooth Newton on its dual, KKT-checked), λ₂ = "
+        f"{f2['lambda_l2']:.3g}: RMS {f2['rms_l2']:.2f}, {sup('support_l2')}. "
         + (
             "λ₂ was bisected on log λ₂ so that the two RMS match."
             if f2["matched"] == "l2"
-            else f"No λ₂ reaches the ℓ1 fit's RMS (ridge RMS over log10 λ₂ = {f2['l2_grid_log10_lambda'][0]:.0f}…{f2['l2_grid_log10_lambda'][-1]:.0f}: "
+            else (
+                "No λ₂ reaches the ℓ1 fit's RMS (ridge RMS over log10 λ₂ = "
+                f"{f2['l2_grid_log10_lambda'][0]:.0f}…{f2['l2_grid_log10_lambda'][-1]:.0f}: "
+            )
             + ", ".join(f"{r:.2f}" for r in f2["l2_grid_rms255"])
-            + f"), so (b) is the ridge at its least RMS and (c) is ℓ1 with λ raised by bisection to "
-            f"{f2['lambda_l1_matched']:.3g}, matching (b): RMS {f2['rms_l1_matched']:.2f}, {sup('support_l1_matched')}. The paper tuned both λ's to similar errors."
+            + (
+                "), so (b) is the ridge at its least RMS and (c) is ℓ1 with λ raised by bisection to "
+                f"{f2['lambda_l1_matched']:.3g}, matching (b): RMS {f2['rms_l1_matched']:.2f}, "
+                f"{sup('support_l1_matched')}. The paper tuned both λ's to similar errors."
+            )
         )
         + (
-            f" Check: the ℓ1 solution truncated to 100 sources reproduces the paper method's Table-1 in-model fit to RMS {f2['check_vs_paper_method_rms255']:.2g}."
+            " Check: the ℓ1 solution truncated to 100 sources reproduces the paper method's Table-1 in-model fit to "
+            f"RMS {f2['check_vs_paper_method_rms255']:.2g}."
             if "check_vs_paper_method_rms255" in f2
             else ""
         )
@@ -650,9 +699,14 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
     fig13_text = (
         f"Teacup under {f13['probe']}"
         + (" (grace is missing: the kitchen stand-in is used)" if f13["probe"] != "grace" else "")
-        + f". One ℓ1 solve with all N sources; for each k the k largest x_k are kept and the SH part refitted (exactly what max_sources=k does). "
-        f"The photo-like image is the truth with exposure, shot + read noise and 8-bit sRGB quantisation (RMS {photo.get('rms255_vs_clean', float('nan')):.2f} from the clean render, "
-        f"{100 * photo.get('clipped_fraction', 0):.2f}% pixels clipped), since we have no photographs. The paper: the error stops improving after ≈ {PAPER_FIG13_PLATEAU} sources for grace, ≈ 180 for its real image.\n\n"
+        + (
+            ". One ℓ1 solve with all N sources; for each k the k largest x_k are kept and the SH part refitted "
+            "(exactly what max_sources=k does). The photo-like image is the truth with exposure, shot + read noise "
+            f"and 8-bit sRGB quantisation (RMS {photo.get('rms255_vs_clean', float('nan')):.2f} from the clean "
+            f"render, {100 * photo.get('clipped_fraction', 0):.2f}% pixels clipped), since we have no photographs. "
+            f"The paper: the error stops improving after ≈ {PAPER_FIG13_PLATEAU} sources for grace, ≈ 180 for its "
+            "real image.\n\n"
+        )
         + fig13_table()
     )
     figs = results["figures"]
@@ -688,10 +742,12 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
         ("The modern peer: Mitsuba AD fitting an environment map", peer_text(), []),
         (
             "Gap, floor and renderer noise",
-            "Gap: the fitting transport's own image under the probe (the in-model truth) against the renderer's truth — what discretising the light into N cells and our pixel sampling cost before any method runs. "
-            "Floor: the least-squares image over any real lighting on the N grid directions, a lower bound for every method here (all of them render in span(T)); methods can beat the gap (they adjust the lighting), never the floor. "
-            "Noise: RMS of the renderer's noise in each truth image (mean of two seeds; from their difference).\n\n"
-            + floor_table(),
+            "Gap: the fitting transport's own image under the probe (the in-model truth) against the renderer's "
+            "truth — what discretising the light into N cells and our pixel sampling cost before any method runs. "
+            "Floor: the least-squares image over any real lighting on the N grid directions, a lower bound for every "
+            "method here (all of them render in span(T)); methods can beat the gap (they adjust the lighting), never "
+            "the floor. Noise: RMS of the renderer's noise in each truth image (mean of two seeds; from their "
+            "difference).\n\n" + floor_table(),
             pick("gap_"),
         ),
         ("Fig. 1: flagpole and the dimension of cast shadows (Sec. 3)", fig1_text, pick("fig1_")),
@@ -699,7 +755,8 @@ One parameter set for every scene and probe (no per-table tuning): sparselight.m
         ("Fig. 4: harmonic images", "Each image scaled to its own range, as in the paper.", pick("fig4_")),
         (
             "Fig. 5: teacup recoveries",
-            "Overview as in the paper (one probe per row), then per probe: truth and every method (top, shared tone map) with |error| (bottom, shared scale).",
+            "Overview as in the paper (one probe per row), then per probe: truth and every method (top, shared tone "
+            "map) with |error| (bottom, shared scale).",
             pick("fig5_"),
         ),
         ("Fig. 6: table-chairs recoveries", "As Fig. 5.", pick("fig6_")),

@@ -18,8 +18,8 @@ Model and choices (one parameter set for every scene and probe, the module const
   magnitude (a sun texel against the sky), so additive Adam steps in L, which have one size for
   every texel, either crawl toward the sun or swamp the dim sky; a step in u is a *relative*
   change of a texel, the same for every probe. (Measured on the teacup under pedestrian_overpass
-  with the plain loss below, 30 s each: L clamped at 0 with Adam steps of 0.05 / 0.2 / 1.0 × L₀ reached RMS 13.0 / 8.6 / 6.5,
-  exp(u) with a step of 0.05 reached 5.5.)
+  with the plain loss below, 30 s each: L clamped at 0 with Adam steps of 0.05 / 0.2 / 1.0 × L₀
+  reached RMS 13.0 / 8.6 / 6.5, exp(u) with a step of 0.05 reached 5.5.)
 - **Start**: u = 0, the uniform sky L₀ whose render has the image's mean over the geometry pixels
   (one render of a unit sky at the iteration spp; principle: match the image's mean level).
 - **Loss**: the squared error over the geometry pixels (the pixels every method sees) of the gray
@@ -99,7 +99,10 @@ class EnvmapFit:
 
     @property
     def rgb(self):
-        """(ENVMAP_ROWS, ENVMAP_WIDTH, 3) float32: the gray map repeated to RGB, for ``render_mitsuba(envmap_bitmap=...)``."""
+        """(ENVMAP_ROWS, ENVMAP_WIDTH, 3) float32: the gray map repeated to RGB.
+
+        For ``render_mitsuba(envmap_bitmap=...)``.
+        """
         return np.repeat(self.bitmap[..., None], 3, axis=2)
 
 

@@ -60,7 +60,8 @@ def _fig_photos(path, shots, title):
         over[s["dark"]] = [0.0, 0.4, 1.0]
         ax.imshow(over, interpolation="nearest")
         ax.set_title(
-            f"excluded: {int(s['saturated'].sum())} saturated (magenta),\n{int(s['dark'].sum())} dark (blue) of {s['n_pixels']} pixels",
+            f"excluded: {int(s['saturated'].sum())} saturated (magenta),\n{int(s['dark'].sum())} dark (blue) of "
+            f"{s['n_pixels']} pixels",
             fontsize=9,
         )
         ax.set_xticks([])
@@ -135,13 +136,17 @@ def _secs(v):
 
 
 def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13):
-    """The experiment's PNG figures in ``out``: the photos, Figs. 9–11 and 13 analogs, the robust weights; their paths."""
+    """The experiment's PNG figures in ``out``; their paths.
+
+    The photos, Figs. 9–11 and 13 analogs, the robust weights.
+    """
     figs = []
     figs.append(
         _fig_photos(
             out / "photos.png",
             shots,
-            f"The synthesised photos: Mitsuba, glossy table, {BOUNCES} bounces, noise, 8-bit sRGB, JPEG; red +: clicked markers (σ = {CLICK_SIGMA_PX} px), cyan o: registered camera",
+            f"The synthesised photos: Mitsuba, glossy table, {BOUNCES} bounces, noise, 8-bit sRGB, JPEG; red +: "
+            f"clicked markers (σ = {CLICK_SIGMA_PX} px), cyan o: registered camera",
         )
     )
     for obj in OBJECTS:
@@ -155,7 +160,10 @@ def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13)
                     truth_img,
                     recs["plain"][obj],
                     mask=mask,
-                    title=f"Fig. 10 analog: {obj} photo (gray, linear) vs each method's re-rendering with the registered camera; error on the kept pixels",
+                    title=(
+                        f"Fig. 10 analog: {obj} photo (gray, linear) vs each method's re-rendering with the "
+                        "registered camera; error on the kept pixels"
+                    ),
                 )
             )
         if recs["robust"].get(obj):
@@ -178,7 +186,10 @@ def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13)
                     fd["transport"].to_image(fd["photo_gray"]),
                     transfer_imgs[key],
                     mask=fd["prep"].keep_mask,
-                    title=f"Fig. 11 analog: lighting recovered from the {src} photo, rendered on {dst} (its registered camera), vs the {dst} photo",
+                    title=(
+                        f"Fig. 11 analog: lighting recovered from the {src} photo, rendered on {dst} (its registered "
+                        f"camera), vs the {dst} photo"
+                    ),
                 )
             )
     if weights:
@@ -187,7 +198,8 @@ def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13)
             _fig_weights(
                 out / "robust_weights.png",
                 [(f"{obj}: {wl} robust", weights[wl][obj]) for obj in OBJECTS if obj in weights[wl]],
-                f"Where the robust fit ({ROBUST_LOSS}) stops trusting the photo: final IRLS weights of {wl} (excluded pixels 0)",
+                f"Where the robust fit ({ROBUST_LOSS}) stops trusting the photo: final IRLS weights of {wl} "
+                "(excluded pixels 0)",
             )
         )
     if fig13.get("status") == "ok":
@@ -196,14 +208,16 @@ def write_figures(out, cfg, fitdata, shots, recs, transfer_imgs, weights, fig13)
                 out / "fig13_sparsity_chair2.png",
                 fig13["ks"],
                 [("RMS vs the chair2 photo (the paper's measure)", fig13["rms255"], "C0o-")],
-                f"Fig. 13 right analog: chair2 photo, paper method (one ℓ1 solve, N = {fitdata[FIG13_OBJECT]['prep'].transport.n_directions}), k largest sources kept, SH refitted",
+                "Fig. 13 right analog: chair2 photo, paper method (one ℓ1 solve, N = "
+                f"{fitdata[FIG13_OBJECT]['prep'].transport.n_directions}), k largest sources kept, SH refitted",
             )
         )
     figs.append(
         _fig_harmonics(
             out / "fig9_harmonic_images_chair1.png",
             fitdata["chair1"]["transport"],
-            f"Fig. 9 analog: the nine harmonic images of chair1 (registered camera, N = {cfg.n_directions}), each scaled to its own range",
+            f"Fig. 9 analog: the nine harmonic images of chair1 (registered camera, N = {cfg.n_directions}), each "
+            "scaled to its own range",
         )
     )
     return figs
@@ -300,9 +314,10 @@ def write_report(out, results, cfg):
     if deltas:
         d = np.array(deltas)
         delta_text = (
-            f"Over {len(d)} (method, object) pairs, robust minus plain: vs the photo on all kept pixels {d[:, 0].mean():+.2f} on average "
-            f"(range {d[:, 0].min():+.2f} … {d[:, 0].max():+.2f}); on the trusted pixels {d[:, 1].mean():+.2f} ({d[:, 1].min():+.2f} … {d[:, 1].max():+.2f}); "
-            f"vs the Lambertian reference {d[:, 2].mean():+.2f} ({d[:, 2].min():+.2f} … {d[:, 2].max():+.2f})."
+            f"Over {len(d)} (method, object) pairs, robust minus plain: vs the photo on all kept pixels "
+            f"{d[:, 0].mean():+.2f} on average (range {d[:, 0].min():+.2f} … {d[:, 0].max():+.2f}); on the trusted "
+            f"pixels {d[:, 1].mean():+.2f} ({d[:, 1].min():+.2f} … {d[:, 1].max():+.2f}); vs the Lambertian "
+            f"reference {d[:, 2].mean():+.2f} ({d[:, 2].min():+.2f} … {d[:, 2].max():+.2f})."
         )
     else:
         delta_text = "No method was fitted both ways."
@@ -391,13 +406,16 @@ def write_report(out, results, cfg):
             k for k, v in zip(f13["ks"], f13["rms255"]) if v <= best + 0.05 * (max(f13["rms255"]) - best) + 1e-9
         )
         fig13_text = (
-            f"One ℓ1 solve of the paper's method with all N = {cfg.n_directions} sources on the chair2 photo; for each k the k largest "
-            f"x_k = s_k‖R_k‖ are kept and the SH part refitted (what max_sources = k does; check: k = 100 reproduces the Table-4 fit to RMS "
-            f"{f13.get('check_k100_vs_table4_rms255', float('nan')):.2g}). {f13['n_nonzero']} x_k are positive before truncation (an interior-point solution: all positive, most tiny). "
-            f"Ours is within 5% of its final drop from k = {flat} on, at RMS {best:.2f}; the paper's curve (right panel of its Fig. 13) falls from ≈ 12.5 to ≈ 7.5 "
-            f"and stays flat after ≈ {PAPER_FIG13_REAL_PLATEAU} sources. Dropping sources without re-solving their irradiances "
-            "(as max_sources does) need not lower the error monotonically. The paper's axis reads 'number of possible directional sources'; "
-            "like the synthetic Fig. 13 of the paper experiments, we read it as the number kept.\n\n" + fig13_table
+            f"One ℓ1 solve of the paper's method with all N = {cfg.n_directions} sources on the chair2 photo; for "
+            "each k the k largest x_k = s_k‖R_k‖ are kept and the SH part refitted (what max_sources = k does; "
+            "check: k = 100 reproduces the Table-4 fit to RMS "
+            f"{f13.get('check_k100_vs_table4_rms255', float('nan')):.2g}). {f13['n_nonzero']} x_k are positive "
+            "before truncation (an interior-point solution: all positive, most tiny). Ours is within 5% of its "
+            f"final drop from k = {flat} on, at RMS {best:.2f}; the paper's curve (right panel of its Fig. 13) falls "
+            f"from ≈ 12.5 to ≈ 7.5 and stays flat after ≈ {PAPER_FIG13_REAL_PLATEAU} sources. Dropping sources "
+            "without re-solving their irradiances (as max_sources does) need not lower the error monotonically. The "
+            "paper's axis reads 'number of possible directional sources'; like the synthetic Fig. 13 of the paper "
+            "experiments, we read it as the number kept.\n\n" + fig13_table
         )
     else:
         fig13_text = f"Not available: {f13.get('status')}"
@@ -414,41 +432,68 @@ def write_report(out, results, cfg):
     ]
     probe = results["probe"]
     load = results["machine"]
-    setup = f"""We have no photographs of the paper's 3-D-printed objects, so the photos are synthesised to break the model the way photos do:
-- Renderer: Mitsuba 3 ({cf["mitsuba_variant"]}), {cf["mitsuba_spp"]} spp, {BOUNCES} surface interactions per path (interreflections included; the methods' model has none), {cfg.size}×{cfg.size} pixels.
-- Table: the ground plane is slightly glossy ({TABLE_DESCRIPTION}), the objects Lambertian 0.8; the methods assume a Lambertian 0.8 table (paper Sec. 6.3.4: 'the ground plane ... may not be ideally Lambertian').
-- Light: probe {probe["name"]} ({probe["source"]}, {probe["size"][0]}×{probe["size"][1]}), turned {probe["rotate_deg"]:+.0f}° about z so that its windows stand behind the objects; chair1, chair2 and the couch all under exactly the same light (Sec. 6.3.1).
-- Camera: one exposure for the shoot ({cf["exposure_percentile"]:.0f}th percentile of chair1's linear values ↦ {cf["exposure_target"]}), shot noise (variance {cf["shot_noise_var_per_unit"]}·v) + read noise (σ {cf["read_noise_sigma"]}), clipping, sRGB, 8 bits, JPEG quality {cf["jpeg_quality"]} (Pillow, 4:2:0). Seeded; the Mitsuba renders are cached.
-- Registration (Sec. 6.3.2): markers (8 chair corners, 7 couch balls) clicked at their projections + N(0, {cf["click_sigma_px"]}² px²) noise → POINTS.json → register_camera (6-parameter pose, known intrinsics) → CAMERA.json. The fitting transport (N = {cfg.n_directions}, {cfg.spp} sub-pixel samples) is built with the REGISTERED camera.
-- Fitting: each JPEG read back (sRGB-decoded), prepare_photo drops saturated (any channel ≥ 254) and near-black pixels, images gray (mean of linear RGB) as the paper's. Every method of the comparison, with one parameter set, plainly and inside RobustMethod ({ROBUST_LOSS} IRLS, {cfg.robust_iter} reweightings).
-- RMS: the paper's metric, vs the photo's own linear values on the kept pixels (the paper compares against its photo), on the scale where the photo's maximum there is 255.
-- Times: a method's own timings (basis + solve; ray tracing excluded), on this machine's {load["cpus"]} cores, shared with other developers' jobs (load average {load["loadavg_start"][0]:.1f} at the start, {load["loadavg_end"][0]:.1f} at the end), so they may be inflated; the paper's are MATLAB on a 1.73 GHz Core Duo.
-- Methods unavailable: {", ".join(unavailable) or "none"}. Fits that failed: {", ".join(failures) or "none"}."""
+    setup = (
+        "We have no photographs of the paper's 3-D-printed objects, so the photos are synthesised to break the model "
+        "the way photos do:\n"
+        f"- Renderer: Mitsuba 3 ({cf['mitsuba_variant']}), {cf['mitsuba_spp']} spp, {BOUNCES} surface interactions "
+        f"per path (interreflections included; the methods' model has none), {cfg.size}×{cfg.size} pixels.\n"
+        f"- Table: the ground plane is slightly glossy ({TABLE_DESCRIPTION}), the objects Lambertian 0.8; the "
+        "methods assume a Lambertian 0.8 table (paper Sec. 6.3.4: 'the ground plane ... may not be ideally "
+        "Lambertian').\n"
+        f"- Light: probe {probe['name']} ({probe['source']}, {probe['size'][0]}×{probe['size'][1]}), turned "
+        f"{probe['rotate_deg']:+.0f}° about z so that its windows stand behind the objects; chair1, chair2 and the "
+        "couch all under exactly the same light (Sec. 6.3.1).\n"
+        f"- Camera: one exposure for the shoot ({cf['exposure_percentile']:.0f}th percentile of chair1's linear "
+        f"values ↦ {cf['exposure_target']}), shot noise (variance {cf['shot_noise_var_per_unit']}·v) + read noise "
+        f"(σ {cf['read_noise_sigma']}), clipping, sRGB, 8 bits, JPEG quality {cf['jpeg_quality']} (Pillow, "
+        "4:2:0). Seeded; the Mitsuba renders are cached.\n"
+        "- Registration (Sec. 6.3.2): markers (8 chair corners, 7 couch balls) clicked at their projections + "
+        f"N(0, {cf['click_sigma_px']}² px²) noise → POINTS.json → register_camera (6-parameter pose, known "
+        f"intrinsics) → CAMERA.json. The fitting transport (N = {cfg.n_directions}, {cfg.spp} sub-pixel samples) "
+        "is built with the REGISTERED camera.\n"
+        "- Fitting: each JPEG read back (sRGB-decoded), prepare_photo drops saturated (any channel ≥ 254) and "
+        "near-black pixels, images gray (mean of linear RGB) as the paper's. Every method of the comparison, with "
+        f"one parameter set, plainly and inside RobustMethod ({ROBUST_LOSS} IRLS, {cfg.robust_iter} "
+        "reweightings).\n"
+        "- RMS: the paper's metric, vs the photo's own linear values on the kept pixels (the paper compares "
+        "against its photo), on the scale where the photo's maximum there is 255.\n"
+        "- Times: a method's own timings (basis + solve; ray tracing excluded), on this machine's "
+        f"{load['cpus']} cores, shared with other developers' jobs (load average {load['loadavg_start'][0]:.1f} "
+        f"at the start, {load['loadavg_end'][0]:.1f} at the end), so they may be inflated; the paper's are MATLAB "
+        "on a 1.73 GHz Core Duo.\n"
+        f"- Methods unavailable: {', '.join(unavailable) or 'none'}. Fits that failed: "
+        f"{', '.join(failures) or 'none'}."
+    )
 
     robust_text = (
-        f"Each method inside RobustMethod ({ROBUST_LOSS}, MAD scale, {cfg.robust_iter} reweightings). A robust fit gives up on highlights, edges "
-        "misplaced by the registration and shadow boundaries on purpose, so against the photo on all kept pixels it can only lose; it is judged by the "
-        "pixels it trusts (weight ≥ ½ in its final round; the same pixel set for both fits) and by the transfer (Table 5). "
+        f"Each method inside RobustMethod ({ROBUST_LOSS}, MAD scale, {cfg.robust_iter} reweightings). A robust fit "
+        "gives up on highlights, edges misplaced by the registration and shadow boundaries on purpose, so against "
+        "the photo on all kept pixels it can only lose; it is judged by the pixels it trusts (weight ≥ ½ in its "
+        "final round; the same pixel set for both fits) and by the transfer (Table 5). "
         + delta_text
         + "\n\n(a) RMS vs the photo, all kept pixels\n\n"
         + robust_all
         + "\n\n(b) RMS vs the photo on the robust fit's trusted pixels\n\n"
         + robust_trusted
-        + "\n\n(c) RMS vs the Lambertian direct-light reference (Mitsuba, same light and exposure, table Lambertian 0.8, no interreflections: the image the "
-        "true light gives under the methods' own model; dominated by the interreflections every method folds into its light)\n\n"
+        + (
+            "\n\n(c) RMS vs the Lambertian direct-light reference (Mitsuba, same light and exposure, table "
+            "Lambertian 0.8, no interreflections: the image the true light gives under the methods' own model; "
+            "dominated by the interreflections every method folds into its light)\n\n"
+        )
         + robust_ref
         + "\n\n(d) cost\n\n"
         + robust_cost
     )
     photo_text = (
-        "Saturated pixels, and the photo's distance from its clean render (sensor noise + 8 bits + JPEG) and from the Lambertian direct-light reference "
-        "(gloss + interreflections), as RMS on the 255 scale over the kept pixels.\n\n" + photo_table
+        "Saturated pixels, and the photo's distance from its clean render (sensor noise + 8 bits + JPEG) and from "
+        "the Lambertian direct-light reference (gloss + interreflections), as RMS on the 255 scale over the kept "
+        "pixels.\n\n" + photo_table
     )
     budget_text = (
-        "Span floor: the least-squares image over any real lighting on the N grid directions (any sign), a lower bound for every method here. "
-        "With the true camera it holds the model's misfit (gloss, interreflections, the transport's pixel sampling) and the noise; with the registered "
-        "camera, the registration error as well. Right: the same methods refitted with the true camera's transport.\n\n"
-        + budget_table
+        "Span floor: the least-squares image over any real lighting on the N grid directions (any sign), a lower "
+        "bound for every method here. With the true camera it holds the model's misfit (gloss, interreflections, the "
+        "transport's pixel sampling) and the noise; with the registered camera, the registration error as well. "
+        "Right: the same methods refitted with the true camera's transport.\n\n" + budget_table
     )
     figs = results["figures"]
 
@@ -460,18 +505,17 @@ def write_report(out, results, cfg):
         ("The photos", photo_text, pick("photos")),
         (
             "Registration (Sec. 6.3.2)",
-            "The registered camera against the true one (known only because we made the photos). 'Object points moved': "
-            "how far the objects' vertices project apart under the two cameras — the misregistration the fit sees. Few clicks fix the pose along the "
-            "viewing direction loosely, but the image barely moves.\n\n" + reg_table,
+            "The registered camera against the true one (known only because we made the photos). 'Object points "
+            "moved': how far the objects' vertices project apart under the two cameras — the misregistration the fit "
+            "sees. Few clicks fix the pose along the viewing direction loosely, but the image barely moves.\n\n"
+            + reg_table,
             [],
         ),
         (
             "Table 4: recovery RMS, ours vs the paper's",
-            "The paper's one NNL row is matched to NNL (100 DS) (Fig. 10: NNL uses 100 sources); "
-            "'paper' is the paper's 'Proposed'. Truth panels show the photo (gray, linear); error images only on the kept pixels.\n\n"
-            + table4
-            + "\n\nRun times (s)\n\n"
-            + table4_times,
+            "The paper's one NNL row is matched to NNL (100 DS) (Fig. 10: NNL uses 100 sources); 'paper' is the "
+            "paper's 'Proposed'. Truth panels show the photo (gray, linear); error images only on the kept "
+            "pixels.\n\n" + table4 + "\n\nRun times (s)\n\n" + table4_times,
             [f for f in pick("fig10_recovery_") if not f.endswith("_robust.png")],
         ),
         ("Where the error comes from", budget_text, []),

@@ -106,7 +106,8 @@ class Method:
             ):
                 h, w = transport.image_shape
                 raise InputError(
-                    f"image must have shape ({h}, {w}[, 3]) or ({transport.n_pixels},[ 3]) (d geometry pixels); got {img.shape}"
+                    f"image must have shape ({h}, {w}[, 3]) or ({transport.n_pixels},[ 3]) (d geometry pixels); got "
+                    f"{img.shape}"
                 )
             b = np.asarray(img, dtype=np.float64)
         if not np.all(np.isfinite(b)):

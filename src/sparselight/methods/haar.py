@@ -281,7 +281,8 @@ def haar_basis(n_basis=102, face_size=16):
     n_max = 3 * face_size * face_size
     if not 1 <= n_basis <= n_max:
         raise InputError(
-            f"n_basis must be in [1, {n_max}] for face_size={face_size} (3·face_size² texels above the horizon); got {n_basis}"
+            f"n_basis must be in [1, {n_max}] for face_size={face_size} (3·face_size² texels above the horizon); got "
+            f"{n_basis}"
         )
     values, sa, dirs, level, support = _ordered_basis(int(face_size), _levels_for(n_basis))
     arrays = [values[:, :n_basis].copy(), sa.copy(), dirs.copy(), level[:n_basis].copy(), support[:n_basis].copy()]

@@ -137,7 +137,8 @@ class PaperMethod(Method):
             return basis.auto_components()
         if self.n_components >= N:
             raise InputError(
-                f"The 'n_components' parameter of PaperMethod must be < N = {N} (paper Sec. 4.3). Got {self.n_components}."
+                f"The 'n_components' parameter of PaperMethod must be < N = {N} (paper Sec. 4.3). Got "
+                f"{self.n_components}."
             )
         return int(self.n_components)
 
@@ -202,7 +203,10 @@ class PaperBasis:
         return WA, W @ b - WH @ np.linalg.solve(proj.HtH, Htb)
 
     def sh_for(self, b, s):
-        """SH radiance c' = (HᵀH)⁻¹Hᵀ(b − T s) that completes sources s (N,) into the image b (DESIGN.md §2, transfer)."""
+        """SH radiance c' = (HᵀH)⁻¹Hᵀ(b − T s) that completes sources s (N,) into the image b.
+
+        DESIGN.md §2, transfer.
+        """
         return self.projection.sh_for(self.transport.adjoint(b), s)
 
     def lighting(self, b, s, method="given"):

@@ -1,4 +1,7 @@
-"""Solvers: the l1_ls interior-point method of Kim et al. (2007), Gram-form NNLS and lasso (one active set), the SDP plumbing."""
+"""Solvers: the l1_ls interior-point method of Kim et al. (2007), Gram-form NNLS and lasso, the SDP plumbing.
+
+NNLS and lasso share one active set.
+"""
 
 from .l1ls import L1LSResult, kkt_violation, l1ls_nonneg
 from .nnls import NNLSResult, nnls, nnls_gram, nonneg_ridge

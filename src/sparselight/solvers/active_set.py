@@ -267,12 +267,12 @@ def _pivots(S, qbb, k):
     ok = np.zeros(b, dtype=bool)
     acc, Lc = [], np.zeros((0, 0))
     for j in range(b):
-        l = solve_triangular(Lc, S[acc, j], lower=True, check_finite=False) if acc else np.zeros(0)
-        d2 = S[j, j] - l @ l
+        row = solve_triangular(Lc, S[acc, j], lower=True, check_finite=False) if acc else np.zeros(0)
+        d2 = S[j, j] - row @ row
         if qbb[j] > 0 and d2 > _PIVOT_FACTOR * (k + 1 + len(acc)) * _EPS * qbb[j]:
             n = len(acc)
             grown = np.zeros((n + 1, n + 1))
-            grown[:n, :n], grown[n, :n], grown[n, n] = Lc, l, np.sqrt(d2)
+            grown[:n, :n], grown[n, :n], grown[n, n] = Lc, row, np.sqrt(d2)
             Lc = grown
             acc.append(j)
             ok[j] = True

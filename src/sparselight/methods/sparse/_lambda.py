@@ -113,7 +113,10 @@ def fold_layout(transport, n_folds, block_fraction, seed):
 
 
 def _held_out_block(G, train):
-    """block_fn(rows, cols, Q_train[rows][:, cols]) -> G_held[rows][:, cols], from G_held = G − Q_train − A_trainᵀ M_train⁻¹ A_train."""
+    """block_fn(rows, cols, Q_train[rows][:, cols]) -> G_held[rows][:, cols].
+
+    From G_held = G − Q_train − A_trainᵀ M_train⁻¹ A_train.
+    """
     A_t, Minv_A_t = train.HtT.T.copy(), train.Minv_HtT.T.copy()  # (N, 9): gathers of rows are contiguous
 
     def block(r, c, q_rc):
@@ -217,7 +220,10 @@ def cross_validate(projection, fold, y, u_y, u_ho, lam_max, ratios, block_fracti
 
 
 def choose(path, rule):
-    """Index into the path of the λ chosen by ``rule``: "min" (least error) or "1se" (largest λ within one standard error)."""
+    """Index into the path of the λ chosen by ``rule``.
+
+    "min" (least error) or "1se" (largest λ within one standard error).
+    """
     err = np.array([p[0] for p in path])
     j = int(np.argmin(err))
     if rule == "1se":

@@ -302,7 +302,10 @@ def _quadratic_min(p, f):
 
 
 def _orthonormal(B):
-    """An orthonormal basis (d, r) of the span of the columns of B (d, m), rank r to round-off (eigen-decomposition of BᵀB)."""
+    """An orthonormal basis (d, r) of the span of the columns of B (d, m), rank r to round-off.
+
+    By eigen-decomposition of BᵀB.
+    """
     if not B.shape[1]:
         return B
     ev, V = np.linalg.eigh(B.T @ B)
