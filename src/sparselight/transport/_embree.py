@@ -88,8 +88,14 @@ class EmbreeTracer:
 # One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
 # step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def primary_samples(scene, spp):
-    """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry."""
+def primary_samples(scene, spp, *, rgb=False):
+    """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry.
+
+    Returns the tracer, the kept pixels' flat indices (d,), their chroma (d, 3) and the samples
+    (spp per kept pixel, pixel-major): ``origin`` (n, 3) float32, offset off the surface;
+    ``normal`` (n, 3) float32, turned toward the camera, 0 on a miss; ``weight`` (n,) float32, the
+    gray ρ/π; and with ``rgb``, ``albedo`` (n, 3) float32, the RGB albedo of the face hit (0 on a miss).
+    """
     cam = scene.camera
     tracer = EmbreeTracer(scene.triangles)
     eye, dirs = cam.rays(cam.pixel_samples(spp))
@@ -121,6 +127,8 @@ def primary_samples(scene, spp):
         "normal": normal.astype(np.float32),
         "weight": (albedo / np.pi).astype(np.float32),  # ρ/π of the Lambertian BRDF
     }
+    if rgb:
+        samples["albedo"] = albedo_rgb.astype(np.float32)
     return tracer, pixel_index, chroma, samples
 
 

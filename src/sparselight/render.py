@@ -1,0 +1,255 @@
+"""Rendering a `Lighting` on a scene without the fitting grid (DESIGN.md §9): what every image of a lighting is.
+
+A transport (`sparselight.transport`) is what the methods fit: N directional cells, the smooth
+part of a lighting seen through them, a probe's light snapped to a cell. An *image* of a lighting
+is rendered here instead, from the lighting itself, on the scene's own geometry:
+
+    I_p = 1/S Σ_s ρ_s/π · E_s,    E_s = Σ_k E_k · max(0, n_s·ω_k) · V(x_s, ω_k)  +  ∫_{H⁺} L_sh(ω) (n_s·ω)⁺ V(x_s, ω) dω
+
+over the S = spp stratified sub-pixel samples s of pixel p (`transport._embree.primary_samples`:
+stratum centres, box filter, the camera ray's first hit x_s with its geometric normal n_s turned
+toward the camera; a miss contributes 0). ρ_s is the albedo of the face hit: per channel for an
+RGB lighting (exact at pixels that straddle objects of different colour, where a transport's
+chroma is not), the gray albedo (mean of RGB) for a one-channel lighting, as in the transport.
+
+- **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
+  ray per sample and source, exact — no noise, no cell.
+- **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
+  (DESIGN.md §1), is integrated per sample by R cosine-weighted rays ω_r about n_s:
+
+      E_sh,s ≈ (π/R) Σ_r L_sh(ω_r) · [ω_r,z > 0] · V(x_s, ω_r).
+
+  The R rays of the S samples of a pixel are the S·R points of one rank-1 Fibonacci lattice on
+  the unit square, u_i = ((i + ½)/(S R), frac(i/φ)), shifted by a Cranley–Patterson rotation
+  Δ_p ~ U[0, 1)² drawn per pixel from ``seed`` (Cranley & Patterson 1976, SIAM J. Numer. Anal.
+  13(6)), sample s taking the points i ≡ s (mod S); each point is mapped to the hemisphere by
+  Malley's method (a uniform disk point lifted: pdf cos θ/π, Pharr, Jakob & Humphreys, PBR 4th
+  ed., §A.5.3) in the frame of n_s (Duff et al. 2017, "Building an orthonormal basis,
+  revisited", JCGT 6(1)). The S samples of a pixel see nearly the same normal and sky, so the pixel
+  integrates with all S·R points of the lattice.
+
+Bias: none beyond the geometry. Each rotated point is uniform on the square, so every ray is
+cosine-distributed and E[E_sh,s] is the integral exactly, for any seed-independent scene;
+sources are exact. What remains is the camera's: the pixel's box-filter integral taken by the
+midpoint rule on S strata (edges of thin objects and shadow boundaries alias, as in the
+transport) and float32 rays offset 1e-5 × the scene diagonal off their surface.
+
+Noise: only the harmonic part's, zero on an unoccluded horizontal surface under any L_sh of degree
+≤ 1 that is positive on H⁺ (the integrand is smooth and the lattice integrates it to ~(SR)⁻² —
+exactly for a constant sky), largest where visibility or the horizon cuts the hemisphere. Measured
+as the RMS (DESIGN.md §1, 255 scale) over pixels of the standard deviation across 8 seeds, on
+the builtin scenes at 128² under a sun plus a sky of degree 2 (``benchmarks/bench_render.py``),
+given per preset in `QUALITY`.
+
+All Embree calls are batched (`_RAYS_PER_BATCH` rays) over `transport._embree.THREADS` threads
+with one BLAS thread; directions and origins are float32, as Embree's.
+"""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .errors import InputError
+from .sphere import _legendre_norm, sh_count
+from .transport._embree import THREADS, primary_samples, trace_sources
+
+__all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
+
+# Presets (spp sub-pixel samples, R sky rays per sample): chosen by `benchmarks/bench_render.py`
+# (its docstring has the table). ``error`` is the mean RMS (255 scale) against Mitsuba at 4096 spp
+# on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
+# time at 128² on this project's two shared cores.
+QUALITY = {
+    "draft": {"spp": 4, "rays": 16, "error": None, "noise": None, "seconds": None},
+    "default": {"spp": 16, "rays": 16, "error": None, "noise": None, "seconds": None},
+    "final": {"spp": 64, "rays": 16, "error": None, "noise": None, "seconds": None},
+}
+DEFAULT_QUALITY = "default"
+
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # 1/φ, the Fibonacci lattice's second coordinate step
+_VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of its own
+_TFAR = np.float32(1e37)  # sky rays run to infinity
+_RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
+_SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
+
+
+def quality_help():
+    """One line per preset for ``--help``: samples, rays and what was measured."""
+    parts = []
+    for name, q in QUALITY.items():
+        measured = "" if q["seconds"] is None else (
+            f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
+        parts.append(f"{name} ({q['spp']} spp × {q['rays']} sky rays{measured})")
+    return "; ".join(parts)
+
+
+def _preset(quality):
+    if quality not in QUALITY:
+        raise InputError(f"quality must be one of {', '.join(QUALITY)}; got {quality!r}")
+    return QUALITY[quality]["spp"], QUALITY[quality]["rays"]
+
+
+def _lattice(n):
+    """The n points of the rank-1 Fibonacci lattice on [0, 1)², (n, 2) float64."""
+    i = np.arange(n, dtype=np.float64)
+    return np.stack([(i + 0.5) / n, np.mod(i * _GOLDEN, 1.0)], axis=1)
+
+
+def _tangents(normal):
+    """Unit tangents t, b (n, 3) float32 of unit normals (n, 3): b horizontal, t with t_z = sin of n's tilt ≥ 0.
+
+    For n = (n_x, n_y, n_z) with s = √(n_x² + n_y²) > 0: b = (−n_y, n_x, 0)/s and
+    t = (−n_z n_x/s, −n_z n_y/s, s), so that a direction sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n has
+    height s sin θ′ cos φ′ + n_z cos θ′. A vertical normal (s < 1e-7) gets t = x̂, b = ŷ.
+    """
+    x, y, z = normal[:, 0], normal[:, 1], normal[:, 2]
+    s = np.sqrt(x * x + y * y)
+    tilted = s > _VERTICAL
+    inv = np.divide(1.0, s, out=np.zeros_like(s), where=tilted)
+    one, zero = np.ones_like(s), np.zeros_like(s)
+    b = np.stack([np.where(tilted, -y * inv, zero), np.where(tilted, x * inv, one), zero], axis=1)
+    t = np.stack([np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)], axis=1)
+    return t, b, np.where(tilted, s, zero)
+
+
+def _sh_radiance(order, omega, sh):
+    """Σ_j sh[c, j] Y_j(ω): (n, C) float32 for unit directions (n, 3) float32 and coefficients (C, J).
+
+    The real SH of `sparselight.sphere.real_sh`, evaluated without trigonometry by the Cartesian
+    recurrences (Sloan 2013, "Efficient spherical harmonic evaluation", JCGT 2(2)):
+    sin^m θ · (cos mφ, sin mφ) = (Re, Im) (x + iy)^m, and P_l^m(z)/sin^m θ by the usual recurrence in l.
+    """
+    x, y, z = omega[:, 0], omega[:, 1], omega[:, 2]
+    K = _legendre_norm(order)
+    Y = np.empty((sh_count(order), len(omega)), dtype=np.float32)  # one contiguous row per harmonic
+    cos_m, sin_m = np.ones_like(x), np.zeros_like(x)  # Re, Im of (x + iy)^m
+    for m in range(order + 1):
+        if m:
+            cos_m, sin_m = x * cos_m - y * sin_m, x * sin_m + y * cos_m
+        p_prev, p = None, np.full_like(z, float(np.prod(np.arange(1, 2 * m, 2))))  # P_m^m / sin^m θ = (2m − 1)!!
+        for l in range(m, order + 1):
+            if l == m + 1:
+                p_prev, p = p, (2 * m + 1) * z * p
+            elif l > m + 1:
+                p_prev, p = p, ((2 * l - 1) * z * p - (l + m - 1) * p_prev) / (l - m)
+            if m == 0:
+                np.multiply(p, K[l, 0], out=Y[l * l + l])
+            else:
+                np.multiply(cos_m * p, np.sqrt(2.0) * K[l, m], out=Y[l * l + l + m])
+                np.multiply(sin_m * p, np.sqrt(2.0) * K[l, m], out=Y[l * l + l - m])
+    return (sh.astype(np.float32) @ Y).T
+
+
+def _sky_irradiance(tracer, origin, normal, shift, slot, sh, rays, spp, progress_bar):
+    """E_sh per sample (n, C) float64 by the lattice estimator of the module docstring.
+
+    ``shift`` (n, 2) is the Cranley–Patterson rotation of each sample's pixel, ``slot`` (n,) the
+    sample's index s within its pixel.
+    """
+    n = len(origin)
+    order = int(round(np.sqrt(sh.shape[1]))) - 1
+    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [s, r]: point s + spp·r
+    shift = shift.astype(np.float32)
+    out = np.zeros((n, sh.shape[0]))
+    per_batch = max(1, _RAYS_PER_BATCH // rays)
+
+    def batch(start):
+        stop = min(start + per_batch, n)
+        u = points[slot[start:stop]] + shift[start:stop, None, :]  # (b, R, 2), each in [0, 2)
+        u -= u >= 1.0  # the rotation, mod 1
+        nrm = normal[start:stop]
+        t, b, tilt = _tangents(nrm)
+        sin_t = np.sqrt(u[..., 0])  # sin² θ′ = u₁: cosine-weighted polar angle about n
+        cos_t = np.sqrt(1.0 - u[..., 0])
+        # the azimuths φ′ about n with ω_z > 0 are |φ′| < h = arccos(−n_z cos θ′ / (s sin θ′))
+        num, den = -nrm[:, 2:3] * cos_t, tilt[:, None] * sin_t
+        c = np.divide(num, den, out=np.where(num > 0, np.float32(2), np.float32(-2)), where=den > 0)
+        half = np.arccos(np.clip(c, -1.0, 1.0))  # (b, R) in [0, π]
+        phi = half * (2.0 * u[..., 1] - 1.0)
+        a, bb = sin_t * np.cos(phi), sin_t * np.sin(phi)
+        omega = np.empty(u.shape[:2] + (3,), dtype=np.float32)
+        for k in range(3):
+            omega[..., k] = a * t[:, None, k] + bb * b[:, None, k] + cos_t * nrm[:, None, k]
+        omega = omega.reshape(-1, 3)
+        # rays with no azimuth above the horizon (h = 0) get tfar < tnear: Embree skips them
+        tfar = np.where(half.ravel() > 0, _TFAR, -_TFAR).astype(np.float32)
+        free = tracer.occlusion_mask(np.repeat(origin[start:stop], rays, axis=0), omega, tfar) == -1
+        weight = (half.ravel() * free).reshape(stop - start, 1, rays)  # h · V: the estimator's ray weight
+        radiance = _sh_radiance(order, omega, sh).reshape(stop - start, rays, -1)
+        out[start:stop] = np.matmul(weight, radiance)[:, 0] / rays
+        return stop - start
+
+    with ThreadPoolExecutor(THREADS) as pool:
+        for done in pool.map(batch, range(0, n, per_batch)):
+            progress_bar.update(done * rays)
+    return out
+
+
+def _source_irradiance(tracer, origin, normal, directions, irradiance, name, progress_bar):
+    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per sample (n, C) float64, shadow rays in blocks of sources."""
+    n = len(origin)
+    out = np.zeros((n, irradiance.shape[1]))
+    unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
+    block = max(1, _SOURCE_BYTES // (4 * n))
+    for start in range(0, len(directions), block):
+        stop = min(start + block, len(directions))
+        shade = trace_sources(tracer, unit, directions[start:stop], n, 1, False, name)  # (n, k) float32
+        out += shade.astype(np.float64) @ irradiance[start:stop]
+        progress_bar.update(n * (stop - start))
+    return out
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progress=False):
+    """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
+
+    Parameters
+    ----------
+    scene : Scene
+    lighting : Lighting
+        One or three channels; SH radiance and directional sources (DESIGN.md §4).
+    quality : {'draft', 'default', 'final'}, default='default'
+        Sub-pixel samples and sky rays per sample (`QUALITY`).
+    seed : int, default=0
+        Seed of the sky rays' per-pixel rotations; different seeds give independent noise.
+    progress : bool, default=False
+        Show a progress bar over the rays.
+
+    Returns
+    -------
+    image : (H, W) for one channel, (H, W, 3) for RGB, float32
+        Linear radiance in the lighting's units; pixels that see no geometry are 0.
+    """
+    spp, rays = _preset(quality)
+    cam = scene.camera
+    tracer, pixel_index, _, samples = primary_samples(scene, spp, rgb=lighting.channels == 3)
+    hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
+    origin, normal = samples["origin"][hit], samples["normal"][hit]
+    channels = lighting.channels
+    irradiance = np.zeros((len(hit), channels))
+
+    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
+    directions, source_e = lighting.directions[up], lighting.irradiance[up]
+    has_sky = lighting.sh.shape[1] > 0 and np.any(lighting.sh != 0)
+    total = len(hit) * (len(directions) + (rays if has_sky else 0))
+
+    from tqdm import tqdm
+
+    with tqdm(total=total, desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress,
+              leave=False) as bar:
+        if len(directions):
+            irradiance += _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
+        if has_sky:
+            rng = np.random.default_rng(seed)
+            shift = rng.random((cam.height * cam.width, 2))[pixel_index[hit // spp]]
+            irradiance += _sky_irradiance(tracer, origin, normal, shift, hit % spp, lighting.sh, rays, spp, bar)
+
+    albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
+    radiance = np.zeros((len(samples["normal"]), channels))
+    radiance[hit] = albedo.astype(np.float64) / np.pi * irradiance
+    pixels = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
+    image = np.zeros((cam.height * cam.width, channels), dtype=np.float32)
+    image[pixel_index] = pixels
+    image = image.reshape(cam.height, cam.width, channels)
+    return image[..., 0] if channels == 1 else image
