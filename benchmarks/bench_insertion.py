@@ -65,7 +65,7 @@ def main():
             results = {}
             for method in METHODS:
                 lighting = get_method(method).fit(transport, transport.from_image(photo))
-                out = insert_objects(photo, transport, lighting, [ball], cache=args.cache)
+                out = insert_objects(photo, scene, lighting, [ball])
                 results[method] = out.composite
                 if method == "sparse":
                     a = out.alpha[..., None]

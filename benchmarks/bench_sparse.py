@@ -96,7 +96,7 @@ def truth_images(env, sun, transports):
     out = {}
     for name in SCENES:
         fit, fine = transports[name]["fit"], transports[name]["truth"]
-        in_model = Lighting.from_weights(fit, envmap_to_weights(env, fit.omega)).render(fit)
+        in_model = Lighting.from_weights(fit, envmap_to_weights(env, fit.omega)).render_on_grid(fit)
         env_rest = env.copy()
         dirs, irr = np.zeros((0, 3)), np.zeros((0, env.shape[2]))
         if sun is not None:
@@ -104,7 +104,7 @@ def truth_images(env, sun, transports):
             dirs, irr = sun[0][None], sun[2][None]
         w = envmap_to_weights(env_rest, fine.omega)
         keep = np.any(w > 0, axis=1)
-        standin = Lighting(np.zeros((3, 0)), np.vstack([fine.omega[keep], dirs]), np.vstack([w[keep], irr])).render(fine)
+        standin = Lighting(np.zeros((3, 0)), np.vstack([fine.omega[keep], dirs]), np.vstack([w[keep], irr])).render_on_grid(fine)
         out[name] = {"in-model": in_model, "stand-in": standin}
     return out
 
@@ -115,8 +115,8 @@ def evaluate(method_factory, transports, truths, setting):
     render_key = "fit" if setting == "in-model" else "eval"
     for a, b in ((SCENES[0], SCENES[1]), (SCENES[1], SCENES[0])):
         lighting = method_factory().fit(transports[a]["fit"], transports[a]["fit"].to_image(truths[a][setting]))
-        rec = rms(lighting.render(transports[a][render_key]), truths[a][setting])
-        tra = rms(lighting.render(transports[b][render_key]), truths[b][setting])
+        rec = rms(lighting.render_on_grid(transports[a][render_key]), truths[a][setting])
+        tra = rms(lighting.render_on_grid(transports[b][render_key]), truths[b][setting])
         results[(a, b)] = (rec, tra, lighting)
     return results
 
@@ -152,7 +152,7 @@ def main():
         env = read_envmap(probe)
         sun = find_sun(env)
         if args.quick:
-            truths = {n: {"in-model": Lighting.from_weights(transports[n]["fit"], envmap_to_weights(env, transports[n]["fit"].omega)).render(transports[n]["fit"])} for n in SCENES}
+            truths = {n: {"in-model": Lighting.from_weights(transports[n]["fit"], envmap_to_weights(env, transports[n]["fit"].omega)).render_on_grid(transports[n]["fit"])} for n in SCENES}
         else:
             truths = truth_images(env, sun, transports)
         for setting in settings:

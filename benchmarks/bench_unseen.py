@@ -172,13 +172,13 @@ def main():
                     row, case_angles, panels = {}, {}, []
                     for m, (name, params) in METHODS.items():
                         lighting = get_method(name, **params).fit(ta, ta.from_image(truths[a]))
-                        on_b = lighting.render(tb)
-                        row[m] = (rms255(ta.from_image(truths[a]), lighting.render(ta)), rms255(tb.from_image(truths[b]), on_b))
+                        on_b = tb.from_image(lighting.render(tb))  # images of the lighting (DESIGN.md §9)
+                        row[m] = (rms255(ta.from_image(truths[a]), ta.from_image(lighting.render(ta))), rms255(tb.from_image(truths[b]), on_b))
                         panels.append((m, tb.to_image(on_b), row[m][1]))
                         if sun is not None and m != "sh" and lighting.n_sources:
                             case_angles[m] = sun_angles(lighting, sun[0])
                     probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))
-                    row["true light"] = (rms255(ta.from_image(truths[a]), probe_light.render(ta)), rms255(tb.from_image(truths[b]), probe_light.render(tb)))
+                    row["true light"] = (rms255(ta.from_image(truths[a]), probe_light.render_on_grid(ta)), rms255(tb.from_image(truths[b]), probe_light.render_on_grid(tb)))
                     rows.append(row)
                     if case_angles:
                         angles.append(case_angles)

@@ -106,8 +106,8 @@ def test_sdp_equals_least_squares_when_the_constraint_is_inactive(transport):
     method = SDPMethod()
     sdp = method.fit(transport, b)
     assert method.min_eigenvalue_[0] > 0.5  # strictly inside: the constraint is inactive
-    assert rms255(sdp.render(transport), ls.render(transport)) < 1e-3
-    assert rms255(sdp.render(transport), b) < 1e-3
+    assert rms255(sdp.render_on_grid(transport), ls.render_on_grid(transport)) < 1e-3
+    assert rms255(sdp.render_on_grid(transport), b) < 1e-3
     # Same parametrisation, same answer: the unconstrained least squares over the SDP's basis.
     S = domain_basis(10, "hemisphere", 3e-5)
     Bz = transport.T.astype(np.float64) @ ((real_sh(10, transport.omega) @ S) * transport.solid_angle[:, None])
@@ -128,8 +128,8 @@ def test_sdp_semidefinite_constraint_holds(transport, sdp_single, domain):
     assert lighting.params["solver_status"][0] in ("optimal", "optimal_inaccurate")
     assert lighting.sh.shape == (1, 121) and lighting.n_sources == 0
     # Constrained, it fits no better than unconstrained least squares; it renders as it fitted.
-    floor = rms255(SHMethod(order=10).fit(transport, b).render(transport), b)
-    assert floor - 1e-6 <= rms255(lighting.render(transport), b) < floor + 2.0
+    floor = rms255(SHMethod(order=10).fit(transport, b).render_on_grid(transport), b)
+    assert floor - 1e-6 <= rms255(lighting.render_on_grid(transport), b) < floor + 2.0
 
 
 def test_negative_part_closed_form():
@@ -151,7 +151,7 @@ def test_sdp_negative_part_is_measured_and_reported(transport, sdp_single, capsy
         L = real_sh(10, omega) @ lighting.sh[0]
         with capsys.disabled():
             print(f"\nSDP ({domain}), one directional source: min L = {min_radiance:.3f} (max L = {L.max():.3f}), "
-                  f"negative power fraction = {fraction:.3f}, RMS = {rms255(lighting.render(transport), b):.2f}")
+                  f"negative power fraction = {fraction:.3f}, RMS = {rms255(lighting.render_on_grid(transport), b):.2f}")
         assert min_radiance == pytest.approx(L.min(), abs=0.02 * np.abs(L).max())
         independent = np.sum(weight * np.maximum(-L, 0)) / np.sum(weight * np.abs(L))
         assert fraction == pytest.approx(independent, abs=0.01)
@@ -173,10 +173,10 @@ def test_sdp_rgb_is_per_channel_and_round_trips(transport):
     assert np.all(method.min_eigenvalue_ >= -1e-6 * np.abs(method.coef_).max())
     gray = SDPMethod(order=6, psd_order=3).fit(transport, b[:, 1] / transport.chroma[:, 1])
     assert np.allclose(gray.sh[0], lighting.sh[1], rtol=1e-9, atol=1e-9 * np.abs(gray.sh).max())
-    assert rms255(lighting.render(transport), b) < 10
+    assert rms255(lighting.render_on_grid(transport), b) < 10
     doc = json.loads(json.dumps(lighting.to_dict()))
     again = Lighting.from_dict(doc)
-    assert np.array_equal(again.render(transport), lighting.render(transport))
+    assert np.array_equal(again.render_on_grid(transport), lighting.render_on_grid(transport))
     assert again.params == lighting.params and again.method == "sdp"
 
 
@@ -272,14 +272,14 @@ def test_haar_recovers_a_lighting_in_its_span(transport, rng):
     assert (c_true @ haar_basis(102, 16).values.T).min() > 0
     method = HaarMethod()
     lighting = method.fit(transport, b[:, 0])
-    error = rms255(lighting.render(transport), b[:, 0])
+    error = rms255(lighting.render_on_grid(transport), b[:, 0])
     print(f"\nHaar, lighting in its span: RMS = {error:.2e} (255 scale)")
     assert error < 1.0
     assert method.coef_.shape == (1, 102) and method.basis_.n_basis == 102
     assert method.texel_radiance_.min() >= -1e-9 * method.texel_radiance_.max()
     assert np.all(lighting.irradiance >= 0)
     # The sources render exactly as the fit: T E = B c.
-    assert rms255(lighting.render(transport), B @ method.coef_[0]) < 1e-3
+    assert rms255(lighting.render_on_grid(transport), B @ method.coef_[0]) < 1e-3
 
 
 def test_haar_is_nonnegative_and_matches_nnls_on_complete_levels(transport):
@@ -297,8 +297,8 @@ def test_haar_is_nonnegative_and_matches_nnls_on_complete_levels(transport):
     texel = basis.texel_of(transport.omega)
     R = transport.T.astype(np.float64) @ (np.eye(48)[region_of.ravel()[texel]] * transport.solid_angle[:, None])
     u, _ = nnls(R, b)
-    assert rms255(lighting.render(transport), R @ u) < 1e-2
-    assert rms255(lighting.render(transport), b) == pytest.approx(rms255(R @ u, b), abs=1e-3)
+    assert rms255(lighting.render_on_grid(transport), R @ u) < 1e-2
+    assert rms255(lighting.render_on_grid(transport), b) == pytest.approx(rms255(R @ u, b), abs=1e-3)
 
 
 def test_haar_rgb_is_per_channel_and_round_trips(transport, rng):
@@ -307,12 +307,12 @@ def test_haar_rgb_is_per_channel_and_round_trips(transport, rng):
     method = HaarMethod()
     lighting = method.fit(transport, image)
     assert lighting.channels == 3 and method.coef_.shape == (3, 102)
-    assert rms255(lighting.render(transport), image) < 1.0
+    assert rms255(lighting.render_on_grid(transport), image) < 1.0
     gray = HaarMethod().fit(transport, b[:, 2])
-    assert np.allclose(gray.render(transport), lighting.render(transport)[:, 2] / transport.chroma[:, 2], atol=1e-3)
+    assert np.allclose(gray.render_on_grid(transport), lighting.render_on_grid(transport)[:, 2] / transport.chroma[:, 2], atol=1e-3)
     doc = json.loads(json.dumps(lighting.to_dict()))
     again = Lighting.from_dict(doc)
-    assert np.array_equal(again.render(transport), lighting.render(transport))
+    assert np.array_equal(again.render_on_grid(transport), lighting.render_on_grid(transport))
     assert again.method == "haar" and again.params["n_basis"] == 102
 
 

@@ -12,6 +12,7 @@ from sparselight.io import read_image, write_exr
 from sparselight.metrics import rms255
 
 SMALL = ["--size", "32", "32", "--directions", "120", "--spp", "1"]
+SMALL_RENDER = ["--size", "32", "32", "--quality", "draft"]  # render and insert use no transport
 
 
 @pytest.fixture(autouse=True)
@@ -38,7 +39,7 @@ def test_synth_recover_render_envmap_round_trip(tmp_path, capsys):
     assert json.loads(light.read_text())["format"] == "sparselight.lighting/1"
     assert read_image(rec).shape == (32, 32, 3)
     transfer = tmp_path / "transfer.png"
-    assert _run(capsys, "render", "table-chairs", "--lighting", light, "--out", transfer, "--quiet", *SMALL)[0] == 0
+    assert _run(capsys, "render", "table-chairs", "--lighting", light, "--out", transfer, "--quiet", *SMALL_RENDER)[0] == 0
     assert read_image(transfer).shape == (32, 32, 3)
     env = tmp_path / "env.exr"
     assert _run(capsys, "envmap", light, "--out", env, "--width", "64", "--quiet")[0] == 0
@@ -52,7 +53,7 @@ def test_insert_a_ball_into_the_recovered_scene(tmp_path, capsys):
     objects = tmp_path / "ball.json"
     objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}]}))
     comp, alpha = tmp_path / "comp.exr", tmp_path / "alpha.npy"
-    code, out, _ = _run(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp, "--alpha", alpha, "--json", *SMALL)
+    code, out, _ = _run(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp, "--alpha", alpha, "--json", *SMALL_RENDER)
     assert code == 0 and json.loads(out)["covered_pixels"] > 0
     photo, composite, a = read_image(img), read_image(comp), np.load(alpha)
     assert composite.shape == photo.shape and a.shape == (32, 32)
@@ -65,9 +66,9 @@ def test_insert_a_ball_into_the_recovered_scene(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"objects": []}))
     comp2 = tmp_path / "comp2.exr"
-    assert "non-empty list" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", bad, "--out", comp2, *SMALL)
-    assert "not found" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", tmp_path / "none.json", "--out", comp2, *SMALL)
-    assert "as .exr or .npy" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp2, "--alpha", tmp_path / "a.png", *SMALL)
+    assert "non-empty list" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", bad, "--out", comp2, *SMALL_RENDER)
+    assert "not found" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", tmp_path / "none.json", "--out", comp2, *SMALL_RENDER)
+    assert "as .exr or .npy" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp2, "--alpha", tmp_path / "a.png", *SMALL_RENDER)
     assert not comp2.exists()
 
 
@@ -80,7 +81,7 @@ def test_negative_sh_radiance_is_written_as_zero_with_a_note(tmp_path, capsys):
     light = tmp_path / "ringing.json"
     Lighting(sh, np.zeros((0, 3)), np.zeros((0, 1)), method="sh").save(light)
     img, env = tmp_path / "r.exr", tmp_path / "e.exr"
-    code, _, err = _run(capsys, "render", "teacup", "--lighting", light, "--out", img, *SMALL)
+    code, _, err = _run(capsys, "render", "teacup", "--lighting", light, "--out", img, *SMALL_RENDER)
     assert code == 0 and "were negative" in err
     assert read_image(img).min() == 0.0  # readable again: no negative radiance in the file
     code, _, err = _run(capsys, "envmap", light, "--out", env, "--width", "32")
@@ -249,7 +250,7 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
     for method in ("sh", "sparse"):
         light = tmp_path / f"{method}.json"
         assert _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--method", method, "--out", light, *grid)[0] == 0
-        assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", tmp_path / f"{method}_b.exr", *grid)[0] == 0
+        assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", tmp_path / f"{method}_b.exr", "--quiet")[0] == 0
         truth = read_image(tmp_path / "truth_b.exr")
         transfer[method] = rms255(truth, read_image(tmp_path / f"{method}_b.exr"), truth.max(axis=2) > 0)  # geometry pixels
     code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)

@@ -10,6 +10,7 @@ from sparselight.errors import InputError
 from sparselight.insertion import changed_pixels, insert_objects
 from sparselight.lighting import Lighting
 from sparselight.metrics import rms255
+from sparselight.render import QUALITY
 from sparselight.scene import Scene, SceneObject
 from sparselight.scenes.primitives import sphere
 from sparselight.transport import build_transport, object_coverage
@@ -49,13 +50,15 @@ def sphere_shading(scene, rc, spp=4):
     return float(np.mean(RHO / np.pi * E * np.maximum(n @ SUN, 0.0)))
 
 
+SPP = QUALITY["default"]["spp"]  # the renderings' sub-pixel samples
+
+
 @pytest.fixture(scope="module")
 def ground():
     scene = ground_scene()
-    transport = build_transport(scene, 200, 4, cache=False)
     lighting = Lighting(np.zeros((1, 0)), SUN[None], [[E]])
-    photo = transport.to_image(lighting.render(transport))
-    return scene, transport, lighting, photo
+    photo = lighting.render(scene)
+    return scene, lighting, photo
 
 
 def test_object_coverage_is_the_projected_area_of_a_sphere():
@@ -74,20 +77,20 @@ def test_object_coverage_is_the_projected_area_of_a_sphere():
 
 
 def test_an_object_that_changes_nothing_leaves_the_photo_as_it_is(ground):
-    scene, transport, lighting, photo = ground
+    scene, lighting, photo = ground
     rng = np.random.default_rng(0)
     textured = photo * rng.uniform(0.8, 1.2, photo.shape)  # what the model does not explain stays
     hidden = ball(center=[0.0, 0.0, -50.0])  # under the ground: out of view, shadows nothing above
-    out = insert_objects(textured, transport, lighting, [hidden], cache=False)
+    out = insert_objects(textured, scene, lighting, [hidden])
     assert np.all(out.alpha == 0.0)
     np.testing.assert_array_equal(out.after, out.before)
     np.testing.assert_allclose(out.composite, textured, rtol=1e-6)
 
 
 def test_the_inserted_ball_is_lit_and_casts_its_shadow(ground):
-    scene, transport, lighting, photo = ground
+    scene, lighting, photo = ground
     residual = 0.02 * E * RHO / np.pi
-    out = insert_objects(photo + residual, transport, lighting, [ball()], cache=False)
+    out = insert_objects(photo + residual, scene, lighting, [ball()])
     lit = RHO / np.pi * E * SUN[2]  # the plane: ρ/π E cos θ
     np.testing.assert_allclose(out.before, photo)
     # Far from the ball and its shadow: the photo, residual included.
@@ -102,37 +105,37 @@ def test_the_inserted_ball_is_lit_and_casts_its_shadow(ground):
     # On the ball: its rendering, ρ/π E max(0, n·ω) (3%: the facets' normals are not the sphere's).
     top = pixel(scene, CENTER + [0, 0, RADIUS])
     assert out.alpha[top] == 1.0
-    assert out.composite[top] == pytest.approx(sphere_shading(scene, top), rel=0.03)
-    side = pixel(scene, CENTER + [0.4, 0.1, 0.0])  # the side toward the light
-    assert out.alpha[side] == 1.0 and out.composite[side] == pytest.approx(sphere_shading(scene, side), rel=0.03)
+    assert out.composite[top] == pytest.approx(sphere_shading(scene, top, SPP), rel=0.03)
+    side = pixel(scene, CENTER + [0.3, 0.1, 0.0])  # the side toward the light, clear of the silhouette
+    assert out.alpha[side] == 1.0 and out.composite[side] == pytest.approx(sphere_shading(scene, side, SPP), rel=0.03)
     assert out.composite.dtype == np.float32 and out.composite.shape == photo.shape
 
 
 def test_rgb_photo_and_lighting(ground):
-    scene, transport, _, _ = ground
+    scene, _, _ = ground
     colour = np.array([[1.0, 0.5, 0.25]]) * E
     lighting = Lighting(np.zeros((3, 0)), SUN[None], colour)
-    photo = transport.to_image(lighting.render(transport))
-    out = insert_objects(photo, transport, lighting, [ball()], cache=False)
+    photo = lighting.render(scene)
+    out = insert_objects(photo, scene, lighting, [ball()])
     assert out.composite.shape == (SIZE, SIZE, 3) and out.alpha.shape == (SIZE, SIZE)
     top = pixel(scene, CENTER + [0, 0, RADIUS])
-    np.testing.assert_allclose(out.composite[top], sphere_shading(scene, top) * colour[0] / E, rtol=0.03)
+    np.testing.assert_allclose(out.composite[top], sphere_shading(scene, top, SPP) * colour[0] / E, rtol=0.03)
 
 
 def test_bad_input_is_a_clear_error(ground):
-    scene, transport, lighting, photo = ground
+    scene, lighting, photo = ground
     with pytest.raises(InputError, match="no virtual objects"):
-        insert_objects(photo, transport, lighting, [])
+        insert_objects(photo, scene, lighting, [])
     with pytest.raises(InputError, match="must have shape"):
-        insert_objects(photo[:10], transport, lighting, [ball()])
+        insert_objects(photo[:10], scene, lighting, [ball()])
     with pytest.raises(InputError, match="negative"):
-        insert_objects(photo - 1.0, transport, lighting, [ball()])
+        insert_objects(photo - 1.0, scene, lighting, [ball()])
     with pytest.raises(InputError, match="NaN"):
-        insert_objects(np.full_like(photo, np.nan), transport, lighting, [ball()])
+        insert_objects(np.full_like(photo, np.nan), scene, lighting, [ball()])
     with pytest.raises(InputError, match="channel"):
-        insert_objects(np.repeat(photo[..., None], 3, axis=2), transport, lighting, [ball()])
-    with pytest.raises(InputError, match="subset"):
-        insert_objects(photo, transport.subset(np.arange(100)), lighting, [ball()])
+        insert_objects(np.repeat(photo[..., None], 3, axis=2), scene, lighting, [ball()])
+    with pytest.raises(InputError, match="quality"):
+        insert_objects(photo, scene, lighting, [ball()], quality="best")
 
 
 @pytest.mark.mitsuba
@@ -152,7 +155,7 @@ def test_insertion_agrees_with_mitsuba_rendering_the_scene_with_the_ball():
     truth = render_mitsuba(Scene(scene.objects + (real_ball,), scene.camera, "teacup+ball"), envmap=env, spp=64, seed=0)
     transport = build_transport(scene, 300, 4, cache=False)
     lighting = get_method("sparse").fit(transport, transport.from_image(photo))
-    out = insert_objects(photo, transport, lighting, [real_ball], cache=False)
+    out = insert_objects(photo, scene, lighting, [real_ball])
     changed = changed_pixels(photo, truth)  # the ball and its shadows
     assert changed.sum() > 100
 

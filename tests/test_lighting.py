@@ -12,20 +12,20 @@ from sparselight.sphere import equirect_solid_angle
 def test_on_grid_source_renders_as_transport_column(box_transport):
     k = 42
     L = Lighting(np.zeros((1, 0)), box_transport.omega[[k]], [[3.0]])
-    assert np.allclose(L.render(box_transport), 3.0 * box_transport.T[:, k])
+    assert np.allclose(L.render_on_grid(box_transport), 3.0 * box_transport.T[:, k])
 
 
 def test_off_grid_source_is_traced(box_transport):
     w = np.array([0.3, -0.2, 0.9])
     w /= np.linalg.norm(w)
     L = Lighting(np.zeros((1, 0)), [w], [[1.0]])
-    assert np.allclose(L.render(box_transport), box_transport.source_images(w[None])[:, 0])
+    assert np.allclose(L.render_on_grid(box_transport), box_transport.source_images(w[None])[:, 0])
 
 
 def test_sh_lighting_renders_through_harmonic_images(box_transport, rng):
     c = rng.normal(size=(3, 9))
     L = Lighting(c, np.zeros((0, 3)), np.zeros((0, 3)))
-    assert np.allclose(L.render(box_transport), box_transport.harmonic_images(2) @ c.T)
+    assert np.allclose(L.render_on_grid(box_transport), box_transport.harmonic_images(2) @ c.T)
 
 
 def test_json_round_trip(tmp_path, rng):
@@ -49,7 +49,7 @@ def test_envmap_round_trip_conserves_power_and_lights_the_same(box_transport):
     x = envmap_to_weights(env, box_transport.omega)
     assert np.isclose(x.sum(), 3.5)
     img_env = box_transport.render_weights(x[:, 0])
-    img_src = L.render(box_transport)
+    img_src = L.render_on_grid(box_transport)
     # texel centres differ from the sources' directions by < half a texel (2.8°)
     assert np.abs(img_env - img_src).max() < 0.2 * img_src.max()
 

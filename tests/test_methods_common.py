@@ -20,7 +20,7 @@ def smooth_image(box_transport):
     sh = np.zeros((1, 4))
     sh[0, 0] = 2 * np.sqrt(np.pi)  # 1 = 2√π Y_0
     sh[0, 2] = 0.5 / np.sqrt(3 / (4 * np.pi))  # z = Y_1,0 / sqrt(3/4π)
-    return Lighting(sh, np.zeros((0, 3)), np.zeros((0, 1))).render(box_transport)
+    return Lighting(sh, np.zeros((0, 3)), np.zeros((0, 1))).render_on_grid(box_transport)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -45,7 +45,7 @@ def test_fit_leaves_params_and_inputs_unchanged_and_is_idempotent(name, box_tran
     assert method.get_params() == before
     assert np.array_equal(image, smooth_image)
     b = method.fit(box_transport, image)
-    assert np.allclose(a.render(box_transport), b.render(box_transport), rtol=1e-6, atol=1e-9)
+    assert np.allclose(a.render_on_grid(box_transport), b.render_on_grid(box_transport), rtol=1e-6, atol=1e-9)
     assert a.method == name and set(before) <= set(a.params)
     assert {"basis_s", "solve_s"} <= set(a.timings)
 
@@ -63,7 +63,7 @@ def test_recovers_a_noise_free_image_of_its_model_class(name, box_transport, smo
     # is outside its model class; every other method represents smooth positive lighting.
     image = sources_image if name == "nnl" else smooth_image
     lighting = get_method(name).fit(box_transport, image)
-    assert rms255(image, lighting.render(box_transport)) < 3.0
+    assert rms255(image, lighting.render_on_grid(box_transport)) < 3.0
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -82,7 +82,7 @@ def test_lighting_json_round_trip_renders_the_same(name, box_transport, smooth_i
     lighting.save(tmp_path / "l.json")
     again = Lighting.load(tmp_path / "l.json")
     assert again.channels == 3
-    assert np.allclose(again.render(box_transport), lighting.render(box_transport), rtol=1e-9, atol=1e-12)
+    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport), rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", NAMES)

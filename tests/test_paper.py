@@ -21,10 +21,10 @@ def _ambient_plus_sources(transport, ks, irradiance, channels=1):
 def test_recovers_ambient_plus_grid_sources(box_transport, projection):
     ks = [40, 180, 333]
     truth = _ambient_plus_sources(box_transport, ks, [3.0, 2.0, 1.5])
-    image = truth.render(box_transport)
+    image = truth.render_on_grid(box_transport)
     method = get_method("paper", projection=projection)
     lighting = method.fit(box_transport, image)
-    assert rms255(image, lighting.render(box_transport)) < 1.0
+    assert rms255(image, lighting.render_on_grid(box_transport)) < 1.0
     assert lighting.n_sources <= 100
     # the strongest recovered sources sit at (or next to) the true directions
     strongest = lighting.directions[np.argsort(-lighting.irradiance[:, 0])[:3]]
@@ -38,7 +38,7 @@ def test_recovers_ambient_plus_grid_sources(box_transport, projection):
 def test_transfer_is_the_physical_lighting(box_transport, pole_transport):
     """Rendering the recovered lighting on the source scene equals Alg. 1 step 9's P I + Σ x_k R̂_k."""
     ks = [10, 250]
-    image = _ambient_plus_sources(box_transport, ks, [2.0, 1.0]).render(box_transport)
+    image = _ambient_plus_sources(box_transport, ks, [2.0, 1.0]).render_on_grid(box_transport)
     lighting = get_method("paper").fit(box_transport, image)
     H = box_transport.harmonic_images(2)
     T = box_transport.T.astype(np.float64)
@@ -48,22 +48,22 @@ def test_transfer_is_the_physical_lighting(box_transport, pole_transport):
     R = T - P @ T
     x = weights[:, 0] * np.linalg.norm(R, axis=0)  # s_k = x_k / ‖R_k‖
     step9 = P @ image + (R / np.linalg.norm(R, axis=0)) @ x
-    assert np.allclose(lighting.render(box_transport), step9, rtol=1e-6, atol=1e-9 * image.max())
+    assert np.allclose(lighting.render_on_grid(box_transport), step9, rtol=1e-6, atol=1e-9 * image.max())
     # and it renders on another scene
-    assert np.all(np.isfinite(lighting.render(pole_transport)))
+    assert np.all(np.isfinite(lighting.render_on_grid(pole_transport)))
 
 
 def test_rgb_fits_each_channel_with_the_same_directions(box_transport):
     truth = _ambient_plus_sources(box_transport, [60, 200], [2.0, 1.0], channels=3)
     truth = Lighting(truth.sh * [[1.0], [0.8], [0.6]], truth.directions, truth.irradiance * [[1.0, 0.5, 0.2]])
-    image = truth.render(box_transport)
+    image = truth.render_on_grid(box_transport)
     lighting = get_method("paper").fit(box_transport, image)
     assert lighting.channels == 3
-    assert rms255(image, lighting.render(box_transport)) < 1.0
+    assert rms255(image, lighting.render_on_grid(box_transport)) < 1.0
 
 
 def test_scale_of_the_image_does_not_change_the_sources(box_transport):
-    image = _ambient_plus_sources(box_transport, [60, 200], [2.0, 1.0]).render(box_transport)
+    image = _ambient_plus_sources(box_transport, [60, 200], [2.0, 1.0]).render_on_grid(box_transport)
     a = get_method("paper").fit(box_transport, image)
     b = get_method("paper").fit(box_transport, 1000 * image)
     # equal up to the interior-point tolerance (relative duality gap 1e-3)

@@ -85,7 +85,7 @@ def test_saturated_and_dark_pixels_of_an_8bit_photo_are_counted_and_excluded(T, 
 
 
 def test_a_float_photo_off_the_8bit_grid_loses_no_pixels(T, sky):
-    values = sky.render(T)
+    values = sky.render_on_grid(T)
     image = T.to_image(3.0 * values / values.max())  # HDR values, some above 1
     assert image.max() > 1.0
     prep = prepare_photo(T, image)
@@ -97,7 +97,7 @@ def test_a_user_mask_excludes_exactly_its_pixels(T, sky, tmp_path):
     rng = np.random.default_rng(1)
     h, w = T.image_shape
     mask = rng.random((h, w)) < 0.2
-    image = T.to_image(sky.render(T))
+    image = T.to_image(sky.render_on_grid(T))
     np.save(tmp_path / "mask.npy", mask)
     Image.fromarray(np.where(mask, 255, 0).astype(np.uint8)).save(tmp_path / "mask.png")
     Image.fromarray(np.stack([np.zeros((h, w)), np.where(mask, 9, 0), np.zeros((h, w))], -1).astype(np.uint8)).save(tmp_path / "rgb.png")
@@ -152,20 +152,20 @@ def test_albedo_image_divides_out_like_a_transport_with_the_true_albedo(transpor
     #   C: fit the shading I / 0.8 on the transport of the same scene with albedo 1 (footnote 1).
     T05, T08, T1 = transports[0.5], transports[0.8], transports[1.0]
     truth = Lighting(sky.sh, sources(T05).directions, sources(T05).irradiance)
-    image = T08.to_image(truth.render(T08))
+    image = T08.to_image(truth.render_on_grid(T08))
     albedo = np.full(T05.image_shape, 0.8)
     prep = prepare_photo(T05, image, albedo_image=albedo)
     assert prep.n_excluded == 0
-    assert np.allclose(prep.pixels[:, 0], truth.render(T05), rtol=1e-5)
+    assert np.allclose(prep.pixels[:, 0], truth.render_on_grid(T05), rtol=1e-5)
     for name, params in (("sh", {}), ("nnl", {"max_sources": N_DIRECTIONS})):
         a = prep.fit(get_method(name, **params))
         b = get_method(name, **params).fit(T08, image)
         c = get_method(name, **params).fit(T1, image / 0.8)
         for other in (b, c):
             assert np.allclose(a.sh, other.sh, rtol=1e-4, atol=1e-6)
-            assert np.allclose(a.render(T05), other.render(T05), rtol=1e-4, atol=1e-6)
+            assert np.allclose(a.render_on_grid(T05), other.render_on_grid(T05), rtol=1e-4, atol=1e-6)
     # The SH fit of an SH-only photo is the truth itself.
-    image_sky = T08.to_image(sky.render(T08))
+    image_sky = T08.to_image(sky.render_on_grid(T08))
     assert np.allclose(prepare_photo(T05, image_sky, albedo_image=albedo).fit(get_method("sh")).sh, sky.sh, atol=1e-5)
 
 
@@ -175,7 +175,7 @@ def test_a_per_pixel_albedo_texture_divides_out_exactly(transports, sky, tmp_pat
     T05, T1 = transports[0.5], transports[1.0]
     rng = np.random.default_rng(2)
     A = rng.uniform(0.2, 1.0, T05.image_shape)
-    clean = sky.render(T05)
+    clean = sky.render_on_grid(T05)
     photo = T05.to_image(clean * T05.from_image(A) / 0.5)
     np.save(tmp_path / "albedo.npy", A.astype(np.float32))
     for albedo in (A, tmp_path / "albedo.npy"):
@@ -196,13 +196,13 @@ def test_rgb_photo_with_rgb_albedo(T, T_colour, sky):
     A = rng.uniform(0.3, 0.9, T.image_shape + (3,))
     tint = np.array([1.0, 0.7, 0.4])
     rgb = Lighting(sky.sh * tint[:, None], np.zeros((0, 3)), np.zeros((0, 3)))
-    photo = T.to_image(rgb.render(T) * T.from_image(A) / 0.5)
+    photo = T.to_image(rgb.render_on_grid(T) * T.from_image(A) / 0.5)
     prep = prepare_photo(T, photo, albedo_image=A)
     assert prep.pixels.shape == (T.n_pixels, 3)
     assert np.allclose(prep.fit(get_method("sh")).sh, rgb.sh, atol=1e-5)
     # A coloured scene: ρ_p,c = (0.6, 0.4, 0.2), so b = I · ρ_c / A_c.
     assert np.allclose(T_colour.albedo, [0.6, 0.4, 0.2], rtol=1e-5)
-    photo = T_colour.to_image(rgb.render(T_colour) * T_colour.from_image(A) / np.array([0.6, 0.4, 0.2]))
+    photo = T_colour.to_image(rgb.render_on_grid(T_colour) * T_colour.from_image(A) / np.array([0.6, 0.4, 0.2]))
     assert np.allclose(prepare_photo(T_colour, photo, albedo_image=A).fit(get_method("sh")).sh, rgb.sh, atol=1e-5)
     # A gray photo with a colour map uses the map's gray albedo.
     gray = prepare_photo(T, photo.mean(axis=2), albedo_image=A)
@@ -212,7 +212,7 @@ def test_rgb_photo_with_rgb_albedo(T, T_colour, sky):
 def test_zero_albedo_pixels_are_excluded(T, sky):
     A = np.full(T.image_shape, 0.5)
     A[:10] = 0.0
-    image = T.to_image(sky.render(T))
+    image = T.to_image(sky.render_on_grid(T))
     prep = prepare_photo(T, image, albedo_image=A)
     assert prep.excluded["albedo"] == int(np.sum(T.mask[:10]))
     with pytest.raises(InputError, match="albedo image must have shape"):
@@ -248,19 +248,19 @@ def test_robust_fit_ignores_a_specular_highlight(T, sky, name, params, truth_kin
     # clean image: SH plain 33.7, robust 0.54 (Huber) / 0.068 (Tukey); NNL plain 23.5, robust
     # 0.35 / 0.075. (Huber keeps a bounded pull c·σ from every outlier; Tukey's bisquare drops them.)
     truth = sky if truth_kind == "sky" else sources(T)
-    clean = truth.render(T)
+    clean = truth.render_on_grid(T)
     rng = np.random.default_rng(4)
     noisy = clean + rng.normal(0, 0.005 * clean.max(), clean.shape)
     photo, blob = specular_blob(T, noisy)
     good = np.setdiff1d(np.arange(T.n_pixels), blob)
 
     plain = get_method(name, **params).fit(T, photo)
-    plain_err = rms255(clean[good], plain.render(T)[good])
+    plain_err = rms255(clean[good], plain.render_on_grid(T)[good])
     assert plain_err > 10.0
     for loss, bound in (("huber", 1.0), ("tukey", 0.2)):
         method = RobustMethod(get_method(name, **params), loss=loss)
         lighting = method.fit(T, photo)
-        err = rms255(clean[good], lighting.render(T)[good])
+        err = rms255(clean[good], lighting.render_on_grid(T)[good])
         assert err < bound and err < plain_err / 20
         assert method.weights_.shape == (T.n_pixels,)
         assert np.all(method.weights_[blob] < 0.5)
@@ -271,20 +271,20 @@ def test_robust_fit_ignores_a_specular_highlight(T, sky, name, params, truth_kin
 
 
 def test_robust_fit_of_a_clean_image_is_the_plain_fit(T, T_colour, sky):
-    image = sky.render(T)
+    image = sky.render_on_grid(T)
     method = RobustMethod("sh")
     lighting = method.fit(T, image)
     assert np.allclose(lighting.sh, sky.sh, atol=1e-5)
     assert np.all(method.weights_ > 0.9)
     # RGB on a coloured scene: the base method sees the same raw pixels as without the wrapper.
     rgb = Lighting(sky.sh * np.array([[1.0], [0.7], [0.4]]), np.zeros((0, 3)), np.zeros((0, 3)))
-    photo, blob = specular_blob(T_colour, rgb.render(T_colour))
+    photo, blob = specular_blob(T_colour, rgb.render_on_grid(T_colour))
     lighting = RobustMethod("sh", loss="tukey").fit(T_colour, photo)
     assert np.allclose(lighting.sh, rgb.sh, atol=1e-4)
 
 
 def test_robust_fit_on_a_prepared_photo_and_json(T, sky, tmp_path):
-    image = T.to_image(sky.render(T))
+    image = T.to_image(sky.render_on_grid(T))
     photo, _ = specular_blob(T, T.from_image(image))
     mask = np.zeros(T.image_shape, bool)
     mask[:, :8] = True
@@ -296,12 +296,12 @@ def test_robust_fit_on_a_prepared_photo_and_json(T, sky, tmp_path):
     path = tmp_path / "light.json"
     lighting.save(path)
     back = Lighting.load(path)
-    assert np.allclose(back.render(T), lighting.render(T)) and back.params["base"] == "sh"
+    assert np.allclose(back.render_on_grid(T), lighting.render_on_grid(T)) and back.params["base"] == "sh"
 
 
 def test_robust_method_leaves_its_base_unfitted_and_validates(T, sky):
     base = get_method("sh")
-    RobustMethod(base, n_iter=1).fit(T, sky.render(T))
+    RobustMethod(base, n_iter=1).fit(T, sky.render_on_grid(T))
     assert not hasattr(base, "lighting_")
     for kwargs, message in (
         ({"base": "nope"}, "'base' parameter"),
@@ -310,7 +310,7 @@ def test_robust_method_leaves_its_base_unfitted_and_validates(T, sky):
         ({"base": "sh", "scale": 0.0}, "'scale' parameter"),
     ):
         with pytest.raises(InputError, match=message):
-            RobustMethod(**kwargs).fit(T, sky.render(T))
+            RobustMethod(**kwargs).fit(T, sky.render_on_grid(T))
     method = RobustMethod("sh", scale=0.01, c=2.0, n_iter=2)
-    method.fit(T, sky.render(T))
+    method.fit(T, sky.render_on_grid(T))
     assert method.scale_ == 0.01 and method.n_iter_ <= 2

@@ -279,5 +279,7 @@ def test_render_lighting_splits_negative_sh(variant):
     closed = albedo * 2.0 * y00 + albedo / np.pi * omega[2] * 1.5
     assert image.mean() == pytest.approx(closed, rel=3e-3)  # measured 4e-4
     transport = build_transport(scene, 977, 1, cache=False)
-    ours = lighting.render(transport)
-    assert ours.mean() == pytest.approx(closed, rel=2e-2)  # the 977-direction quadrature of the SH terms
+    on_grid = lighting.render_on_grid(transport)
+    assert on_grid.mean() == pytest.approx(closed, rel=2e-2)  # the 977-direction quadrature of the SH terms
+    ours = lighting.render(scene)  # the SH part integrated per shading point: measured 1e-4
+    assert ours.mean() == pytest.approx(closed, rel=1e-3)

@@ -42,7 +42,7 @@ def fitted(box_transport, grid_sources):
 def test_exact_recovery_of_grid_sources(box_transport, grid_sources, fitted):
     ks, colours, image = grid_sources
     method, lighting = fitted
-    assert rms255(image, lighting.render(box_transport)) < 1.0
+    assert rms255(image, lighting.render_on_grid(box_transport)) < 1.0
     # The three strongest recovered sources sit on the true grid directions, with the true colours.
     strongest = np.argsort(-lighting.irradiance.mean(axis=1))[:3]
     for k, colour in zip(ks, colours):
@@ -162,7 +162,7 @@ def test_off_grid_source_is_refined_to_a_fraction_of_a_cell(pole_transport_fine)
     nearest = np.max(tr.omega @ sun)
     assert _angle(sun, tr.omega[np.argmax(tr.omega @ sun)]) > 0.25 * spacing  # really off the grid
     truth = Lighting(np.array([[0.3 * 2 * np.sqrt(np.pi)] + [0.0] * 8]), sun[None], np.array([[3.0]]))
-    image = truth.render(tr)
+    image = truth.render_on_grid(tr)
     grid = SparseMethod(refine=False).fit(tr, image)
     method = SparseMethod()
     refined = method.fit(tr, image)
@@ -170,7 +170,7 @@ def test_off_grid_source_is_refined_to_a_fraction_of_a_cell(pole_transport_fine)
     assert _angle(strongest, sun) < 0.2 * spacing
     assert method.n_traces_ <= method.max_traces
     assert refined.params["refined"] and refined.params["n_traces"] == method.n_traces_
-    assert rms255(image, refined.render(tr)) < rms255(image, grid.render(tr))
+    assert rms255(image, refined.render_on_grid(tr)) < rms255(image, grid.render_on_grid(tr))
     assert nearest < 1.0
 
 
@@ -219,7 +219,7 @@ def test_lighting_round_trip_and_params(box_transport, fitted, tmp_path):
     method, lighting = fitted
     lighting.save(tmp_path / "l.json")
     again = Lighting.load(tmp_path / "l.json")
-    assert np.allclose(again.render(box_transport), lighting.render(box_transport))
+    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport))
     for key in ("lambda", "lambda_ratio", "lambda_max", "lambda_rule", "cv_path", "observability", "source_observability"):
         assert key in again.params
     assert {"basis_s", "solve_s"} <= set(lighting.timings)
@@ -231,6 +231,6 @@ def test_fixed_lambda_ratio_skips_cross_validation(box_transport, grid_sources, 
     again = fixed.fit(box_transport, grid_sources[2])
     assert fixed.cv_path_.shape == (0, 3)
     assert np.array_equal(fixed.support_, method.support_)
-    assert np.allclose(again.render(box_transport), lighting.render(box_transport))
+    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport))
     none = SparseMethod(refine=False, lambda_ratio=1.0).fit(box_transport, grid_sources[2])
     assert none.n_sources == 0 and none.params["lambda_rule"].startswith("fixed")

@@ -46,6 +46,13 @@ def _add_transport_args(p):
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
 
 
+def _add_quality_arg(p):
+    from .render import DEFAULT_QUALITY, QUALITY, quality_help
+
+    p.add_argument("--quality", choices=list(QUALITY), default=DEFAULT_QUALITY,
+                   help=f"of the rendered image (default %(default)s): {quality_help()}")
+
+
 def _parser():
     from .methods import method_names
 
@@ -89,12 +96,14 @@ def _parser():
     p.add_argument("--robust", choices=["huber", "tukey", "cauchy"], help="iteratively reweighted fit with this loss (glossy surfaces, registration error)")
     p.add_argument("--robust-iter", type=int, default=5, metavar="K", help="reweighting iterations with --robust (default 5)")
     _add_transport_args(p)
+    _add_quality_arg(p)
 
     p = add("render", "render SCENE under a lighting file (relighting, illumination transfer)")
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("--lighting", type=Path, required=True, help="a lighting file written by 'recover'")
     p.add_argument("--out", type=Path, required=True, help="output image (.exr, .png or .npy)")
-    _add_transport_args(p)
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
+    _add_quality_arg(p)
 
     p = add("insert", "insert virtual objects into IMAGE of SCENE, lit and shadowed by a recovered lighting (AR)")
     p.add_argument("scene", metavar="SCENE")
@@ -105,7 +114,8 @@ def _parser():
     p.add_argument("--alpha", type=Path, help="also write the objects' coverage of each pixel, linear (.exr or .npy)")
     p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
     p.add_argument("--camera", type=Path, metavar="CAMERA.json", help="use this camera instead of the scene's (as for 'recover')")
-    _add_transport_args(p)
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
+    _add_quality_arg(p)
 
     p = add("synth", "render an image of SCENE under an environment map")
     p.add_argument("scene", metavar="SCENE")
@@ -258,7 +268,7 @@ def cmd_recover(ctx):
         ctx.say(prep.summary())
     lighting = prep.fit(method)
     lighting.save(a.out)
-    fitted = lighting.render(tr)
+    fitted = lighting.render_on_grid(tr)  # the fit's own model: its RMS is the fit's
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
     chosen = {k: lighting.params[k] for k in ("lambda", "lambda_ratio", "noise_sigma") if k in lighting.params}
@@ -272,7 +282,7 @@ def cmd_recover(ctx):
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
     if a.render:
-        write_image(a.render, _radiance(ctx, tr.to_image(fitted), a.render))
+        write_image(a.render, _radiance(ctx, lighting.render(scene, quality=a.quality, progress=not ctx.quiet), a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
 
@@ -295,8 +305,7 @@ def cmd_render(ctx):
     a = ctx.args
     lighting = Lighting.load(a.lighting)
     scene = ctx.scene(a.scene)
-    tr = ctx.transport(scene)
-    write_image(a.out, _radiance(ctx, tr.to_image(lighting.render(tr)), a.out))
+    write_image(a.out, _radiance(ctx, lighting.render(scene, quality=a.quality, progress=not ctx.quiet), a.out))
     ctx.say(f"rendered {scene.name} under {a.lighting} -> {a.out}")
     ctx.summary.update(out=str(a.out), scene=scene.name)
 
@@ -315,8 +324,7 @@ def cmd_insert(ctx):
     scene, image = _scene_and_photo(ctx)
     if image.ndim == 3 and image.shape[2] == 3 and lighting.channels == 1:
         image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
-    tr = ctx.transport(scene)
-    out = insert_objects(image, tr, lighting, objects, cache=ctx.cache, progress=not ctx.quiet, name=str(a.image))
+    out = insert_objects(image, scene, lighting, objects, quality=a.quality, progress=not ctx.quiet, name=str(a.image))
     write_image(a.out, out.composite)
     if a.alpha:
         write_image(a.alpha, out.alpha.astype("float32"))

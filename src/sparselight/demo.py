@@ -61,7 +61,7 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
     else:
         fine = build_transport(augmented, n_truth, transport.spp, cache=cache, progress=progress)
         truth = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
-    inserted = insert_objects(photo, transport, lighting, [ball], cache=cache, progress=progress)
+    inserted = insert_objects(photo, scene, lighting, [ball], progress=progress)
     changed = changed_pixels(photo, truth)
 
     def rms(image):
@@ -117,7 +117,7 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
         method = get_method(name, **params)
         lighting = method.fit(src, truth[DEMO_SCENE])
         lighting.save(out / "lights" / f"{name}{params.get('max_sources', '')}.json")
-        rec, tra = lighting.render(src), lighting.render(dst)
+        rec, tra = src.from_image(lighting.render(src)), dst.from_image(lighting.render(dst))  # images (DESIGN.md §9)
         e_rec, e_tra = image_errors(truth[DEMO_SCENE], rec), image_errors(truth[TRANSFER_SCENE], tra)
         t_solve = lighting.timings.get("solve_s", 0.0) + lighting.timings.get("basis_s", 0.0)
         rows.append({"method": label, "recovery_rms255": e_rec["rms255"], "recovery_rel_l2": e_rec["rel_l2"],

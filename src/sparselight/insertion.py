@@ -15,9 +15,11 @@ is seen (α = 0) this is the photo plus the change, I + R₁ − R₀: darker wh
 shadows. Where an object covers the pixel (α = 1) it is the object's rendering R₁. On an object's
 edge R₁ already mixes the object and the scene behind it as the pixel's sub-samples see them,
 and the photo's residual I − R₀, what the model does not explain, is kept for the uncovered
-fraction (Debevec's α R₁ + (1 − α)(I + R₁ − R₀) is the same expression). Renderings follow the
-transport's model: Lambertian, direct light only, so the objects neither reflect light onto the
-scene nor receive light from it.
+fraction (Debevec's α R₁ + (1 − α)(I + R₁ − R₀) is the same expression). R₀ and R₁ are images
+of the lighting (`sparselight.render.render_lighting`, DESIGN.md §9), with the same sub-pixel
+samples and sky rays, so that they agree exactly wherever the objects change nothing. Renderings
+follow the transport's model: Lambertian, direct light only, so the objects neither reflect light
+onto the scene nor receive light from it.
 """
 
 from dataclasses import dataclass
@@ -25,8 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .render import DEFAULT_QUALITY, QUALITY, render_lighting
 from .scene import Scene
-from .transport import build_transport, object_coverage
+from .transport import object_coverage
 
 __all__ = ["Insertion", "insert_objects", "changed_pixels"]
 
@@ -40,14 +43,12 @@ class Insertion:
     composite : the photo with the virtual objects and their shadows.
     alpha : (H, W) float64 in [0, 1], the virtual objects' coverage of each pixel.
     before, after : the scene rendered under the lighting without (R₀) and with (R₁) the objects.
-    transport : Transport of the scene with the objects (reusable for more renderings).
     """
 
     composite: np.ndarray
     alpha: np.ndarray
     before: np.ndarray
     after: np.ndarray
-    transport: object
 
 
 def changed_pixels(photo, truth, rel=0.01):
@@ -58,24 +59,22 @@ def changed_pixels(photo, truth, rel=0.01):
     return (diff.max(axis=2) if diff.ndim == 3 else diff) > rel * float(np.max(truth))
 
 
-def insert_objects(image, transport, lighting, objects, *, cache=True, progress=False, name="image"):
+def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, seed=0, progress=False, name="image"):
     """Render virtual objects into a photo of a known scene under recovered lighting.
 
     Parameters
     ----------
     image : (H, W) or (H, W, 3) array_like
-        The photo, linear radiance, in the camera of ``transport.scene`` (the image the lighting
-        was recovered from, or another one taken under the same light).
-    transport : Transport
-        Light transport of the real scene on every pixel that sees it (as `build_transport`
-        makes it; not a `Transport.subset`), e.g. the one the lighting was recovered with.
+        The photo, linear radiance, in the camera of ``scene`` (the image the lighting was
+        recovered from, or another one taken under the same light).
+    scene : Scene
+        The real scene, in the photo's camera.
     lighting : Lighting
         The recovered lighting, with as many channels as ``image`` (1 for (H, W), 3 for RGB).
     objects : sequence of SceneObject
         The virtual objects, in the scene's world coordinates.
-    cache, progress
-        As for `build_transport`, which ray traces the scene with the objects (same directions and
-        sub-pixel samples as ``transport``).
+    quality, seed, progress
+        Of the two renderings, as for `sparselight.render.render_lighting`.
     name : str, default="image"
         What error messages call the image (e.g. its file name).
 
@@ -87,14 +86,18 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
     Raises
     ------
     InputError
-        When there are no objects, the transport is a subset, the image does not match the
-        camera or has NaN, infinite or negative values, or its channels differ from the lighting's.
+        When there are no objects, the image does not match the camera or has NaN, infinite or
+        negative values, or its channels differ from the lighting's.
     """
     objects = tuple(objects)
     if not objects:
         raise InputError("no virtual objects to insert")
     photo = np.asarray(image, dtype=np.float64)
-    transport.from_image(photo, name)  # size and finiteness, with the error naming them
+    h, w = scene.camera.height, scene.camera.width
+    if photo.ndim not in (2, 3) or photo.shape[:2] != (h, w) or (photo.ndim == 3 and photo.shape[2] not in (1, 3)):
+        raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {photo.shape}")
+    if not np.all(np.isfinite(photo)):
+        raise InputError(f"{name} has NaN or infinite values")
     if np.any(photo < 0):
         raise InputError(f"{name} has negative radiance values")
     if photo.ndim == 3 and photo.shape[2] == 1:
@@ -102,16 +105,11 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
     channels = 1 if photo.ndim == 2 else 3
     if lighting.channels != channels:
         raise InputError(f"the lighting has {lighting.channels} channel(s) and {name} {channels}: recover the lighting from this image's channels")
-    scene = transport.scene
-    seen = np.flatnonzero(object_coverage(scene, transport.spp).sum(axis=2).ravel() > 0)
-    if not np.array_equal(seen, transport.pixel_index):
-        raise InputError("the transport covers only some of the pixels that see the scene (a subset, e.g. of a masked photo): "
-                         "pass the transport of the whole image")
     augmented = Scene(scene.objects + objects, scene.camera, name="+".join([scene.name] + [o.name for o in objects]))
-    with_objects = build_transport(augmented, omega=transport.omega, spp=transport.spp, cache=cache, progress=progress)
-    before = transport.to_image(lighting.render(transport)).astype(np.float64)
-    after = with_objects.to_image(lighting.render(with_objects)).astype(np.float64)
-    alpha = object_coverage(augmented, transport.spp)[..., len(scene.objects):].sum(axis=2)
+    kwargs = {"quality": quality, "seed": seed, "progress": progress}
+    before = render_lighting(scene, lighting, **kwargs).astype(np.float64)
+    after = render_lighting(augmented, lighting, **kwargs).astype(np.float64)
+    alpha = object_coverage(augmented, QUALITY[quality]["spp"])[..., len(scene.objects):].sum(axis=2)
     a = alpha if channels == 1 else alpha[..., None]
     composite = np.maximum(after + (1.0 - a) * (photo - before), 0.0)
-    return Insertion(composite.astype(np.float32), alpha, before.astype(np.float32), after.astype(np.float32), with_objects)
+    return Insertion(composite.astype(np.float32), alpha, before.astype(np.float32), after.astype(np.float32))

@@ -1,4 +1,4 @@
-"""Lighting in physical terms: SH radiance plus directional sources; render, envmap, JSON (DESIGN.md §4–5).
+"""Lighting in physical terms: SH radiance plus directional sources; render, envmap, JSON (DESIGN.md §4–5, §9).
 
 A `Lighting` is what every method recovers, and what makes illumination transfer possible: it
 does not refer to the scene it came from. Radiance on the upper hemisphere is
@@ -115,10 +115,39 @@ class Lighting:
         np.add.at(weights, nearest[on_grid], self.irradiance[on_grid])
         return weights, np.flatnonzero(~on_grid)
 
-    def render(self, transport):
-        """The image of the transport's scene under this lighting, on its geometry pixels.
+    def render(self, scene, *, quality="default", seed=0, progress=False):
+        """The image of ``scene`` under this lighting (DESIGN.md §9): what every command writes.
 
-        Sources on the transport's grid reuse its columns; others are ray traced now.
+        Sources are traced at their own directions and the SH part integrated over the upper
+        hemisphere with visibility at each shading point (`sparselight.render.render_lighting`),
+        independently of any fitting grid.
+
+        Parameters
+        ----------
+        scene : Scene or Transport
+            A transport stands for its scene (its grid is not used).
+        quality : {'draft', 'default', 'final'}, default='default'
+            `sparselight.render.QUALITY`.
+        seed : int, default=0
+            Seed of the sky rays (independent noise per seed).
+        progress : bool, default=False
+
+        Returns
+        -------
+        image : (H, W) for one channel, (H, W, 3) for RGB, float32
+            Background 0. ``transport.from_image`` gives its geometry pixels.
+        """
+        from .render import render_lighting
+
+        return render_lighting(getattr(scene, "scene", scene), self, quality=quality, seed=seed, progress=progress)
+
+    def render_on_grid(self, transport):
+        """The transport's own model of this lighting on its geometry pixels: what the methods fit.
+
+        The SH part is seen through the transport's N cells (its harmonic images), sources on its
+        grid reuse its columns and the others are traced at the transport's samples. In-model by
+        definition: use it for fitting and for scores against in-model images, and `render` for
+        an image of the lighting.
 
         Returns
         -------

@@ -244,6 +244,12 @@ def _cell(truth, rec, lighting, status):
     return {"status": status, "rms255": e["rms255"], "rel_l2": e["rel_l2"], "fit_s": fit_s, "solve_s": solve_s, "n_sources": int(lighting.n_sources)}
 
 
+def _recovery(lighting, transport, truth):
+    """A lighting's image on the transport's geometry pixels, (d,): against the renderer's truth an image of
+    the lighting (DESIGN.md §9, `Lighting.render`), against the in-model truth the transport's own model."""
+    return transport.from_image(lighting.render(transport)) if truth == "renderer" else lighting.render_on_grid(transport)
+
+
 def _mean_rms(cells):
     """{"mean_rms255", "cases"} over the cells that hold an RMS."""
     v = [c["rms255"] for c in cells if c and "rms255" in c]
@@ -561,7 +567,7 @@ def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner,
                     cells[label] = {"status": "unavailable"}
             for label, mname, params in methods:
                 lighting, status = runner.fit(label, method_class(mname)(**params), tr, b)
-                rec = lighting.render(tr) if lighting is not None else None
+                rec = _recovery(lighting, tr, v) if lighting is not None else None
                 cells[label] = _cell(b, rec, lighting, status)
                 if lighting is not None:
                     lightings_v[name].setdefault(key, {})[label] = lighting
@@ -620,7 +626,7 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
                     tra = peer_images.get((src, dst, key, label))
                 else:
                     lighting = lightings["renderer"][src].get(key, {}).get(label)
-                    tra = lighting.render(fit[dst]) if lighting is not None else None
+                    tra = _recovery(lighting, fit[dst], "renderer") if lighting is not None else None
                 if tra is None:
                     cells[label] = {"status": tables["renderer"][src][key][label]["status"]}
                     continue
@@ -638,7 +644,7 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
             if lighting is None:
                 cells[label] = {"status": tables["in_model"][src][tkey][label]["status"]}
                 continue
-            cells[label] = {"status": "ok", **image_errors(b, lighting.render(fit[dst]))}
+            cells[label] = {"status": "ok", **image_errors(b, lighting.render_on_grid(fit[dst]))}
         log(f"[paper] table 3 (in_model) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
     return transfer_all, transfer, transfer_imgs, tkey
 
@@ -683,7 +689,7 @@ def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
         for key in pkeys:
             b = truth[v]["teacup"][key]
             lighting, status = runner.fit("paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b)
-            rec = lighting.render(fit["teacup"]) if lighting is not None else None
+            rec = _recovery(lighting, fit["teacup"], v) if lighting is not None else None
             pca = tables[v]["teacup"][key].get("paper", {})
             fig12[v][key] = {"random": _cell(b, rec, lighting, status), "pca": pca}
             if v == "renderer" and key == f12key and lighting is not None:
@@ -725,7 +731,7 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
             continue
         rms_fit, rms_clean = [], []
         for k in ks:
-            rec = basis.truncate(b, lighting_all, k).render(tr)
+            rec = basis.truncate(b, lighting_all, k).render_on_grid(tr)
             rms_fit.append(rms255(b, rec))
             if v == "photo_like":
                 rms_clean.append(rms255(fig13_inputs["renderer"], rec))
@@ -737,8 +743,8 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
     for v in ("in_model", "renderer"):
         ref = lightings[v]["teacup"].get(f13key, {}).get("paper")
         if ref is not None and all_fits.get(v) is not None:
-            rec100 = basis.truncate(fig13_inputs[v], all_fits[v], 100).render(tr)
-            fig13[v]["check_k100_vs_table_rms255"] = rms255(ref.render(tr), rec100)
+            rec100 = basis.truncate(fig13_inputs[v], all_fits[v], 100).render_on_grid(tr)
+            fig13[v]["check_k100_vs_table_rms255"] = rms255(ref.render_on_grid(tr), rec100)
     fig13["photo"] = photo_info
     return fig13
 
@@ -758,7 +764,7 @@ def _fig2_data(basis, truth, pkeys, lightings, log):
     if ref is not None:
         s1 = fig2["x_l1"] / basis.norms / fig2["scale"]
         own = basis.truncate(b2, Lighting(np.zeros((1, 0)), tr.omega[s1 > 0], s1[s1 > 0][:, None]), 100)
-        fig2["check_vs_paper_method_rms255"] = rms255(ref.render(tr), own.render(tr))
+        fig2["check_vs_paper_method_rms255"] = rms255(ref.render_on_grid(tr), own.render_on_grid(tr))
     fig2["probe"] = f2key
     return fig2
 
@@ -788,7 +794,7 @@ def _fig1_data(cfg, fit, cache, progress):
         phi = 2 * np.pi * (np.arange(n) + 0.25) / n
         dirs = np.stack([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.full(n, np.sin(el))], axis=1)
         light = Lighting(np.zeros((1, 0)), dirs, np.full((n, 1), 1.0 / n))  # equal sources, total irradiance 1
-        img = light.render(flag_tr)
+        img = flag_tr.from_image(light.render(flag))
         fig1_images.append((f"{n} DS", flag_tr.to_image(img)))
         lit = float(np.median(img))  # the lit ground: the same for every n (total irradiance 1)
         shadow_depth.append(float(1.0 - np.min(img[away]) / max(lit, 1e-30)))
@@ -887,7 +893,7 @@ def _l1_vs_l2(basis, b, log):
     A, y, scale, m = basis.reduced(b)
 
     def render(x):
-        return basis.lighting(b, x / basis.norms / scale).render(tr)
+        return basis.lighting(b, x / basis.norms / scale).render_on_grid(tr)
 
     def l1(lam):
         return l1ls_nonneg(A, y, lam).x

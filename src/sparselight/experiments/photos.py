@@ -406,7 +406,7 @@ def _table4(cfg, methods, fitdata, runner, log):
                 if lighting is None:
                     target[obj] = {"status": status, "wall_s": wall}
                     continue
-                rec = lighting.render(tr)
+                rec = tr.from_image(lighting.render(tr))  # an image of the lighting (DESIGN.md §9)
                 cell = {"status": "ok", "rms255": rms255(b, rec[rows]), "rel_l2": image_errors(b, rec[rows])["rel_l2"],
                         "rms255_vs_lambertian_reference": rms255(ref[rows], rec[rows]),
                         "fit_s": fit_seconds(lighting)[0], "wall_s": wall, "n_sources": int(lighting.n_sources)}
@@ -423,7 +423,7 @@ def _table4(cfg, methods, fitdata, runner, log):
                     cell["n_trusted"] = int(trusted.sum())
                     plain = lightings["plain"].get(label, {}).get(obj)
                     if plain is not None:
-                        row[obj]["rms255_trusted_pixels"] = rms255(b[trusted], plain.render(tr)[rows][trusted])
+                        row[obj]["rms255_trusted_pixels"] = rms255(b[trusted], tr.from_image(plain.render(tr))[rows][trusted])
                 target[obj] = cell
                 lightings[variant_key].setdefault(label, {})[obj] = lighting
                 recs[variant_key].setdefault(obj, []).append((label, tr.to_image(rec), cell["rms255"]))
@@ -449,7 +449,7 @@ def _table5(methods, fitdata, lightings, log):
                 if lighting is None:
                     cell[variant_key] = {"status": "no lighting (the fit failed)"}
                     continue
-                rec = lighting.render(fd["transport"])
+                rec = fd["transport"].from_image(lighting.render(fd["transport"]))
                 cell[variant_key] = {"status": "ok", "rms255": rms255(fd["b"], rec[fd["rows"]]),
                                      "rms255_vs_lambertian_reference": rms255(fd["ref"][fd["rows"]], rec[fd["rows"]])}
                 if variant_key == "plain":
@@ -478,7 +478,7 @@ def _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, ca
                 continue
             lighting, status = runner.fit(f"{label} (true camera) on {obj}", method_class(name)(**params), prep_true.transport, b_true)
             registered = next((r[obj] for r in table4 if r["method"] == label), {})
-            entry[label] = {"true_camera": rms255(b_true, lighting.render(prep_true.transport)) if lighting is not None else None,
+            entry[label] = {"true_camera": rms255(b_true, prep_true.transport.from_image(lighting.render(scene))) if lighting is not None else None,
                             "registered": registered.get("rms255"), "status": status}
         budget[obj] = entry
         log(f"[photos] {obj}: best image in span(T) vs photo: {entry['floor_registered']:.2f} (registered camera), "
@@ -502,7 +502,7 @@ def _fig13_data(cfg, fitdata, lightings, runner, log):
         basis = PaperBasis(sub)
         rms_photo, rms_ref = [], []
         for k in ks:
-            rec = basis.truncate(fd["b"], lighting_all, k).render(fd["transport"])[fd["rows"]]
+            rec = basis.truncate(fd["b"], lighting_all, k).render_on_grid(fd["transport"])[fd["rows"]]
             rms_photo.append(rms255(fd["b"], rec))
             rms_ref.append(rms255(fd["ref"][fd["rows"]], rec))
         fig13.update({"status": "ok", "rms255": rms_photo, "rms255_vs_lambertian_reference": rms_ref,
@@ -510,8 +510,8 @@ def _fig13_data(cfg, fitdata, lightings, runner, log):
         paper_100 = lightings["plain"].get("paper", {}).get(FIG13_OBJECT)
         if paper_100 is not None and 100 in ks:
             # consistency: keeping 100 must reproduce the Table-4 fit of the paper method (same solver, same image)
-            rec100 = basis.truncate(fd["b"], lighting_all, 100).render(fd["transport"])
-            fig13["check_k100_vs_table4_rms255"] = rms255(paper_100.render(fd["transport"]), rec100)
+            rec100 = basis.truncate(fd["b"], lighting_all, 100).render_on_grid(fd["transport"])
+            fig13["check_k100_vs_table4_rms255"] = rms255(paper_100.render_on_grid(fd["transport"]), rec100)
         log("[photos] fig 13 (chair2 photo): " + ", ".join(f"{k}:{r:.2f}" for k, r in zip(ks, rms_photo)))
     return fig13
 

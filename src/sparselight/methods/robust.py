@@ -134,7 +134,7 @@ class RobustMethod(Method):
                 self.timings_[key] = self.timings_.get(key, 0.0) + seconds
             if round_ == self.n_iter:
                 break
-            r = lighting.render(transport).reshape(d, -1) - raw
+            r = lighting.render_on_grid(transport).reshape(d, -1) - raw
             if self.scale == "mad":
                 sigma = _MAD_TO_SIGMA * float(np.median(np.abs(r)))
             else:

@@ -1,0 +1,220 @@
+"""Agreement of `sparselight.render.render_lighting` with Mitsuba 3 rendering the same Lighting, and its cost.
+
+For each builtin scene (teacup, table-chairs, chair1, couch, flagpole; 128² by default) and each
+lighting — a synthetic sun plus a degree-2 sky, and the lightings that ``sparse`` recovers (on the
+default transport, N = 977, spp 4) from Mitsuba images of the scene under bundled probes — the
+lighting is rendered
+
+- by us, `render_lighting` at each quality preset (and any ``--configs SPPxRAYS``), with
+  ``--seeds`` seeds: the RMS of seed 0 against the reference, the noise (RMS over pixels of the
+  standard deviation over seeds) and the time (best of the seeds' renders);
+- through the fitting grid, `Lighting.render_on_grid` on that default transport (what every image
+  of a lighting was before DESIGN.md §9), for comparison;
+- by Mitsuba (`sparselight.reference.render_mitsuba_lighting`: sources as ``directional``
+  emitters, the SH part as an envmap; direct light, ``ldsampler``), two seeds of ``--mitsuba-spp``
+  each, whose mean is the reference; its noise (of the mean) is RMS(seed 0 − seed 1)/2.
+
+RMS is DESIGN.md §1's, on the scale where the reference's maximum over the geometry pixels (those
+some camera ray of 64 per pixel hits) is 255, over all three channels. ``--time-size 512`` also
+times each preset at 512² (best of ``--repeat``). Mitsuba renders, fitting images and recovered
+lightings are cached under ``--cache``. The machine's load average is printed before and after:
+timings on a shared machine are best-of, and comparable only within one run. Run::
+
+    python benchmarks/bench_render.py --cache /tmp/bench_render [--json out.json]
+    python benchmarks/bench_render.py --quick            # one scene, 64², 1024 Mitsuba spp
+
+Measured: see `sparselight.render.QUALITY` and the README (the table there is this script's output).
+"""
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sparselight import reference
+from sparselight.envmap import bundled_probe
+from sparselight.lighting import Lighting
+from sparselight.methods import get_method
+from sparselight.metrics import rms255
+from sparselight.render import QUALITY, render_lighting
+from sparselight.scene import builtin_scene
+from sparselight.sphere import real_sh
+from sparselight.transport import DEFAULT_DIRECTIONS, DEFAULT_SPP, build_transport, object_coverage
+
+SCENES = ("teacup", "table-chairs", "chair1", "couch", "flagpole")
+PROBES = ("pedestrian_overpass", "royal_esplanade")  # a sunny probe and a soft one
+FIT_SPP = 256  # Mitsuba samples per pixel of the images the lightings are recovered from
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def load():
+    return "load average {:.2f} {:.2f} {:.2f} (1, 5, 15 min) on {} cores".format(*os.getloadavg(), os.cpu_count())
+
+
+def sun_and_sky():
+    """A sun at 50° elevation plus a bluish sky brighter at the zenith (SH degree 2, positive on H⁺), RGB."""
+    sun = np.array([np.cos(np.radians(50)) * np.cos(np.radians(30)), np.cos(np.radians(50)) * np.sin(np.radians(30)),
+                    np.sin(np.radians(50))])
+    # radiance (0.5 + 0.4 z + 0.1 x) × colour, projected on real SH by least squares at dense directions
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(4000, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    Y = real_sh(2, w)
+    profile = np.linalg.lstsq(Y, 0.5 + 0.4 * w[:, 2] + 0.1 * w[:, 0], rcond=None)[0]
+    sky = np.outer([0.6, 0.75, 1.0], profile)
+    return Lighting(sky, sun[None], [[3.0, 2.8, 2.5]], method="sun+sky")
+
+
+def _key(*parts):
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+
+def _cached(path, make):
+    """An array from ``path`` (.npy) if there, else ``make()`` saved there; path None: no cache."""
+    if path is not None and path.exists():
+        return np.load(path)
+    value = make()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, value)
+    return value
+
+
+def mitsuba_lighting(scene, lighting, spp, seed, cache):
+    key = _key("lighting", scene.content_hash, lighting.to_dict(), spp, seed, reference.mitsuba_variant())
+    path = Path(cache) / "mitsuba" / f"{key}.npy" if cache else None
+    return _cached(path, lambda: reference.render_mitsuba_lighting(scene, lighting, spp=spp, seed=seed))
+
+
+def recovered(scene, probe, cache):
+    """``sparse`` on the default transport, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
+    env = bundled_probe(probe)
+    key = _key("fit", scene.content_hash, probe, hashlib.sha256(env.tobytes()).hexdigest(), FIT_SPP, reference.mitsuba_variant())
+    light_path = Path(cache) / "lightings" / f"{key}.json" if cache else None
+    if light_path is not None and light_path.exists():
+        return Lighting.load(light_path)
+    image = _cached(Path(cache) / "mitsuba" / f"{key}.npy" if cache else None,
+                    lambda: reference.render_mitsuba(scene, envmap=env, spp=FIT_SPP, seed=0))
+    tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=cache or False)
+    lighting = get_method("sparse").fit(tr, tr.from_image(image))
+    if light_path is not None:
+        light_path.parent.mkdir(parents=True, exist_ok=True)
+        lighting.save(light_path)
+    return lighting
+
+
+def configs(names):
+    """{label: (spp, rays)}: the presets, then any SPPxRAYS."""
+    out = {name: (q["spp"], q["rays"]) for name, q in QUALITY.items()}
+    for c in names or ():
+        spp, rays = (int(v) for v in c.lower().split("x"))
+        out[c] = (spp, rays)
+    return out
+
+
+def ours(scene, lighting, spp, rays, seeds):
+    """Renders for each seed and the best time, with the preset table temporarily holding (spp, rays)."""
+    QUALITY["_bench"] = {"spp": spp, "rays": rays}
+    try:
+        images, times = [], []
+        for seed in range(seeds):
+            t0 = time.perf_counter()
+            images.append(render_lighting(scene, lighting, quality="_bench", seed=seed))
+            times.append(time.perf_counter() - t0)
+    finally:
+        del QUALITY["_bench"]
+    return np.array(images), min(times)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES))
+    parser.add_argument("--probes", nargs="*", default=list(PROBES), help="bundled probes to recover lightings from")
+    parser.add_argument("--mitsuba-spp", type=int, default=4096, help="per seed, power of 4 (default 4096)")
+    parser.add_argument("--seeds", type=int, default=4, help="our renders per case, for the noise and best-of time")
+    parser.add_argument("--configs", nargs="*", default=[], metavar="SPPxRAYS", help="more (spp, rays) to evaluate")
+    parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
+    parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
+    parser.add_argument("--cache", default=None)
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--quick", action="store_true", help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.size, args.scenes, args.probes, args.mitsuba_spp, args.time_size = 64, ["teacup"], ["pedestrian_overpass"], 1024, 0
+
+    cfgs = configs(args.configs)
+    log(f"Mitsuba variant: {reference.mitsuba_variant()}; start: {load()}")
+    t_start = time.perf_counter()
+    rows = []
+    for name in args.scenes:
+        scene = builtin_scene(name, args.size, args.size)
+        mask = object_coverage(scene, 64).sum(axis=2) > 0
+        lightings = {"sun+sky": sun_and_sky()}
+        for probe in args.probes:
+            lightings[f"sparse({probe})"] = recovered(scene, probe, args.cache)
+        grid_tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False)
+        for lname, lighting in lightings.items():
+            t0 = time.perf_counter()
+            a = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 0, args.cache)
+            b = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 1, args.cache)
+            ref = 0.5 * (a + b)
+            if lighting.channels == 1:
+                ref = ref.mean(axis=2)
+            row = {"scene": name, "lighting": lname, "n_sources": lighting.n_sources,
+                   "mitsuba_noise": rms255(ref[mask], ref[mask] + 0.5 * (a - b)[mask].reshape(ref[mask].shape))}
+            grid = grid_tr.to_image(lighting.render_on_grid(grid_tr))
+            row["grid"] = rms255(ref[mask], grid[mask])
+            for label, (spp, rays) in cfgs.items():
+                imgs, best = ours(scene, lighting, spp, rays, args.seeds)
+                scale = 255.0 / ref[mask].max()
+                row[label] = {"rms": rms255(ref[mask], imgs[0][mask]), "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]),
+                              "noise": float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None,
+                              "seconds": best}
+            rows.append(row)
+            log(f"{name:<13} {lname:<28} mitsuba {time.perf_counter() - t0:5.1f} s, noise {row['mitsuba_noise']:.2f}; grid "
+                f"{row['grid']:.2f}; " + ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs))
+
+    timing = {}
+    if args.time_size:
+        scene = builtin_scene("table-chairs", args.time_size, args.time_size)
+        for label, (spp, rays) in cfgs.items():
+            timing[label] = ours(scene, sun_and_sky(), spp, rays, args.repeat)[1]
+            log(f"{args.time_size}² table-chairs sun+sky {label}: {timing[label]:.1f} s (best of {args.repeat})")
+
+    # -- tables ----------------------------------------------------------------------------------
+    labels = list(cfgs)
+    print(f"\nRMS (255 scale) against Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}², seed 0 of ours")
+    head = f"{'scene':<13} {'lighting':<28} {'grid':>6} " + " ".join(f"{lab:>9}" for lab in labels) + f" {'mi noise':>9}"
+    print(head + "\n" + "-" * len(head))
+    for r in rows:
+        print(f"{r['scene']:<13} {r['lighting']:<28} {r['grid']:6.2f} " + " ".join(f"{r[lab]['rms']:9.2f}" for lab in labels)
+              + f" {r['mitsuba_noise']:9.2f}")
+    print(f"{'mean':<13} {'':<28} {np.mean([r['grid'] for r in rows]):6.2f} "
+          + " ".join(f"{np.mean([r[lab]['rms'] for r in rows]):9.2f}" for lab in labels)
+          + f" {np.mean([r['mitsuba_noise'] for r in rows]):9.2f}")
+    print(f"{'max':<13} {'':<28} {np.max([r['grid'] for r in rows]):6.2f} "
+          + " ".join(f"{np.max([r[lab]['rms'] for r in rows]):9.2f}" for lab in labels))
+    print(f"\nper configuration (mean over the {len(rows)} cases): noise = RMS of the std over {args.seeds} seeds")
+    for lab in labels:
+        spp, rays = cfgs[lab]
+        noise = np.mean([r[lab]["noise"] for r in rows]) if args.seeds > 1 else float("nan")
+        t512 = f", {timing[lab]:.1f} s at {args.time_size}²" if lab in timing else ""
+        print(f"  {lab:<9} spp {spp:>3} × {rays:>2} rays: RMS {np.mean([r[lab]['rms'] for r in rows]):.2f} "
+              f"(mean of seeds {np.mean([r[lab]['rms_mean_of_seeds'] for r in rows]):.2f}), noise {noise:.2f}, "
+              f"{np.mean([r[lab]['seconds'] for r in rows]):.2f} s (max {np.max([r[lab]['seconds'] for r in rows]):.2f}) at {args.size}²{t512}")
+    print(f"\nend: {load()}; total {time.perf_counter() - t_start:.0f} s")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "timing": timing, "configs": cfgs}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

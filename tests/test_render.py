@@ -1,0 +1,166 @@
+"""Rendering a Lighting without the fitting grid (sparselight.render): closed forms, the transport, Mitsuba.
+
+The sky estimator is checked for bias on surfaces whose irradiance has a closed form: its mean over
+seeds must land within 4 standard errors of it (plus float32 rounding, 1e-5 relative).
+"""
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import RHO, box_scene, plane_mesh
+from sparselight.camera import Camera
+from sparselight.errors import InputError
+from sparselight.lighting import Lighting
+from sparselight.metrics import rms255
+from sparselight.render import QUALITY, _sh_radiance, render_lighting
+from sparselight.scene import Scene, SceneObject
+from sparselight.sphere import _legendre_norm, real_sh
+from sparselight.transport import build_transport, object_coverage
+
+SEEDS = 8
+Y00 = 1.0 / np.sqrt(4.0 * np.pi)
+
+
+def plane_scene(tilt_deg=0.0, size=24):
+    """A large plane through the origin with normal (sin α, 0, cos α), seen from its front: nothing occludes its sky."""
+    a = np.radians(tilt_deg)
+    mesh = plane_mesh(200.0)
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(a, [0.0, 1.0, 0.0]))
+    normal = np.array([np.sin(a), 0.0, np.cos(a)])
+    cam = Camera.look_at(6.0 * normal + [0.0, -1.5, 0.5], [0.0, 0.0, 0.0], fov_y=40, width=size, height=size)
+    return Scene([SceneObject("plane", mesh, np.full(3, RHO))], cam, f"plane{tilt_deg:g}")
+
+
+def sky(coefficients):
+    return Lighting(np.atleast_2d(coefficients), np.zeros((0, 3)), np.zeros((0, 1)))
+
+
+def seed_stats(scene, lighting, quality="draft"):
+    """Per seed, the mean over pixels: (mean over seeds, its standard error)."""
+    means = np.array([render_lighting(scene, lighting, quality=quality, seed=s).mean() for s in range(SEEDS)])
+    return means.mean(), means.std(ddof=1) / np.sqrt(SEEDS), means
+
+
+def test_constant_sky_on_an_unoccluded_horizontal_plane_is_exact():
+    scene = plane_scene(0.0)
+    c = 2.0
+    for seed in (0, 1):
+        image = render_lighting(scene, sky([c]), quality="draft", seed=seed)
+        # ρ/π · E with E = π L₀ and L₀ = c Y₀₀: every ray carries L₀, so no noise at all
+        np.testing.assert_allclose(image, RHO / np.pi * np.pi * c * Y00, rtol=1e-5)
+
+
+def test_constant_sky_on_a_tilted_plane_is_unbiased():
+    # A plane tilted by α sees the sky over the part of its hemisphere above the horizon:
+    # E = L₀ π (1 + cos α)/2, the sky view factor. The horizon cuts every shading point's hemisphere.
+    for tilt in (60.0, 120.0):
+        scene = plane_scene(tilt)
+        exact = RHO * Y00 * (1.0 + np.cos(np.radians(tilt))) / 2.0
+        mean, err, means = seed_stats(scene, sky([1.0]))
+        assert np.ptp(means) > 0  # the estimator is random here
+        assert abs(mean - exact) <= 4.0 * err + 1e-5 * exact
+
+
+def test_zonal_sky_on_a_horizontal_plane_is_unbiased():
+    # On n = +z, E = ∫_{H⁺} L cos θ dω: azimuthal terms vanish and Y_l0 = K_l P_l(cos θ) gives
+    # E = 2π Σ_l sh_l0 K_l ∫₀¹ P_l(μ) μ dμ, with ∫ μ = 1/2, ∫ μ² = 1/3, ∫ (3μ² − 1)μ/2 = 1/8.
+    rng = np.random.default_rng(7)
+    sh = 0.2 * rng.normal(size=9)
+    sh[0] = 3.0
+    K = _legendre_norm(2)[:, 0]
+    exact_e = 2 * np.pi * (sh[0] * K[0] / 2 + sh[2] * K[1] / 3 + sh[6] * K[2] / 8)
+    exact = RHO / np.pi * exact_e
+    mean, err, _ = seed_stats(plane_scene(0.0), sky(sh))
+    assert abs(mean - exact) <= 4.0 * err + 1e-5 * exact
+
+
+def test_a_directional_source_matches_the_transport_source_image():
+    scene = box_scene()
+    omega = np.array([0.3, -0.5, 0.8])
+    omega /= np.linalg.norm(omega)
+    lighting = Lighting(np.zeros((1, 0)), omega[None], [[2.5]])
+    tr = build_transport(scene, 50, QUALITY["draft"]["spp"], cache=False)
+    expected = tr.to_image(2.5 * tr.source_images(omega[None])[:, 0])
+    image = render_lighting(scene, lighting, quality="draft")
+    assert image.shape == (40, 40) and image.dtype == np.float32
+    np.testing.assert_allclose(image, expected, rtol=1e-5, atol=1e-7)
+    below = Lighting(np.zeros((1, 0)), [[0.0, 0.6, -0.8]], [[5.0]])  # light below the horizon is ignored
+    assert not np.any(render_lighting(scene, below, quality="draft"))
+
+
+def test_rgb_is_exact_per_sample_albedo():
+    # A red box on a gray ground: a white RGB lighting averages, over channels, to the gray one
+    # (gray albedo = mean of RGB), and pixels wholly on one object have its colour exactly.
+    scene = box_scene()
+    red = Scene((scene.objects[0], SceneObject("box", scene.objects[1].mesh, np.array([0.9, 0.2, 0.1]))), scene.camera, "red box")
+    omega = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    sh = np.zeros(9)
+    sh[0], sh[2] = 1.0, 0.4
+    gray = Lighting(sh[None], omega[None], [[2.0]])
+    rgb = Lighting(np.repeat(sh[None], 3, axis=0), omega[None], [[2.0, 2.0, 2.0]])
+    a, b = render_lighting(red, rgb, quality="draft"), render_lighting(red, gray, quality="draft")
+    assert a.shape == (40, 40, 3)
+    np.testing.assert_allclose(a.mean(axis=2), b, rtol=1e-5, atol=1e-7)
+    cover = object_coverage(red, QUALITY["draft"]["spp"])
+    box_only = cover[..., 1] == 1.0
+    assert box_only.sum() > 50
+    np.testing.assert_allclose(a[box_only], b[box_only][:, None] * np.array([0.9, 0.2, 0.1]) / 0.4, rtol=1e-5)
+    mixed = (cover[..., 1] > 0) & (cover[..., 1] < 1)
+    tr = build_transport(red, 50, QUALITY["draft"]["spp"], cache=False)
+    chroma = tr.to_image(tr.chroma)  # the transport's per-pixel approximation differs exactly there
+    assert np.abs(a[mixed] - b[mixed][:, None] * chroma[mixed]).max() > 1e-3 * a.max()
+
+
+def test_noise_falls_with_quality_and_seeds_are_reproducible():
+    scene = box_scene()
+    lighting = sky([1.0, 0.0, 0.5, 0.0])
+    noise = {}
+    for q in ("draft", "default"):
+        images = np.array([render_lighting(scene, lighting, quality=q, seed=s) for s in range(3)])
+        noise[q] = float(np.sqrt(images.var(axis=0, ddof=1).mean()))
+    assert 0 < noise["default"] < 0.7 * noise["draft"]
+    np.testing.assert_array_equal(render_lighting(scene, lighting, quality="draft", seed=4),
+                                  render_lighting(scene, lighting, quality="draft", seed=4))
+
+
+def test_lighting_render_is_this_renderer_and_on_grid_stays_in_model(box_transport):
+    lighting = sky([1.0, 0.0, 0.5, 0.0])
+    scene = box_transport.scene
+    np.testing.assert_array_equal(lighting.render(box_transport, quality="draft"), render_lighting(scene, lighting, quality="draft"))
+    np.testing.assert_allclose(lighting.render_on_grid(box_transport), box_transport.harmonic_images(1) @ lighting.sh[0])
+    with pytest.raises(InputError, match="quality must be one of"):
+        lighting.render(scene, quality="best")
+    assert not np.any(Lighting(np.zeros((1, 0)), np.zeros((0, 3)), np.zeros((0, 1))).render(scene, quality="draft"))
+
+
+def test_cartesian_sh_match_real_sh():
+    rng = np.random.default_rng(3)
+    omega = rng.normal(size=(500, 3))
+    omega /= np.linalg.norm(omega, axis=1, keepdims=True)
+    for order in (0, 1, 2, 6, 10):
+        sh = rng.normal(size=(3, (order + 1) ** 2))
+        np.testing.assert_allclose(_sh_radiance(order, omega.astype(np.float32), sh), real_sh(order, omega) @ sh.T,
+                                   atol=2e-6 * np.abs(sh).sum())
+
+
+@pytest.mark.mitsuba
+def test_agrees_with_mitsuba_on_a_builtin_scene():
+    pytest.importorskip("mitsuba")
+    from sparselight.reference import render_mitsuba_lighting
+    from sparselight.scene import builtin_scene
+
+    scene = builtin_scene("table-chairs", 48, 48)
+    sun = np.array([0.55, 0.32, 0.77]) / np.linalg.norm([0.55, 0.32, 0.77])
+    sh = np.zeros((3, 9))
+    sh[:, 0], sh[:, 2] = [1.2, 1.4, 1.8], [0.5, 0.6, 0.8]
+    lighting = Lighting(sh, sun[None], [[3.0, 2.8, 2.5]])
+    a = render_mitsuba_lighting(scene, lighting, spp=1024, seed=0)
+    b = render_mitsuba_lighting(scene, lighting, spp=1024, seed=1)
+    truth = 0.5 * (a + b)
+    mask = object_coverage(scene, 64).sum(axis=2) > 0
+    mitsuba_noise = rms255(truth[mask], truth[mask] + 0.5 * (a - b)[mask])
+    ours = render_lighting(scene, lighting, quality="default")
+    # measured (48², 2 × 1024 Mitsuba spp): RMS_TODO against a Mitsuba noise of NOISE_TODO
+    assert rms255(truth[mask], ours[mask]) < 1.0
+    assert mitsuba_noise < 0.5
