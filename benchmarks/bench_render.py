@@ -173,10 +173,13 @@ def main(argv=None):
                    "mitsuba_noise": rms255(ref[mask], ref[mask] + 0.5 * (a - b)[mask].reshape(ref[mask].shape))}
             grid = grid_tr.to_image(lighting.render_on_grid(grid_tr))
             row["grid"] = rms255(ref[mask], grid[mask])
+            # the reference's own noise adds in quadrature: sqrt(RMS² − noise²) estimates the error against the converged image
             for label, (spp, rays) in cfgs.items():
                 imgs, best = ours(scene, lighting, spp, rays, args.seeds)
                 scale = 255.0 / ref[mask].max()
-                row[label] = {"rms": rms255(ref[mask], imgs[0][mask]), "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]),
+                rms = rms255(ref[mask], imgs[0][mask])
+                row[label] = {"rms": rms, "rms_net": float(np.sqrt(max(rms**2 - row["mitsuba_noise"] ** 2, 0.0))),
+                              "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]),
                               "noise": float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None,
                               "seconds": best}
             rows.append(row)
@@ -209,6 +212,7 @@ def main(argv=None):
         noise = np.mean([r[lab]["noise"] for r in rows]) if args.seeds > 1 else float("nan")
         t512 = f", {timing[lab]:.1f} s at {args.time_size}²" if lab in timing else ""
         print(f"  {lab:<9} spp {spp:>3} × {rays:>2} rays: RMS {np.mean([r[lab]['rms'] for r in rows]):.2f} "
+              f"(less the reference's noise {np.mean([r[lab]['rms_net'] for r in rows]):.2f}) "
               f"(mean of seeds {np.mean([r[lab]['rms_mean_of_seeds'] for r in rows]):.2f}), noise {noise:.2f}, "
               f"{np.mean([r[lab]['seconds'] for r in rows]):.2f} s (max {np.max([r[lab]['seconds'] for r in rows]):.2f}) at {args.size}²{t512}")
     print(f"\nend: {load()}; total {time.perf_counter() - t_start:.0f} s")

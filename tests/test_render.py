@@ -76,15 +76,23 @@ def test_zonal_sky_on_a_horizontal_plane_is_unbiased():
 
 
 def test_a_directional_source_matches_the_transport_source_image():
+    # Each pixel is the transport's source image at the preset's spp, or at its edge_spp where the
+    # pixel's samples disagree; the pixels where the two differ much (silhouettes, the shadow's
+    # edge) are the refined ones.
     scene = box_scene()
     omega = np.array([0.3, -0.5, 0.8])
     omega /= np.linalg.norm(omega)
     lighting = Lighting(np.zeros((1, 0)), omega[None], [[2.5]])
-    tr = build_transport(scene, 50, QUALITY["draft"]["spp"], cache=False)
-    expected = tr.to_image(2.5 * tr.source_images(omega[None])[:, 0])
+    coarse, fine = (build_transport(scene, 50, QUALITY["draft"][k], cache=False) for k in ("spp", "edge_spp"))
+    lo, hi = (tr.to_image(2.5 * tr.source_images(omega[None])[:, 0]) for tr in (coarse, fine))
     image = render_lighting(scene, lighting, quality="draft")
     assert image.shape == (40, 40) and image.dtype == np.float32
-    np.testing.assert_allclose(image, expected, rtol=1e-5, atol=1e-7)
+    as_lo, as_hi = np.isclose(image, lo, rtol=1e-5, atol=1e-7), np.isclose(image, hi, rtol=1e-5, atol=1e-7)
+    assert np.all(as_lo | as_hi)
+    refined = as_hi & ~as_lo
+    assert 0.005 < refined.mean() < 0.5
+    aliased = np.abs(hi - lo) > 0.05 * hi.max()
+    assert aliased.sum() > 20 and refined[aliased].mean() > 0.9
     below = Lighting(np.zeros((1, 0)), [[0.0, 0.6, -0.8]], [[5.0]])  # light below the horizon is ignored
     assert not np.any(render_lighting(scene, below, quality="draft"))
 
@@ -103,7 +111,7 @@ def test_rgb_is_exact_per_sample_albedo():
     assert a.shape == (40, 40, 3)
     np.testing.assert_allclose(a.mean(axis=2), b, rtol=1e-5, atol=1e-7)
     cover = object_coverage(red, QUALITY["draft"]["spp"])
-    box_only = cover[..., 1] == 1.0
+    box_only = (cover[..., 1] == 1.0) & (object_coverage(red, QUALITY["draft"]["edge_spp"])[..., 1] == 1.0)
     assert box_only.sum() > 50
     np.testing.assert_allclose(a[box_only], b[box_only][:, None] * np.array([0.9, 0.2, 0.1]) / 0.4, rtol=1e-5)
     mixed = (cover[..., 1] > 0) & (cover[..., 1] < 1)

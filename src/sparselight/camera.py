@@ -129,23 +129,32 @@ class Camera:
         """Vertical field of view in degrees."""
         return float(np.degrees(2.0 * np.arctan(0.5 * self.height / self.K[1, 1])))
 
-    def pixel_samples(self, spp):
+    def pixel_samples(self, spp, pixels=None):
         """Stratified sub-pixel sample positions.
 
         Each pixel is split into s × s strata (spp = s²) and sampled at the stratum centres, which
         is a box pixel filter integrated by the midpoint rule.
 
+        Parameters
+        ----------
+        spp : int
+            A square number.
+        pixels : (m,) array_like of int, optional
+            Flat row-major indices of the pixels to sample, in this order (default: all of them).
+
         Returns
         -------
-        uv : (height·width·spp, 2) float64
-            (u, v) continuous pixel coordinates, pixel-major (row-major pixels, then strata).
+        uv : (m·spp, 2) float64
+            (u, v) continuous pixel coordinates, pixel-major (the pixels, then strata); m = height·width
+            by default, in row-major order.
         """
         s = int(round(np.sqrt(spp)))
         if s * s != spp or s < 1:
             raise InputError(f"spp must be a square number (1, 4, 9, 16, ...); got {spp}")
         offs = (np.arange(s) + 0.5) / s
         sv, su = np.meshgrid(offs, offs, indexing="ij")
-        rows, cols = np.meshgrid(np.arange(self.height), np.arange(self.width), indexing="ij")
+        flat = np.arange(self.height * self.width) if pixels is None else np.asarray(pixels, dtype=np.int64)
+        rows, cols = np.divmod(flat, self.width)
         u = cols.reshape(-1, 1) + su.reshape(1, -1)
         v = rows.reshape(-1, 1) + sv.reshape(1, -1)
         return np.stack([u.ravel(), v.ravel()], axis=1)

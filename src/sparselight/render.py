@@ -52,7 +52,7 @@ from threadpoolctl import threadpool_limits
 
 from .errors import InputError
 from .sphere import _legendre_norm, sh_count
-from .transport._embree import THREADS, primary_samples, trace_sources
+from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 
@@ -61,9 +61,9 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
 # time at 128² on this project's two shared cores.
 QUALITY = {
-    "draft": {"spp": 4, "rays": 16, "error": None, "noise": None, "seconds": None},
-    "default": {"spp": 16, "rays": 16, "error": None, "noise": None, "seconds": None},
-    "final": {"spp": 64, "rays": 16, "error": None, "noise": None, "seconds": None},
+    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "error": None, "noise": None, "seconds": None},
+    "default": {"spp": 16, "edge_spp": 64, "rays": 512, "error": None, "noise": None, "seconds": None},
+    "final": {"spp": 64, "edge_spp": 256, "rays": 2048, "error": None, "noise": None, "seconds": None},
 }
 DEFAULT_QUALITY = "default"
 
@@ -72,6 +72,10 @@ _VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of it
 _TFAR = np.float32(1e37)  # sky rays run to infinity
 _RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
 _SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
+# Pixels whose samples disagree get the preset's edge_spp samples instead (`_edges`):
+_EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
+_EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
+_EDGE_SHADING = 1.0 / 255  # direct light of the samples spans more than this × the image's maximum
 
 
 def quality_help():
@@ -80,20 +84,38 @@ def quality_help():
     for name, q in QUALITY.items():
         measured = "" if q["seconds"] is None else (
             f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
-        parts.append(f"{name} ({q['spp']} spp × {q['rays']} sky rays{measured})")
+        parts.append(f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel{measured})")
     return "; ".join(parts)
 
 
 def _preset(quality):
     if quality not in QUALITY:
         raise InputError(f"quality must be one of {', '.join(QUALITY)}; got {quality!r}")
-    return QUALITY[quality]["spp"], QUALITY[quality]["rays"]
+    q = QUALITY[quality]
+    return q["spp"], q["edge_spp"], q["rays"]
 
 
 def _lattice(n):
     """The n points of the rank-1 Fibonacci lattice on [0, 1)², (n, 2) float64."""
     i = np.arange(n, dtype=np.float64)
     return np.stack([(i + 0.5) / n, np.mod(i * _GOLDEN, 1.0)], axis=1)
+
+
+def _radical_inverse_ranks(n):
+    """(n,) int: the rank of each k < n by its base-2 radical inverse (the bit reversal of k when n is a power of 2).
+
+    Sample k of a pixel (its strata in row-major order) takes the lattice points i ≡ rank(k) (mod n):
+    strata that are near each other, such as the ones on one side of an edge, then hold points
+    spread over the whole lattice instead of a run of neighbouring ones.
+    """
+    k = np.arange(n)
+    inverse = np.zeros(n)
+    base, digits = 0.5, k.copy()
+    while np.any(digits):
+        inverse += base * (digits & 1)
+        digits >>= 1
+        base /= 2
+    return np.argsort(np.argsort(inverse, kind="stable"))
 
 
 def _tangents(normal):
@@ -149,7 +171,8 @@ def _sky_irradiance(tracer, origin, normal, shift, slot, sh, rays, spp, progress
     """
     n = len(origin)
     order = int(round(np.sqrt(sh.shape[1]))) - 1
-    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [s, r]: point s + spp·r
+    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [k, r]: point k + spp·r
+    points = points[_radical_inverse_ranks(spp)]  # sample s takes the points k = rank(s) + spp·r
     shift = shift.astype(np.float32)
     out = np.zeros((n, sh.shape[0]))
     per_batch = max(1, _RAYS_PER_BATCH // rays)
@@ -200,6 +223,84 @@ def _source_irradiance(tracer, origin, normal, directions, irradiance, name, pro
     return out
 
 
+def _bends(image, tolerance):
+    """(H, W) bool: where |2 v_p − v_left − v_right| or the same down the column exceeds 2 × ``tolerance``.
+
+    ``image`` (H, W, F), ``tolerance`` (F,) or a number. Zero on a linear ramp (which a pixel's box
+    filter integrates exactly); large on both sides of a step between neighbouring pixels.
+    """
+    v = np.pad(image, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    across = np.abs(2 * v[1:-1, 1:-1] - v[1:-1, :-2] - v[1:-1, 2:])
+    down = np.abs(2 * v[1:-1, 1:-1] - v[:-2, 1:-1] - v[2:, 1:-1])
+    return np.any(np.maximum(across, down) > 2 * np.asarray(tolerance), axis=2)
+
+
+def _edges(samples, values, direct, spp, eye, pixel_index, shape):
+    """Flat indices of the pixels to sample again, finer; from their ``spp`` samples and their neighbours'.
+
+    Within a pixel: some samples hit and some miss; the normals spread over more than
+    `_EDGE_NORMAL_DEG` from their mean; the albedo differs; the distance from the eye differs by
+    over `_EDGE_DEPTH` of its smallest; the direct (source) radiance spans over `_EDGE_SHADING` of
+    the image's largest pixel value. Across pixels (`_bends`: a step, not a ramp, between a
+    pixel and its row or column neighbours): in coverage, mean normal, albedo, distance or direct
+    radiance, by the same tolerances — a boundary that falls between the few samples of a pixel
+    shows there, and a pixel none of whose samples hit may be next to one. The sky's part is noisy
+    and is left out.
+    """
+    d = len(values)
+    hit = np.any(samples["normal"] != 0, axis=1).reshape(d, spp)
+    n_hit = np.maximum(hit.sum(axis=1), 1)[:, None]
+    normal = samples["normal"].reshape(d, spp, 3).astype(np.float64)
+    mean = normal.sum(axis=1)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30)
+    cos = np.where(hit, np.einsum("psk,pk->ps", normal, mean), 1.0)
+    albedo = (samples["albedo"] if "albedo" in samples else samples["weight"][:, None]).reshape(d, spp, -1)
+    big = np.where(hit[..., None], albedo, -np.inf).max(axis=1)
+    small = np.where(hit[..., None], albedo, np.inf).min(axis=1)
+    depth = np.linalg.norm(samples["origin"].astype(np.float64) - eye, axis=1).reshape(d, spp)
+    near = np.where(hit, depth, np.inf).min(axis=1)
+    far = np.where(hit, depth, -np.inf).max(axis=1)
+    direct = direct.reshape(d, spp, -1)
+    scale = max(float(values.max()), 1e-30)
+    within = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
+              | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near)
+              | (np.ptp(direct, axis=1).max(axis=1) > _EDGE_SHADING * scale))
+    # per-pixel features on the image grid: coverage, mean normal, mean albedo, mean distance, mean direct light
+    features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit,
+                               (np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0])[:, None], direct.mean(axis=1)], axis=1)
+    grid = np.zeros((shape[0] * shape[1], features.shape[1]))
+    grid[pixel_index] = features
+    depth_scale = max(float(np.median(features[:, 1 + 3 + albedo.shape[2]])), 1e-30)
+    tolerance = np.concatenate([[1e-6], np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))), np.full(albedo.shape[2], 1e-6),
+                                [_EDGE_DEPTH * depth_scale], np.full(direct.shape[2], _EDGE_SHADING * scale)])
+    across = _bends(grid.reshape(shape[0], shape[1], -1), tolerance).ravel()  # background pixels included
+    return np.union1d(pixel_index[within], np.flatnonzero(across))
+
+
+def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar):
+    """Render some pixels at ``spp`` samples each: (pixel_index (d,), values (d, C), samples, direct (n, C)).
+
+    ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel.
+    """
+    channels = lighting.channels
+    _, pixel_index, _, samples = primary_samples(scene, spp, rgb=channels == 3, pixels=pixels, tracer=tracer)
+    hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
+    origin, normal = samples["origin"][hit], samples["normal"][hit]
+    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
+    directions, source_e = lighting.directions[up], lighting.irradiance[up]
+    albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
+    brdf = albedo.astype(np.float64) / np.pi
+    direct = np.zeros((len(samples["normal"]), channels))
+    if len(directions) and len(hit):
+        direct[hit] = brdf * _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
+    radiance = direct.copy()
+    if lighting.sh.shape[1] and np.any(lighting.sh != 0) and len(hit):
+        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, shift[pixel_index[hit // spp]], hit % spp,
+                                                lighting.sh, rays // spp, spp, bar)
+    values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
+    return pixel_index, values, samples, direct
+
+
 @threadpool_limits.wrap(limits=1, user_api="blas")
 def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progress=False):
     """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
@@ -210,7 +311,7 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     lighting : Lighting
         One or three channels; SH radiance and directional sources (DESIGN.md §4).
     quality : {'draft', 'default', 'final'}, default='default'
-        Sub-pixel samples and sky rays per sample (`QUALITY`).
+        Sub-pixel samples and sky rays per pixel (`QUALITY`).
     seed : int, default=0
         Seed of the sky rays' per-pixel rotations; different seeds give independent noise.
     progress : bool, default=False
@@ -221,35 +322,21 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     image : (H, W) for one channel, (H, W, 3) for RGB, float32
         Linear radiance in the lighting's units; pixels that see no geometry are 0.
     """
-    spp, rays = _preset(quality)
+    spp, edge_spp, rays = _preset(quality)
     cam = scene.camera
-    tracer, pixel_index, _, samples = primary_samples(scene, spp, rgb=lighting.channels == 3)
-    hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
-    origin, normal = samples["origin"][hit], samples["normal"][hit]
-    channels = lighting.channels
-    irradiance = np.zeros((len(hit), channels))
-
-    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
-    directions, source_e = lighting.directions[up], lighting.irradiance[up]
-    has_sky = lighting.sh.shape[1] > 0 and np.any(lighting.sh != 0)
-    total = len(hit) * (len(directions) + (rays if has_sky else 0))
+    tracer = EmbreeTracer(scene.triangles)
+    shift = np.random.default_rng(seed).random((cam.height * cam.width, 2))
+    image = np.zeros((cam.height * cam.width, lighting.channels), dtype=np.float32)
 
     from tqdm import tqdm
 
-    with tqdm(total=total, desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress,
-              leave=False) as bar:
-        if len(directions):
-            irradiance += _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
-        if has_sky:
-            rng = np.random.default_rng(seed)
-            shift = rng.random((cam.height * cam.width, 2))[pixel_index[hit // spp]]
-            irradiance += _sky_irradiance(tracer, origin, normal, shift, hit % spp, lighting.sh, rays, spp, bar)
-
-    albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
-    radiance = np.zeros((len(samples["normal"]), channels))
-    radiance[hit] = albedo.astype(np.float64) / np.pi * irradiance
-    pixels = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
-    image = np.zeros((cam.height * cam.width, channels), dtype=np.float32)
-    image[pixel_index] = pixels
-    image = image.reshape(cam.height, cam.width, channels)
-    return image[..., 0] if channels == 1 else image
+    with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
+        pixel_index, values, samples, direct = _shade(scene, tracer, lighting, spp, rays, shift, None, bar)
+        image[pixel_index] = values
+        if edge_spp > spp:
+            edges = _edges(samples, values, direct, spp, cam.center, pixel_index, (cam.height, cam.width))
+            image[edges] = 0.0  # a pixel none of whose finer samples hits sees no geometry
+            fine_index, fine, _, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, edges, bar)
+            image[fine_index] = fine
+    image = image.reshape(cam.height, cam.width, lighting.channels)
+    return image[..., 0] if lighting.channels == 1 else image

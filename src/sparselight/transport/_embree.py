@@ -88,27 +88,27 @@ class EmbreeTracer:
 # One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
 # step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def primary_samples(scene, spp, *, rgb=False):
+def primary_samples(scene, spp, *, rgb=False, pixels=None, tracer=None):
     """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry.
 
     Returns the tracer, the kept pixels' flat indices (d,), their chroma (d, 3) and the samples
     (spp per kept pixel, pixel-major): ``origin`` (n, 3) float32, offset off the surface;
     ``normal`` (n, 3) float32, turned toward the camera, 0 on a miss; ``weight`` (n,) float32, the
     gray ρ/π; and with ``rgb``, ``albedo`` (n, 3) float32, the RGB albedo of the face hit (0 on a miss).
+    ``pixels`` (flat indices) restricts the tracing to those pixels (then none may see geometry);
+    ``tracer`` reuses an `EmbreeTracer` of the scene.
     """
     cam = scene.camera
-    tracer = EmbreeTracer(scene.triangles)
-    eye, dirs = cam.rays(cam.pixel_samples(spp))
+    tracer = tracer if tracer is not None else EmbreeTracer(scene.triangles)
+    candidates = np.arange(cam.width * cam.height) if pixels is None else np.asarray(pixels, dtype=np.int64)
+    eye, dirs = cam.rays(cam.pixel_samples(spp, None if pixels is None else candidates))
     prim, dist = tracer.intersect(np.broadcast_to(eye, dirs.shape), dirs)
     hit = prim >= 0
-    n_pix = cam.width * cam.height
-    hit_pix = hit.reshape(n_pix, spp)
-    pixel_index = np.flatnonzero(hit_pix.any(axis=1))
-    if len(pixel_index) == 0:
+    kept = hit.reshape(len(candidates), spp).any(axis=1)
+    pixel_index = candidates[kept]
+    if len(pixel_index) == 0 and pixels is None:
         raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
-    keep = np.zeros(n_pix, dtype=bool)
-    keep[pixel_index] = True
-    sel = np.repeat(keep, spp)  # samples of kept pixels, spp per pixel, in pixel order
+    sel = np.repeat(kept, spp)  # samples of kept pixels, spp per pixel, in pixel order
     prim, dist, dirs, hit = prim[sel], dist[sel].astype(np.float64), dirs[sel], hit[sel]
     face = np.where(hit, prim, 0)
     normal = np.asarray(scene.face_normals)[face]
