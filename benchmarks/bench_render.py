@@ -5,7 +5,7 @@ lighting — a synthetic sun plus a degree-2 sky, and the lightings that ``spars
 default transport, N = 977, spp 4) from Mitsuba images of the scene under bundled probes — the
 lighting is rendered
 
-- by us, `render_lighting` at each quality preset (and any ``--configs SPPxRAYS``), with
+- by us, `render_lighting` at each quality preset (and any ``--configs SPP:EDGE:RAYS``), with
   ``--seeds`` seeds: the RMS of seed 0 against the reference, the noise (RMS over pixels of the
   standard deviation over seeds) and the time (best of the seeds' renders);
 - through the fitting grid, `Lighting.render_on_grid` on that default transport (what every image
@@ -112,17 +112,16 @@ def recovered(scene, probe, cache):
 
 
 def configs(names):
-    """{label: (spp, rays)}: the presets, then any SPPxRAYS."""
-    out = {name: (q["spp"], q["rays"]) for name, q in QUALITY.items()}
+    """{label: (spp, edge_spp, rays)}: the presets, then any SPP:EDGE:RAYS."""
+    out = {name: (q["spp"], q["edge_spp"], q["rays"]) for name, q in QUALITY.items()}
     for c in names or ():
-        spp, rays = (int(v) for v in c.lower().split("x"))
-        out[c] = (spp, rays)
+        out[c] = tuple(int(v) for v in c.split(":"))
     return out
 
 
-def ours(scene, lighting, spp, rays, seeds):
-    """Renders for each seed and the best time, with the preset table temporarily holding (spp, rays)."""
-    QUALITY["_bench"] = {"spp": spp, "rays": rays}
+def ours(scene, lighting, cfg, seeds):
+    """Renders for each seed and the best time, with the preset table temporarily holding ``cfg``."""
+    QUALITY["_bench"] = dict(zip(("spp", "edge_spp", "rays"), cfg))
     try:
         images, times = [], []
         for seed in range(seeds):
@@ -141,7 +140,7 @@ def main(argv=None):
     parser.add_argument("--probes", nargs="*", default=list(PROBES), help="bundled probes to recover lightings from")
     parser.add_argument("--mitsuba-spp", type=int, default=4096, help="per seed, power of 4 (default 4096)")
     parser.add_argument("--seeds", type=int, default=4, help="our renders per case, for the noise and best-of time")
-    parser.add_argument("--configs", nargs="*", default=[], metavar="SPPxRAYS", help="more (spp, rays) to evaluate")
+    parser.add_argument("--configs", nargs="*", default=[], metavar="SPP:EDGE:RAYS", help="more (spp, edge_spp, rays per pixel) to evaluate")
     parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
     parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
     parser.add_argument("--cache", default=None)
@@ -174,8 +173,8 @@ def main(argv=None):
             grid = grid_tr.to_image(lighting.render_on_grid(grid_tr))
             row["grid"] = rms255(ref[mask], grid[mask])
             # the reference's own noise adds in quadrature: sqrt(RMS² − noise²) estimates the error against the converged image
-            for label, (spp, rays) in cfgs.items():
-                imgs, best = ours(scene, lighting, spp, rays, args.seeds)
+            for label, cfg in cfgs.items():
+                imgs, best = ours(scene, lighting, cfg, args.seeds)
                 scale = 255.0 / ref[mask].max()
                 rms = rms255(ref[mask], imgs[0][mask])
                 row[label] = {"rms": rms, "rms_net": float(np.sqrt(max(rms**2 - row["mitsuba_noise"] ** 2, 0.0))),
@@ -189,8 +188,8 @@ def main(argv=None):
     timing = {}
     if args.time_size:
         scene = builtin_scene("table-chairs", args.time_size, args.time_size)
-        for label, (spp, rays) in cfgs.items():
-            timing[label] = ours(scene, sun_and_sky(), spp, rays, args.repeat)[1]
+        for label, cfg in cfgs.items():
+            timing[label] = ours(scene, sun_and_sky(), cfg, args.repeat)[1]
             log(f"{args.time_size}² table-chairs sun+sky {label}: {timing[label]:.1f} s (best of {args.repeat})")
 
     # -- tables ----------------------------------------------------------------------------------
@@ -208,10 +207,10 @@ def main(argv=None):
           + " ".join(f"{np.max([r[lab]['rms'] for r in rows]):9.2f}" for lab in labels))
     print(f"\nper configuration (mean over the {len(rows)} cases): noise = RMS of the std over {args.seeds} seeds")
     for lab in labels:
-        spp, rays = cfgs[lab]
+        spp, edge, rays = cfgs[lab]
         noise = np.mean([r[lab]["noise"] for r in rows]) if args.seeds > 1 else float("nan")
         t512 = f", {timing[lab]:.1f} s at {args.time_size}²" if lab in timing else ""
-        print(f"  {lab:<9} spp {spp:>3} × {rays:>2} rays: RMS {np.mean([r[lab]['rms'] for r in rows]):.2f} "
+        print(f"  {lab:<9} spp {spp:>3}, {edge:>3} at edges, {rays:>4} sky rays per pixel: RMS {np.mean([r[lab]['rms'] for r in rows]):.2f} "
               f"(less the reference's noise {np.mean([r[lab]['rms_net'] for r in rows]):.2f}) "
               f"(mean of seeds {np.mean([r[lab]['rms_mean_of_seeds'] for r in rows]):.2f}), noise {noise:.2f}, "
               f"{np.mean([r[lab]['seconds'] for r in rows]):.2f} s (max {np.max([r[lab]['seconds'] for r in rows]):.2f}) at {args.size}²{t512}")

@@ -4,45 +4,54 @@ A transport (`sparselight.transport`) is what the methods fit: N directional cel
 part of a lighting seen through them, a probe's light snapped to a cell. An *image* of a lighting
 is rendered here instead, from the lighting itself, on the scene's own geometry:
 
-    I_p = 1/S Σ_s ρ_s/π · E_s,    E_s = Σ_k E_k · max(0, n_s·ω_k) · V(x_s, ω_k)  +  ∫_{H⁺} L_sh(ω) (n_s·ω)⁺ V(x_s, ω) dω
+    I_p = 1/S Σ_s ρ_s/π · E_s,    E_s = Σ_k E_k max(0, n_s·ω_k) V(x_s, ω_k) + ∫_{H⁺} L_sh(ω) (n_s·ω)⁺ V(x_s, ω) dω
 
-over the S = spp stratified sub-pixel samples s of pixel p (`transport._embree.primary_samples`:
-stratum centres, box filter, the camera ray's first hit x_s with its geometric normal n_s turned
-toward the camera; a miss contributes 0). ρ_s is the albedo of the face hit: per channel for an
-RGB lighting (exact at pixels that straddle objects of different colour, where a transport's
-chroma is not), the gray albedo (mean of RGB) for a one-channel lighting, as in the transport.
+over the S sub-pixel samples s of pixel p (`transport._embree.primary_samples`: stratum centres,
+a box filter; the camera ray's first hit x_s, its geometric normal n_s turned toward the camera;
+a miss contributes 0). ρ_s is the albedo of the face hit: per channel for an RGB lighting (exact
+where a pixel straddles objects of different colour, which a transport's chroma is not), the gray
+albedo (mean of RGB) for a one-channel lighting, as in the transport.
 
+- **Sub-pixel samples.** Every pixel first gets S = ``spp`` samples. Where they disagree — a hit
+  and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
+  the pixel, or a step rather than a ramp in any of those between the pixel and its row or
+  column neighbours (`_edges`) — the pixel is rendered again with S = ``edge_spp`` samples
+  (adaptive anti-aliasing; 15-30 % of the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
-  ray per sample and source, exact — no noise, no cell.
+  ray per sample and source; no noise, no cell.
 - **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
-  (DESIGN.md §1), is integrated per sample by R cosine-weighted rays ω_r about n_s:
+  (DESIGN.md §1), is integrated per sample by R rays. In the frame (t, b, n_s) with b
+  horizontal, ω = sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n_s is above the horizon for
+  |φ′| < h(θ′) = arccos(−n_z cos θ′ / (s sin θ′)), s = |n_s × ẑ|. A point u ∈ [0, 1)² gives
+  sin² θ′ = u₁ (cosine-weighted about n_s) and φ′ = h(θ′)(2u₂ − 1), so every ray is above the
+  horizon and
 
-      E_sh,s ≈ (π/R) Σ_r L_sh(ω_r) · [ω_r,z > 0] · V(x_s, ω_r).
+      E_sh,s ≈ (1/R) Σ_r h(θ′_r) · L_sh(ω_r) · V(x_s, ω_r),
 
-  The R rays of the S samples of a pixel are the S·R points of one rank-1 Fibonacci lattice on
-  the unit square, u_i = ((i + ½)/(S R), frac(i/φ)), shifted by a Cranley–Patterson rotation
-  Δ_p ~ U[0, 1)² drawn per pixel from ``seed`` (Cranley & Patterson 1976, SIAM J. Numer. Anal.
-  13(6)), sample s taking the points i ≡ s (mod S); each point is mapped to the hemisphere by
-  Malley's method (a uniform disk point lifted: pdf cos θ/π, Pharr, Jakob & Humphreys, PBR 4th
-  ed., §A.5.3) in the frame of n_s (Duff et al. 2017, "Building an orthonormal basis,
-  revisited", JCGT 6(1)). The S samples of a pixel see nearly the same normal and sky, so the pixel
-  integrates with all S·R points of the lattice.
+  since ∫_{H⁺} L (n·ω)⁺ V dω = ∫₀^{π/2} ∫_{−h}^{h} L V sin θ′ cos θ′ dφ′ dθ′ = ∫∫ h L V du₁ du₂
+  (with h = π the familiar (π/R) Σ L V of cosine-weighted sampling). The M = S·R rays of a pixel
+  use the M points of one rank-1 lattice u_i = ((i + ½)/M, frac(i/φ)) (φ the golden ratio),
+  shifted by a Cranley–Patterson rotation Δ_p ~ U[0, 1)² drawn per pixel from ``seed``
+  (Cranley & Patterson 1976, SIAM J. Numer. Anal. 13(6)); sample s takes the points
+  i ≡ rank(s) (mod S), rank by the base-2 radical inverse, so that the samples on one side of an
+  edge still hold points spread over the whole lattice. A pixel's samples see nearly the same
+  sky, so the pixel integrates with all M points: M (``rays``) is what sets the noise.
 
-Bias: none beyond the geometry. Each rotated point is uniform on the square, so every ray is
-cosine-distributed and E[E_sh,s] is the integral exactly, for any seed-independent scene;
-sources are exact. What remains is the camera's: the pixel's box-filter integral taken by the
-midpoint rule on S strata (edges of thin objects and shadow boundaries alias, as in the
-transport) and float32 rays offset 1e-5 × the scene diagonal off their surface.
+**Bias: none beyond the geometry.** A rotated lattice point is uniform on the square, so each ray
+is an unbiased estimate of its sample's integral for every seed-independent scene, and sources are
+exact (``tests/test_render.py`` checks means over seeds against closed forms). What remains is
+the camera's: each pixel's box-filter integral is the mean over its stratum centres (the midpoint
+rule), which aliases where an edge falls between samples and the detector above does not see
+it, and rays are float32, offset 1e-5 × the scene diagonal off their surface.
 
-Noise: only the harmonic part's, zero on an unoccluded horizontal surface under any L_sh of degree
-≤ 1 that is positive on H⁺ (the integrand is smooth and the lattice integrates it to ~(SR)⁻² —
-exactly for a constant sky), largest where visibility or the horizon cuts the hemisphere. Measured
-as the RMS (DESIGN.md §1, 255 scale) over pixels of the standard deviation across 8 seeds, on
-the builtin scenes at 128² under a sun plus a sky of degree 2 (``benchmarks/bench_render.py``),
-given per preset in `QUALITY`.
+**Noise** is the sky's only: none under a constant sky on an unoccluded horizontal surface (every
+ray carries the same radiance), largest where visibility cuts a shading point's hemisphere, and
+falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32, 0.20 RMS on the 255 scale for
+M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the standard deviation over
+seeds), time and error against Mitsuba are in `QUALITY`, measured by ``benchmarks/bench_render.py``.
 
-All Embree calls are batched (`_RAYS_PER_BATCH` rays) over `transport._embree.THREADS` threads
-with one BLAS thread; directions and origins are float32, as Embree's.
+Embree calls are batched (`_RAYS_PER_BATCH` sky rays, or one block of sources over all samples)
+over `transport._embree.THREADS` threads with one BLAS thread; rays are float32, as Embree's.
 """
 
 from concurrent.futures import ThreadPoolExecutor
