@@ -36,43 +36,73 @@ def sky(coefficients):
     return Lighting(np.atleast_2d(coefficients), np.zeros((0, 3)), np.zeros((0, 1)))
 
 
-def seed_stats(scene, lighting, quality="draft"):
-    """Per seed, the mean over pixels: (mean over seeds, its standard error)."""
-    means = np.array([render_lighting(scene, lighting, quality=quality, seed=s).mean() for s in range(SEEDS)])
-    return means.mean(), means.std(ddof=1) / np.sqrt(SEEDS), means
-
-
 def test_constant_sky_on_an_unoccluded_horizontal_plane_is_exact():
     scene = plane_scene(0.0)
     c = 2.0
     for seed in (0, 1):
         image = render_lighting(scene, sky([c]), quality="draft", seed=seed)
-        # ρ/π · E with E = π L₀ and L₀ = c Y₀₀: every ray carries L₀, so no noise at all
+        # ρ/π · E with E = π L₀ and L₀ = c Y₀₀
         np.testing.assert_allclose(image, RHO / np.pi * np.pi * c * Y00, rtol=1e-5)
 
 
-def test_constant_sky_on_a_tilted_plane_is_unbiased():
+def test_constant_sky_on_a_tilted_plane_is_exact():
     # A plane tilted by α sees the sky over the part of its hemisphere above the horizon:
-    # E = L₀ π (1 + cos α)/2, the sky view factor. The horizon cuts every shading point's hemisphere.
-    for tilt in (60.0, 120.0):
-        scene = plane_scene(tilt)
-        exact = RHO * Y00 * (1.0 + np.cos(np.radians(tilt))) / 2.0
-        mean, err, means = seed_stats(scene, sky([1.0]))
-        assert np.ptp(means) > 0  # the estimator is random here
-        assert abs(mean - exact) <= 4.0 * err + 1e-5 * exact
+    # E = L₀ π (1 + cos α)/2, the sky view factor (the horizon cuts every shading point's hemisphere).
+    for tilt in (30.0, 60.0, 90.0, 120.0):
+        image = render_lighting(plane_scene(tilt), sky([1.0]), quality="draft")
+        np.testing.assert_allclose(image, RHO * Y00 * (1.0 + np.cos(np.radians(tilt))) / 2.0, rtol=1e-5)
 
 
-def test_zonal_sky_on_a_horizontal_plane_is_unbiased():
+def test_zonal_sky_on_a_horizontal_plane_is_exact():
     # On n = +z, E = ∫_{H⁺} L cos θ dω: azimuthal terms vanish and Y_l0 = K_l P_l(cos θ) gives
     # E = 2π Σ_l sh_l0 K_l ∫₀¹ P_l(μ) μ dμ, with ∫ μ = 1/2, ∫ μ² = 1/3, ∫ (3μ² − 1)μ/2 = 1/8.
     rng = np.random.default_rng(7)
     sh = 0.2 * rng.normal(size=9)
     sh[0] = 3.0
     K = _legendre_norm(2)[:, 0]
-    exact_e = 2 * np.pi * (sh[0] * K[0] / 2 + sh[2] * K[1] / 3 + sh[6] * K[2] / 8)
-    exact = RHO / np.pi * exact_e
-    mean, err, _ = seed_stats(plane_scene(0.0), sky(sh))
-    assert abs(mean - exact) <= 4.0 * err + 1e-5 * exact
+    exact = RHO / np.pi * 2 * np.pi * (sh[0] * K[0] / 2 + sh[2] * K[1] / 3 + sh[6] * K[2] / 8)
+    np.testing.assert_allclose(render_lighting(plane_scene(0.0), sky(sh), quality="draft"), exact, rtol=1e-5)
+
+
+def polygon_irradiance(x, n, vertices):
+    """Irradiance at x (normal n) from a polygon of unit radiance (Lambert's formula: ½ Σ θ_i n·Γ_i)."""
+    v = vertices - x
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    total = 0.0
+    for a, b in zip(v, np.roll(v, -1, axis=0)):
+        cross = np.cross(a, b)
+        total += np.arccos(np.clip(a @ b, -1.0, 1.0)) * (n @ cross) / np.linalg.norm(cross)
+    return abs(total) / 2.0
+
+
+def test_sky_blocked_by_a_wall_is_unbiased():
+    # Ground beside a 2 m wall under a constant sky: E(x) = L₀ (π − Φ(x)), Φ the wall's irradiance at
+    # unit radiance (Lambert's polygon formula). The rays toward the wall are the estimator's random
+    # part: the mean over seeds must land within 4 standard errors of the closed form.
+    wall_corners = np.array([[1.0, -3.0, 0.0], [1.0, 3.0, 0.0], [1.0, 3.0, 2.0], [1.0, -3.0, 2.0]])
+    wall = trimesh.Trimesh(wall_corners, [[0, 1, 2], [0, 2, 3]])
+    cam = Camera.look_at([-4.0, -1.5, 3.0], [0.0, 0.0, 0.0], fov_y=45, width=32, height=32)
+    scene = Scene([SceneObject("ground", plane_mesh(200.0), np.full(3, RHO)), SceneObject("wall", wall, np.full(3, RHO))], cam, "wall")
+    spp = QUALITY["draft"]["spp"]
+    cover = object_coverage(scene, QUALITY["draft"]["edge_spp"])
+    near_wall = np.zeros(cover.shape[:2], dtype=bool)
+    for dr in (-2, -1, 0, 1, 2):
+        for dc in (-2, -1, 0, 1, 2):
+            near_wall |= np.roll(np.roll(cover[..., 1] > 0, dr, axis=0), dc, axis=1)
+    pixels = np.flatnonzero((cover[..., 0] == 1.0) & ~near_wall)
+    assert len(pixels) > 200
+    eye, dirs = cam.rays(cam.pixel_samples(spp, pixels))
+    points = eye - dirs * (eye[2] / dirs[:, 2])[:, None]  # on z = 0
+    points[:, 2] = 1e-5 * scene.diagonal  # where the shading point sits (transport._embree._RAY_OFFSET)
+    up = np.array([0.0, 0.0, 1.0])
+    E = np.array([np.pi - polygon_irradiance(p, up, wall_corners) for p in points]).reshape(-1, spp).mean(axis=1)
+    exact = float(np.mean(RHO / np.pi * Y00 * E))  # L₀ = Y₀₀ for sh = [1]
+    blocked = float(np.mean(RHO / np.pi * Y00 * (np.pi - E)))
+    assert blocked > 0.05 * exact
+    means = np.array([render_lighting(scene, sky([1.0]), quality="draft", seed=s).ravel()[pixels].mean() for s in range(SEEDS)])
+    err = means.std(ddof=1) / np.sqrt(SEEDS)
+    assert np.ptp(means) > 0  # the estimator is random here
+    assert abs(means.mean() - exact) <= 4.0 * err + 1e-5 * exact
 
 
 def test_a_directional_source_matches_the_transport_source_image():

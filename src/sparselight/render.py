@@ -76,6 +76,8 @@ QUALITY = {
 }
 DEFAULT_QUALITY = "default"
 
+_QUADRATURE = 32  # Gauss–Legendre nodes per segment of θ′ for the unoccluded irradiance E₀
+_QUADRATURE_VALUES = 1 << 22  # SH values per batch of normals there
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # 1/φ, the Fibonacci lattice's second coordinate step
 _VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of its own
 _TFAR = np.float32(1e37)  # sky rays run to infinity
@@ -172,11 +174,55 @@ def _sh_radiance(order, omega, sh):
     return (sh.astype(np.float32) @ Y).T
 
 
-def _sky_irradiance(tracer, origin, normal, shift, slot, sh, rays, spp, progress_bar):
-    """E_sh per sample (n, C) float64 by the lattice estimator of the module docstring.
+def _unoccluded_irradiance(normals, sh):
+    """E₀(n) = ∫_{H⁺} L_sh(ω) (n·ω)⁺ dω for unit normals (K, 3) float64: (K, C) float64.
 
-    ``shift`` (n, 2) is the Cranley–Patterson rotation of each sample's pixel, ``slot`` (n,) the
-    sample's index s within its pixel.
+    In the frame of `_tangents`, E₀ = ∫₀^{π/2} sin θ′ cos θ′ ∫_{−h(θ′)}^{h(θ′)} L dφ′ dθ′ (module
+    docstring). For fixed θ′, L is a trigonometric polynomial of degree ≤ L_max in φ′: its Fourier
+    coefficients come exactly from 2 L_max + 1 equispaced azimuths, and its integral over
+    [−h, h] is 2h a₀ + Σ_m 2 a_m sin(m h)/m. The θ′ integral is Gauss–Legendre (`_QUADRATURE`
+    nodes) on [0, θ*] and [θ*, π/2], θ* = arcsin |n_z| where the horizon starts to cut the arc
+    (h = π before it for n_z > 0, h = 0 for n_z < 0); the second with θ′ = θ* + (π/2 − θ*) t², since
+    h has a square-root edge at θ*. Accurate to ~1e-7 of E₀ (``tests/test_render.py``).
+    """
+    order = int(round(np.sqrt(sh.shape[1]))) - 1
+    n_phi = 2 * order + 1
+    phi = 2.0 * np.pi * np.arange(n_phi) / n_phi
+    x, w = np.polynomial.legendre.leggauss(_QUADRATURE)
+    x, w = (x + 1.0) / 2.0, w / 2.0  # on [0, 1]
+    out = np.zeros((len(normals), sh.shape[0]))
+    per_batch = max(1, _QUADRATURE_VALUES // (2 * _QUADRATURE * n_phi * sh.shape[1]))
+    for start in range(0, len(normals), per_batch):
+        n = normals[start : start + per_batch]
+        t, b, s = _tangents(n)
+        nz = n[:, 2:3]
+        star = np.arcsin(np.clip(np.abs(nz), 0.0, 1.0))  # (k, 1)
+        full = np.where(nz > 0, star * x, 0.0)  # θ′ on [0, θ*], where the whole arc is above the horizon
+        part = star + (np.pi / 2 - star) * x**2
+        theta = np.concatenate([full, part], axis=1)  # (k, 2Q)
+        dtheta = np.concatenate([np.where(nz > 0, star, 0.0) * w, (np.pi / 2 - star) * 2 * x * w], axis=1)
+        sin_t, cos_t = np.sin(theta), np.cos(theta)
+        num, den = -nz * cos_t, s[:, None] * sin_t
+        c = np.divide(num, den, out=np.where(num > 0, 2.0, -2.0), where=den > 0)
+        half = np.concatenate([np.full(full.shape, np.pi), np.arccos(np.clip(c[:, _QUADRATURE:], -1.0, 1.0))], axis=1)
+        omega = (sin_t[..., None, None] * (np.cos(phi)[:, None] * t[:, None, None] + np.sin(phi)[:, None] * b[:, None, None])
+                 + cos_t[..., None, None] * n[:, None, None])  # (k, 2Q, P, 3)
+        L = _sh_radiance(order, omega.reshape(-1, 3).astype(np.float32), sh).astype(np.float64)
+        L = L.reshape(omega.shape[:3] + (-1,))  # (k, 2Q, P, C)
+        arc = 2 * half[..., None] * L.mean(axis=2)  # the constant term over [−h, h]
+        for m in range(1, order + 1):
+            a_m = (2.0 / n_phi) * np.tensordot(L, np.cos(m * phi), axes=([2], [0]))
+            arc += a_m * (2.0 * np.sin(m * half) / m)[..., None]
+        out[start : start + per_batch] = np.einsum("kq,kqc->kc", sin_t * cos_t * dtheta, arc)
+    return out
+
+
+def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, spp, progress_bar):
+    """E_sh per sample (n, C) float64: its unoccluded value less the lattice estimate of what is blocked.
+
+    ``unoccluded`` (n, C) is E₀(n_s) (`_unoccluded_irradiance`), ``shift`` (n, 2) the
+    Cranley–Patterson rotation of each sample's pixel, ``slot`` (n,) the sample's index s within
+    its pixel (module docstring).
     """
     n = len(origin)
     order = int(round(np.sqrt(sh.shape[1]))) - 1
@@ -207,9 +253,9 @@ def _sky_irradiance(tracer, origin, normal, shift, slot, sh, rays, spp, progress
         # rays with no azimuth above the horizon (h = 0) get tfar < tnear: Embree skips them
         tfar = np.where(half.ravel() > 0, _TFAR, -_TFAR).astype(np.float32)
         free = tracer.occlusion_mask(np.repeat(origin[start:stop], rays, axis=0), omega, tfar) == -1
-        weight = (half.ravel() * free).reshape(stop - start, 1, rays)  # h · V: the estimator's ray weight
+        weight = (half.ravel() * ~free).reshape(stop - start, 1, rays)  # h · (1 − V): the blocked rays' weight
         radiance = _sh_radiance(order, omega, sh).reshape(stop - start, rays, -1)
-        out[start:stop] = np.matmul(weight, radiance)[:, 0] / rays
+        out[start:stop] = unoccluded[start:stop] - np.matmul(weight, radiance)[:, 0] / rays
         return stop - start
 
     with ThreadPoolExecutor(THREADS) as pool:
@@ -292,7 +338,7 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar):
     ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel.
     """
     channels = lighting.channels
-    _, pixel_index, _, samples = primary_samples(scene, spp, rgb=channels == 3, pixels=pixels, tracer=tracer)
+    _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
     hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
     origin, normal = samples["origin"][hit], samples["normal"][hit]
     up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
@@ -304,7 +350,14 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar):
         direct[hit] = brdf * _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
     radiance = direct.copy()
     if lighting.sh.shape[1] and np.any(lighting.sh != 0) and len(hit):
-        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, shift[pixel_index[hit // spp]], hit % spp,
+        # E₀ once per face and side seen (a face seen from its back has the flipped normal)
+        face = samples["face"][hit]
+        faces = np.asarray(scene.face_normals)[face]
+        key = 2 * face + (np.einsum("ij,ij->i", normal, faces) < 0)
+        keys, which = np.unique(key, return_inverse=True)
+        side = np.where(keys % 2, -1.0, 1.0)[:, None] * np.asarray(scene.face_normals)[keys // 2]
+        unoccluded = _unoccluded_irradiance(side, lighting.sh)[which]
+        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]], hit % spp,
                                                 lighting.sh, rays // spp, spp, bar)
     values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
     return pixel_index, values, samples, direct

@@ -88,13 +88,14 @@ class EmbreeTracer:
 # One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
 # step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def primary_samples(scene, spp, *, rgb=False, pixels=None, tracer=None):
+def primary_samples(scene, spp, *, shading=False, pixels=None, tracer=None):
     """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry.
 
     Returns the tracer, the kept pixels' flat indices (d,), their chroma (d, 3) and the samples
     (spp per kept pixel, pixel-major): ``origin`` (n, 3) float32, offset off the surface;
     ``normal`` (n, 3) float32, turned toward the camera, 0 on a miss; ``weight`` (n,) float32, the
-    gray ρ/π; and with ``rgb``, ``albedo`` (n, 3) float32, the RGB albedo of the face hit (0 on a miss).
+    gray ρ/π; and with ``shading``, ``albedo`` (n, 3) float32, the RGB albedo of the face hit (0 on a
+    miss), and ``face`` (n,) int64, its index in ``scene.triangles`` (−1 on a miss).
     ``pixels`` (flat indices) restricts the tracing to those pixels (then none may see geometry);
     ``tracer`` reuses an `EmbreeTracer` of the scene.
     """
@@ -127,8 +128,9 @@ def primary_samples(scene, spp, *, rgb=False, pixels=None, tracer=None):
         "normal": normal.astype(np.float32),
         "weight": (albedo / np.pi).astype(np.float32),  # ρ/π of the Lambertian BRDF
     }
-    if rgb:
+    if shading:
         samples["albedo"] = albedo_rgb.astype(np.float32)
+        samples["face"] = np.where(hit, prim, -1)
     return tracer, pixel_index, chroma, samples
 
 
