@@ -165,6 +165,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             a = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 0, args.cache)
             b = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 1, args.cache)
+            t_mitsuba = time.perf_counter() - t0
             ref = 0.5 * (a + b)
             if lighting.channels == 1:
                 ref = ref.mean(axis=2)
@@ -182,7 +183,7 @@ def main(argv=None):
                               "noise": float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None,
                               "seconds": best}
             rows.append(row)
-            log(f"{name:<13} {lname:<28} mitsuba {time.perf_counter() - t0:5.1f} s, noise {row['mitsuba_noise']:.2f}; grid "
+            log(f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; grid "
                 f"{row['grid']:.2f}; " + ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs))
 
     timing = {}

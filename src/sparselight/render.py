@@ -71,8 +71,8 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # time at 128² on this project's two shared cores.
 QUALITY = {
     "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "error": None, "noise": None, "seconds": None},
-    "default": {"spp": 16, "edge_spp": 64, "rays": 512, "error": None, "noise": None, "seconds": None},
-    "final": {"spp": 64, "edge_spp": 256, "rays": 2048, "error": None, "noise": None, "seconds": None},
+    "default": {"spp": 16, "edge_spp": 256, "rays": 512, "error": None, "noise": None, "seconds": None},
+    "final": {"spp": 64, "edge_spp": 1024, "rays": 2048, "error": None, "noise": None, "seconds": None},
 }
 DEFAULT_QUALITY = "default"
 
@@ -83,6 +83,7 @@ _VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of it
 _TFAR = np.float32(1e37)  # sky rays run to infinity
 _RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
 _SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
+_SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of them and their rays' temporaries)
 # Pixels whose samples disagree get the preset's edge_spp samples instead (`_edges`):
 _EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
 _EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
@@ -103,6 +104,8 @@ def _preset(quality):
     if quality not in QUALITY:
         raise InputError(f"quality must be one of {', '.join(QUALITY)}; got {quality!r}")
     q = QUALITY[quality]
+    if q["rays"] % q["edge_spp"] or q["edge_spp"] % q["spp"]:
+        raise ValueError(f"quality {quality!r}: spp must divide edge_spp and edge_spp the rays per pixel; got {q}")
     return q["spp"], q["edge_spp"], q["rays"]
 
 
@@ -290,52 +293,61 @@ def _bends(image, tolerance):
     return np.any(np.maximum(across, down) > 2 * np.asarray(tolerance), axis=2)
 
 
-def _edges(samples, values, direct, spp, eye, pixel_index, shape):
-    """Flat indices of the pixels to sample again, finer; from their ``spp`` samples and their neighbours'.
+def _pixel_stats(samples, direct, spp, eye):
+    """What `_edges` needs of some pixels' samples: (geometric (d,) bool, spread (d,), features (d, 8 + C)).
 
-    Within a pixel: some samples hit and some miss; the normals spread over more than
+    ``geometric``: some samples hit and some miss; the normals spread over more than
     `_EDGE_NORMAL_DEG` from their mean; the albedo differs; the distance from the eye differs by
-    over `_EDGE_DEPTH` of its smallest; the direct (source) radiance spans over `_EDGE_SHADING` of
-    the image's largest pixel value. Across pixels (`_bends`: a step, not a ramp, between a
-    pixel and its row or column neighbours): in coverage, mean normal, albedo, distance or direct
-    radiance, by the same tolerances — a boundary that falls between the few samples of a pixel
-    shows there, and a pixel none of whose samples hit may be next to one. The sky's part is noisy
-    and is left out.
+    over `_EDGE_DEPTH` of its smallest. ``spread``: the span of the samples' direct (source)
+    radiance, largest over channels. ``features``: coverage, mean normal (3), mean RGB albedo (3),
+    mean distance, mean direct radiance (C).
     """
-    d = len(values)
+    d = len(samples["normal"]) // spp
     hit = np.any(samples["normal"] != 0, axis=1).reshape(d, spp)
     n_hit = np.maximum(hit.sum(axis=1), 1)[:, None]
     normal = samples["normal"].reshape(d, spp, 3).astype(np.float64)
     mean = normal.sum(axis=1)
     mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30)
     cos = np.where(hit, np.einsum("psk,pk->ps", normal, mean), 1.0)
-    albedo = (samples["albedo"] if "albedo" in samples else samples["weight"][:, None]).reshape(d, spp, -1)
+    albedo = samples["albedo"].reshape(d, spp, 3)
     big = np.where(hit[..., None], albedo, -np.inf).max(axis=1)
     small = np.where(hit[..., None], albedo, np.inf).min(axis=1)
     depth = np.linalg.norm(samples["origin"].astype(np.float64) - eye, axis=1).reshape(d, spp)
     near = np.where(hit, depth, np.inf).min(axis=1)
     far = np.where(hit, depth, -np.inf).max(axis=1)
     direct = direct.reshape(d, spp, -1)
-    scale = max(float(values.max()), 1e-30)
-    within = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
-              | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near)
-              | (np.ptp(direct, axis=1).max(axis=1) > _EDGE_SHADING * scale))
-    # per-pixel features on the image grid: coverage, mean normal, mean albedo, mean distance, mean direct light
+    geometric = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
+                 | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near))
     features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit,
                                (np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0])[:, None], direct.mean(axis=1)], axis=1)
+    return geometric, np.ptp(direct, axis=1).max(axis=1), features
+
+
+def _edges(pixel_index, geometric, spread, features, shape, scale):
+    """Flat indices of the pixels to sample again, finer, from `_pixel_stats` of every pixel seen.
+
+    Within a pixel: ``geometric``, or the direct radiance spanning over `_EDGE_SHADING` × ``scale``
+    (the image's largest value). Across pixels: a step (`_bends`: not a ramp) between a pixel
+    and its row or column neighbours in any feature, by the same tolerances (the distance's
+    relative to the median distance): a boundary that falls between the few samples of a pixel
+    shows there, and a pixel none of whose samples hit may be next to one. The sky's part is
+    noisy and is left out.
+    """
     grid = np.zeros((shape[0] * shape[1], features.shape[1]))
     grid[pixel_index] = features
-    depth_scale = max(float(np.median(features[:, 1 + 3 + albedo.shape[2]])), 1e-30)
-    tolerance = np.concatenate([[1e-6], np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))), np.full(albedo.shape[2], 1e-6),
-                                [_EDGE_DEPTH * depth_scale], np.full(direct.shape[2], _EDGE_SHADING * scale)])
+    depth_scale = max(float(np.median(features[:, 7])), 1e-30)
+    tolerance = np.concatenate([[1e-6], np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))), np.full(3, 1e-6),
+                                [_EDGE_DEPTH * depth_scale], np.full(features.shape[1] - 8, _EDGE_SHADING * scale)])
     across = _bends(grid.reshape(shape[0], shape[1], -1), tolerance).ravel()  # background pixels included
+    within = geometric | (spread > _EDGE_SHADING * scale)
     return np.union1d(pixel_index[within], np.flatnonzero(across))
 
 
-def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar):
-    """Render some pixels at ``spp`` samples each: (pixel_index (d,), values (d, C), samples, direct (n, C)).
+def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
+    """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_pixel_stats` or None).
 
-    ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel.
+    ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel;
+    pixel_index keeps those of ``pixels`` that some sample sees geometry in.
     """
     channels = lighting.channels
     _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
@@ -360,7 +372,14 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar):
         radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]], hit % spp,
                                                 lighting.sh, rays // spp, spp, bar)
     values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
-    return pixel_index, values, samples, direct
+    return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
+
+
+def _blocks(pixels, spp):
+    """Consecutive runs of ``pixels`` of at most `_SAMPLES_PER_BLOCK` samples each."""
+    per = max(1, _SAMPLES_PER_BLOCK // spp)
+    for start in range(0, len(pixels), per):
+        yield pixels[start : start + per]
 
 
 @threadpool_limits.wrap(limits=1, user_api="blas")
@@ -383,22 +402,37 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     -------
     image : (H, W) for one channel, (H, W, 3) for RGB, float32
         Linear radiance in the lighting's units; pixels that see no geometry are 0.
+
+    Raises
+    ------
+    InputError
+        When ``quality`` is not a preset, or the camera sees no geometry.
     """
     spp, edge_spp, rays = _preset(quality)
     cam = scene.camera
+    shape = (cam.height, cam.width)
     tracer = EmbreeTracer(scene.triangles)
     shift = np.random.default_rng(seed).random((cam.height * cam.width, 2))
     image = np.zeros((cam.height * cam.width, lighting.channels), dtype=np.float32)
+    adaptive = edge_spp > spp
 
     from tqdm import tqdm
 
     with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
-        pixel_index, values, samples, direct = _shade(scene, tracer, lighting, spp, rays, shift, None, bar)
+        parts = [_shade(scene, tracer, lighting, spp, rays, shift, block, bar, stats=adaptive)
+                 for block in _blocks(np.arange(cam.height * cam.width), spp)]
+        pixel_index = np.concatenate([p[0] for p in parts])
+        if len(pixel_index) == 0:
+            raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
+        values = np.concatenate([p[1] for p in parts])
         image[pixel_index] = values
-        if edge_spp > spp:
-            edges = _edges(samples, values, direct, spp, cam.center, pixel_index, (cam.height, cam.width))
+        if adaptive:
+            stats = [np.concatenate([p[2][k] for p in parts]) for k in range(3)]
+            edges = _edges(pixel_index, *stats, shape, max(float(values.max()), 1e-30))
+            del parts, stats
             image[edges] = 0.0  # a pixel none of whose finer samples hits sees no geometry
-            fine_index, fine, _, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, edges, bar)
-            image[fine_index] = fine
+            for block in _blocks(edges, edge_spp):
+                fine_index, fine, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, block, bar)
+                image[fine_index] = fine
     image = image.reshape(cam.height, cam.width, lighting.channels)
     return image[..., 0] if lighting.channels == 1 else image
