@@ -97,7 +97,8 @@ def mitsuba_lighting(scene, lighting, spp, seed, cache):
 def recovered(scene, probe, cache):
     """``sparse`` on the default transport, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
     env = bundled_probe(probe)
-    key = _key("fit", scene.content_hash, probe, hashlib.sha256(env.tobytes()).hexdigest(), FIT_SPP, reference.mitsuba_variant())
+    env_hash = hashlib.sha256(env.tobytes()).hexdigest()
+    key = _key("fit", scene.content_hash, probe, env_hash, FIT_SPP, reference.mitsuba_variant())
     light_path = Path(cache) / "lightings" / f"{key}.json" if cache else None
     if light_path is not None and light_path.exists():
         return Lighting.load(light_path)
@@ -120,17 +121,48 @@ def configs(names):
 
 
 def ours(scene, lighting, cfg, seeds):
-    """Renders for each seed and the best time, with the preset table temporarily holding ``cfg``."""
+    """Renders for each seed, and the best wall and CPU seconds, the preset table temporarily holding ``cfg``."""
     QUALITY["_bench"] = dict(zip(("spp", "edge_spp", "rays"), cfg))
     try:
         images, times = [], []
         for seed in range(seeds):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             images.append(render_lighting(scene, lighting, quality="_bench", seed=seed))
-            times.append(time.perf_counter() - t0)
+            times.append((time.perf_counter() - t0, time.process_time() - c0))
     finally:
         del QUALITY["_bench"]
-    return np.array(images), min(times)
+    return np.array(images), min(t for t, _ in times), min(c for _, c in times)
+
+
+def tables(rows, cfgs, timing, args):
+    """Print the agreement table, one row per case, and the summary per configuration."""
+    labels = list(cfgs)
+    print(f"\nRMS (255 scale) against Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}², seed 0 of ours")
+    head = f"{'scene':<13} {'lighting':<28} {'grid':>6} " + " ".join(f"{lab:>9}" for lab in labels)
+    head += f" {'mi noise':>9}"
+    print(head + "\n" + "-" * len(head))
+
+    def line(first, grid, cells, noise=""):
+        print(f"{first:<42} {grid:6.2f} " + " ".join(f"{c:9.2f}" for c in cells) + noise)
+
+    for r in rows:
+        line(f"{r['scene']:<13} {r['lighting']}", r["grid"], [r[lab]["rms"] for lab in labels],
+             f" {r['mitsuba_noise']:9.2f}")
+    for what, f in (("mean", np.mean), ("max", np.max)):
+        line(what, f([r["grid"] for r in rows]), [f([r[lab]["rms"] for r in rows]) for lab in labels])
+    print(f"\nper configuration, mean (max) over the {len(rows)} cases; noise = RMS of the std over {args.seeds} "
+          "seeds;")
+    print("net = sqrt(RMS² − reference noise²), the error against a converged reference; times best of the seeds")
+    for lab in labels:
+        spp, edge, rays = cfgs[lab]
+
+        def stat(key, rows=rows, lab=lab):
+            values = [r[lab][key] for r in rows if r[lab][key] is not None]
+            return f"{np.mean(values):.2f} ({np.max(values):.2f})" if values else "n/a"
+
+        t_big = "".join(f", {k}: {w:.1f} s wall / {c:.1f} s CPU" for k, (w, c) in timing.get(lab, {}).items())
+        print(f"  {lab:<9} {spp}/{edge} spp, {rays} rays/px: RMS {stat('rms')}, net {stat('rms_net')}, "
+              f"noise {stat('noise')}, {stat('seconds')} s wall, {stat('cpu_seconds')} s CPU at {args.size}²{t_big}")
 
 
 def main(argv=None):
@@ -140,15 +172,18 @@ def main(argv=None):
     parser.add_argument("--probes", nargs="*", default=list(PROBES), help="bundled probes to recover lightings from")
     parser.add_argument("--mitsuba-spp", type=int, default=4096, help="per seed, power of 4 (default 4096)")
     parser.add_argument("--seeds", type=int, default=4, help="our renders per case, for the noise and best-of time")
-    parser.add_argument("--configs", nargs="*", default=[], metavar="SPP:EDGE:RAYS", help="more (spp, edge_spp, rays per pixel) to evaluate")
+    parser.add_argument("--configs", nargs="*", default=[], metavar="SPP:EDGE:RAYS",
+                        help="more (spp, edge_spp, rays per pixel) to evaluate")
     parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
     parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
     parser.add_argument("--cache", default=None)
     parser.add_argument("--json", default=None)
-    parser.add_argument("--quick", action="store_true", help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing")
+    parser.add_argument("--quick", action="store_true",
+                        help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing")
     args = parser.parse_args(argv)
     if args.quick:
-        args.size, args.scenes, args.probes, args.mitsuba_spp, args.time_size = 64, ["teacup"], ["pedestrian_overpass"], 1024, 0
+        args.size, args.scenes, args.probes = 64, ["teacup"], ["pedestrian_overpass"]
+        args.mitsuba_spp, args.time_size = 1024, 0
 
     cfgs = configs(args.configs)
     log(f"Mitsuba variant: {reference.mitsuba_variant()}; start: {load()}")
@@ -173,48 +208,36 @@ def main(argv=None):
                    "mitsuba_noise": rms255(ref[mask], ref[mask] + 0.5 * (a - b)[mask].reshape(ref[mask].shape))}
             grid = grid_tr.to_image(lighting.render_on_grid(grid_tr))
             row["grid"] = rms255(ref[mask], grid[mask])
-            # the reference's own noise adds in quadrature: sqrt(RMS² − noise²) estimates the error against the converged image
+            scale = 255.0 / ref[mask].max()
             for label, cfg in cfgs.items():
-                imgs, best = ours(scene, lighting, cfg, args.seeds)
-                scale = 255.0 / ref[mask].max()
+                imgs, best, cpu = ours(scene, lighting, cfg, args.seeds)
                 rms = rms255(ref[mask], imgs[0][mask])
+                noise = float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None
+                # the reference's noise adds in quadrature: sqrt(RMS² − its noise²) estimates the error
+                # against a converged reference
                 row[label] = {"rms": rms, "rms_net": float(np.sqrt(max(rms**2 - row["mitsuba_noise"] ** 2, 0.0))),
-                              "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]),
-                              "noise": float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None,
-                              "seconds": best}
+                              "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]), "noise": noise,
+                              "seconds": best, "cpu_seconds": cpu}
             rows.append(row)
-            log(f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; grid "
-                f"{row['grid']:.2f}; " + ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs))
+            cells = ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs)
+            log(f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; "
+                f"grid {row['grid']:.2f}; {cells}")
 
     timing = {}
     if args.time_size:
         scene = builtin_scene("table-chairs", args.time_size, args.time_size)
+        cases = {"sun+sky": sun_and_sky()}
+        if args.probes:
+            small = builtin_scene("table-chairs", args.size, args.size)  # the lighting recovered at the table's size
+            cases[f"sparse({args.probes[0]})"] = recovered(small, args.probes[0], args.cache)
         for label, cfg in cfgs.items():
-            timing[label] = ours(scene, sun_and_sky(), cfg, args.repeat)[1]
-            log(f"{args.time_size}² table-chairs sun+sky {label}: {timing[label]:.1f} s (best of {args.repeat})")
+            for lname, lighting in cases.items():
+                key = f"{args.time_size}² table-chairs {lname}"
+                timing.setdefault(label, {})[key] = ours(scene, lighting, cfg, args.repeat)[1:]
+                log(f"{key} {label}: {timing[label][key][0]:.1f} s wall, {timing[label][key][1]:.1f} s CPU "
+                    f"(best of {args.repeat}; {load()})")
 
-    # -- tables ----------------------------------------------------------------------------------
-    labels = list(cfgs)
-    print(f"\nRMS (255 scale) against Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}², seed 0 of ours")
-    head = f"{'scene':<13} {'lighting':<28} {'grid':>6} " + " ".join(f"{lab:>9}" for lab in labels) + f" {'mi noise':>9}"
-    print(head + "\n" + "-" * len(head))
-    for r in rows:
-        print(f"{r['scene']:<13} {r['lighting']:<28} {r['grid']:6.2f} " + " ".join(f"{r[lab]['rms']:9.2f}" for lab in labels)
-              + f" {r['mitsuba_noise']:9.2f}")
-    print(f"{'mean':<13} {'':<28} {np.mean([r['grid'] for r in rows]):6.2f} "
-          + " ".join(f"{np.mean([r[lab]['rms'] for r in rows]):9.2f}" for lab in labels)
-          + f" {np.mean([r['mitsuba_noise'] for r in rows]):9.2f}")
-    print(f"{'max':<13} {'':<28} {np.max([r['grid'] for r in rows]):6.2f} "
-          + " ".join(f"{np.max([r[lab]['rms'] for r in rows]):9.2f}" for lab in labels))
-    print(f"\nper configuration (mean over the {len(rows)} cases): noise = RMS of the std over {args.seeds} seeds")
-    for lab in labels:
-        spp, edge, rays = cfgs[lab]
-        noise = np.mean([r[lab]["noise"] for r in rows]) if args.seeds > 1 else float("nan")
-        t512 = f", {timing[lab]:.1f} s at {args.time_size}²" if lab in timing else ""
-        print(f"  {lab:<9} spp {spp:>3}, {edge:>3} at edges, {rays:>4} sky rays per pixel: RMS {np.mean([r[lab]['rms'] for r in rows]):.2f} "
-              f"(less the reference's noise {np.mean([r[lab]['rms_net'] for r in rows]):.2f}) "
-              f"(mean of seeds {np.mean([r[lab]['rms_mean_of_seeds'] for r in rows]):.2f}), noise {noise:.2f}, "
-              f"{np.mean([r[lab]['seconds'] for r in rows]):.2f} s (max {np.max([r[lab]['seconds'] for r in rows]):.2f}) at {args.size}²{t512}")
+    tables(rows, cfgs, timing, args)
     print(f"\nend: {load()}; total {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "timing": timing, "configs": cfgs}, indent=1))

@@ -250,7 +250,8 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
     for method in ("sh", "sparse"):
         light = tmp_path / f"{method}.json"
         assert _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--method", method, "--out", light, *grid)[0] == 0
-        assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", tmp_path / f"{method}_b.exr", "--quiet")[0] == 0
+        out_b = tmp_path / f"{method}_b.exr"
+        assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", out_b, "--quiet")[0] == 0
         truth = read_image(tmp_path / "truth_b.exr")
         transfer[method] = rms255(truth, read_image(tmp_path / f"{method}_b.exr"), truth.max(axis=2) > 0)  # geometry pixels
     code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)

@@ -82,7 +82,8 @@ def test_sky_blocked_by_a_wall_is_unbiased():
     wall_corners = np.array([[1.0, -3.0, 0.0], [1.0, 3.0, 0.0], [1.0, 3.0, 2.0], [1.0, -3.0, 2.0]])
     wall = trimesh.Trimesh(wall_corners, [[0, 1, 2], [0, 2, 3]])
     cam = Camera.look_at([-4.0, -1.5, 3.0], [0.0, 0.0, 0.0], fov_y=45, width=32, height=32)
-    scene = Scene([SceneObject("ground", plane_mesh(200.0), np.full(3, RHO)), SceneObject("wall", wall, np.full(3, RHO))], cam, "wall")
+    objects = [SceneObject("ground", plane_mesh(200.0), np.full(3, RHO)), SceneObject("wall", wall, np.full(3, RHO))]
+    scene = Scene(objects, cam, "wall")
     spp = QUALITY["draft"]["spp"]
     cover = object_coverage(scene, QUALITY["draft"]["edge_spp"])
     near_wall = np.zeros(cover.shape[:2], dtype=bool)
@@ -99,7 +100,8 @@ def test_sky_blocked_by_a_wall_is_unbiased():
     exact = float(np.mean(RHO / np.pi * Y00 * E))  # L₀ = Y₀₀ for sh = [1]
     blocked = float(np.mean(RHO / np.pi * Y00 * (np.pi - E)))
     assert blocked > 0.05 * exact
-    means = np.array([render_lighting(scene, sky([1.0]), quality="draft", seed=s).ravel()[pixels].mean() for s in range(SEEDS)])
+    means = np.array([render_lighting(scene, sky([1.0]), quality="draft", seed=s).ravel()[pixels].mean()
+                      for s in range(SEEDS)])
     err = means.std(ddof=1) / np.sqrt(SEEDS)
     assert np.ptp(means) > 0  # the estimator is random here
     assert abs(means.mean() - exact) <= 4.0 * err + 1e-5 * exact
@@ -131,7 +133,8 @@ def test_rgb_is_exact_per_sample_albedo():
     # A red box on a gray ground: a white RGB lighting averages, over channels, to the gray one
     # (gray albedo = mean of RGB), and pixels wholly on one object have its colour exactly.
     scene = box_scene()
-    red = Scene((scene.objects[0], SceneObject("box", scene.objects[1].mesh, np.array([0.9, 0.2, 0.1]))), scene.camera, "red box")
+    red_box = SceneObject("box", scene.objects[1].mesh, np.array([0.9, 0.2, 0.1]))
+    red = Scene((scene.objects[0], red_box), scene.camera, "red box")
     omega = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     sh = np.zeros(9)
     sh[0], sh[2] = 1.0, 0.4
@@ -165,8 +168,10 @@ def test_noise_falls_with_quality_and_seeds_are_reproducible():
 def test_lighting_render_is_this_renderer_and_on_grid_stays_in_model(box_transport):
     lighting = sky([1.0, 0.0, 0.5, 0.0])
     scene = box_transport.scene
-    np.testing.assert_array_equal(lighting.render(box_transport, quality="draft"), render_lighting(scene, lighting, quality="draft"))
-    np.testing.assert_allclose(lighting.render_on_grid(box_transport), box_transport.harmonic_images(1) @ lighting.sh[0])
+    np.testing.assert_array_equal(lighting.render(box_transport, quality="draft"),
+                                  render_lighting(scene, lighting, quality="draft"))
+    np.testing.assert_allclose(lighting.render_on_grid(box_transport),
+                               box_transport.harmonic_images(1) @ lighting.sh[0])
     with pytest.raises(InputError, match="quality must be one of"):
         lighting.render(scene, quality="best")
     assert not np.any(Lighting(np.zeros((1, 0)), np.zeros((0, 3)), np.zeros((0, 1))).render(scene, quality="draft"))

@@ -282,7 +282,8 @@ def cmd_recover(ctx):
                 f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
         ctx.summary["strongest_source"] = strongest
     if a.render:
-        write_image(a.render, _radiance(ctx, lighting.render(scene, quality=a.quality, progress=not ctx.quiet), a.render))
+        image = lighting.render(scene, quality=a.quality, progress=not ctx.quiet)  # an image of it, off the grid
+        write_image(a.render, _radiance(ctx, image, a.render))
     ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
                        excluded=prep.excluded, **errors)
 

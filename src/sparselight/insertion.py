@@ -95,7 +95,8 @@ def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, 
     photo = np.asarray(image, dtype=np.float64)
     h, w = scene.camera.height, scene.camera.width
     if photo.ndim not in (2, 3) or photo.shape[:2] != (h, w) or (photo.ndim == 3 and photo.shape[2] not in (1, 3)):
-        raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {photo.shape}")
+        raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; "
+                         f"got {photo.shape}")
     if not np.all(np.isfinite(photo)):
         raise InputError(f"{name} has NaN or infinite values")
     if np.any(photo < 0):

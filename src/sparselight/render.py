@@ -145,7 +145,8 @@ def _tangents(normal):
     inv = np.divide(1.0, s, out=np.zeros_like(s), where=tilted)
     one, zero = np.ones_like(s), np.zeros_like(s)
     b = np.stack([np.where(tilted, -y * inv, zero), np.where(tilted, x * inv, one), zero], axis=1)
-    t = np.stack([np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)], axis=1)
+    t = np.stack([np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)],
+                 axis=1)
     return t, b, np.where(tilted, s, zero)
 
 
@@ -164,16 +165,17 @@ def _sh_radiance(order, omega, sh):
         if m:
             cos_m, sin_m = x * cos_m - y * sin_m, x * sin_m + y * cos_m
         p_prev, p = None, np.full_like(z, float(np.prod(np.arange(1, 2 * m, 2))))  # P_m^m / sin^m θ = (2m − 1)!!
-        for l in range(m, order + 1):
-            if l == m + 1:
+        for deg in range(m, order + 1):
+            if deg == m + 1:
                 p_prev, p = p, (2 * m + 1) * z * p
-            elif l > m + 1:
-                p_prev, p = p, ((2 * l - 1) * z * p - (l + m - 1) * p_prev) / (l - m)
+            elif deg > m + 1:
+                p_prev, p = p, ((2 * deg - 1) * z * p - (deg + m - 1) * p_prev) / (deg - m)
+            j = deg * deg + deg  # the index of Y_deg,0
             if m == 0:
-                np.multiply(p, K[l, 0], out=Y[l * l + l])
+                np.multiply(p, K[deg, 0], out=Y[j])
             else:
-                np.multiply(cos_m * p, np.sqrt(2.0) * K[l, m], out=Y[l * l + l + m])
-                np.multiply(sin_m * p, np.sqrt(2.0) * K[l, m], out=Y[l * l + l - m])
+                np.multiply(cos_m * p, np.sqrt(2.0) * K[deg, m], out=Y[j + m])
+                np.multiply(sin_m * p, np.sqrt(2.0) * K[deg, m], out=Y[j - m])
     return (sh.astype(np.float32) @ Y).T
 
 
@@ -208,8 +210,8 @@ def _unoccluded_irradiance(normals, sh):
         num, den = -nz * cos_t, s[:, None] * sin_t
         c = np.divide(num, den, out=np.where(num > 0, 2.0, -2.0), where=den > 0)
         half = np.concatenate([np.full(full.shape, np.pi), np.arccos(np.clip(c[:, _QUADRATURE:], -1.0, 1.0))], axis=1)
-        omega = (sin_t[..., None, None] * (np.cos(phi)[:, None] * t[:, None, None] + np.sin(phi)[:, None] * b[:, None, None])
-                 + cos_t[..., None, None] * n[:, None, None])  # (k, 2Q, P, 3)
+        around = np.cos(phi)[:, None] * t[:, None, None] + np.sin(phi)[:, None] * b[:, None, None]  # (k, 1, P, 3)
+        omega = sin_t[..., None, None] * around + cos_t[..., None, None] * n[:, None, None]  # (k, 2Q, P, 3)
         L = _sh_radiance(order, omega.reshape(-1, 3).astype(np.float32), sh).astype(np.float64)
         L = L.reshape(omega.shape[:3] + (-1,))  # (k, 2Q, P, C)
         arc = 2 * half[..., None] * L.mean(axis=2)  # the constant term over [−h, h]
@@ -318,8 +320,9 @@ def _pixel_stats(samples, direct, spp, eye):
     direct = direct.reshape(d, spp, -1)
     geometric = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
                  | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near))
-    features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit,
-                               (np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0])[:, None], direct.mean(axis=1)], axis=1)
+    mean_depth = np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0]
+    features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit, mean_depth[:, None],
+                               direct.mean(axis=1)], axis=1)
     return geometric, np.ptp(direct, axis=1).max(axis=1), features
 
 
@@ -369,8 +372,8 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
         keys, which = np.unique(key, return_inverse=True)
         side = np.where(keys % 2, -1.0, 1.0)[:, None] * np.asarray(scene.face_normals)[keys // 2]
         unoccluded = _unoccluded_irradiance(side, lighting.sh)[which]
-        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]], hit % spp,
-                                                lighting.sh, rays // spp, spp, bar)
+        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]],
+                                                hit % spp, lighting.sh, rays // spp, spp, bar)
     values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
     return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
 

@@ -55,6 +55,11 @@ class ExperimentConfig:
     mitsuba_spp: int
     fig13_ks: tuple
 
+    @property
+    def render_quality(self):
+        """`Lighting.render`'s quality for the images of recovered lightings: draft in the smoke test."""
+        return "draft" if self.quick else "default"
+
 
 def available_methods(log, tag):
     """The compared methods that import, and what happened to each: ([(label, name, params)], {label: info}).

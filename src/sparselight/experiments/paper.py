@@ -244,10 +244,13 @@ def _cell(truth, rec, lighting, status):
     return {"status": status, "rms255": e["rms255"], "rel_l2": e["rel_l2"], "fit_s": fit_s, "solve_s": solve_s, "n_sources": int(lighting.n_sources)}
 
 
-def _recovery(lighting, transport, truth):
+def _recovery(lighting, transport, truth, quality):
     """A lighting's image on the transport's geometry pixels, (d,): against the renderer's truth an image of
-    the lighting (DESIGN.md §9, `Lighting.render`), against the in-model truth the transport's own model."""
-    return transport.from_image(lighting.render(transport)) if truth == "renderer" else lighting.render_on_grid(transport)
+    the lighting (DESIGN.md §9, `Lighting.render` at ``quality``), against the in-model truth the transport's
+    own model."""
+    if truth == "renderer":
+        return transport.from_image(lighting.render(transport, quality=quality))
+    return lighting.render_on_grid(transport)
 
 
 def _mean_rms(cells):
@@ -376,7 +379,8 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     # Tables 1 and 2, against the renderer's truth and in-model; recs: the renderer variant's recoveries (Figs. 5, 6)
     tables, lightings, images = {}, {}, {}
     for v in _VARIANTS:
-        tables[v], lightings[v], images[v] = _recovery_tables(v, truth[v], fit, pkeys, labels, methods, method_info, runner, log)
+        tables[v], lightings[v], images[v] = _recovery_tables(
+            v, truth[v], fit, pkeys, labels, methods, method_info, runner, log, cfg.render_quality)
         step(f"tables 1-2 ({v})")
     recs = images["renderer"]
 
@@ -384,11 +388,12 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     step("Mitsuba AD peer")
 
     all_labels = labels + list(PEER_LABELS)
-    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log)
+    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings,
+                                                                   peer_images, log, cfg.render_quality)
     transfer_means, sparse_vs_paper = _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log)
     step("transfer")
 
-    fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log)
+    fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log, cfg.render_quality)
     step("fig 12")
 
     basis = PaperBasis(fit["teacup"])  # the teacup's reduced problem (Eq. 7), shared by Figs. 13 and 2
@@ -535,7 +540,7 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     return truth, info
 
 
-def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner, log):
+def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner, log, quality):
     """Tables 1 (teacup) and 2 (table-chairs) against one truth: every method fitted to every scene and probe.
 
     Parameters
@@ -567,7 +572,7 @@ def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner,
                     cells[label] = {"status": "unavailable"}
             for label, mname, params in methods:
                 lighting, status = runner.fit(label, method_class(mname)(**params), tr, b)
-                rec = _recovery(lighting, tr, v) if lighting is not None else None
+                rec = _recovery(lighting, tr, v, quality) if lighting is not None else None
                 cells[label] = _cell(b, rec, lighting, status)
                 if lighting is not None:
                     lightings_v[name].setdefault(key, {})[label] = lighting
@@ -596,7 +601,7 @@ def _peer_rows(cfg, scenes, fit, truth, pkeys, variant, tables, recs, log):
     return peer_info, peer_images
 
 
-def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log):
+def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log, quality):
     """Transfer under every probe (renderer truth); Table 3 is its kitchen stand-in column, plus its in-model variant.
 
     The lighting each method recovered from one scene is rendered on the other and compared with
@@ -626,7 +631,7 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
                     tra = peer_images.get((src, dst, key, label))
                 else:
                     lighting = lightings["renderer"][src].get(key, {}).get(label)
-                    tra = _recovery(lighting, fit[dst], "renderer") if lighting is not None else None
+                    tra = _recovery(lighting, fit[dst], "renderer", quality) if lighting is not None else None
                 if tra is None:
                     cells[label] = {"status": tables["renderer"][src][key][label]["status"]}
                     continue
@@ -669,7 +674,7 @@ def _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log):
     return transfer_means, sparse_vs_paper
 
 
-def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
+def _fig12_data(truth, fit, pkeys, tables, recs, runner, log, quality):
     """Fig. 12: the paper's method with a random projection instead of PCA, teacup, every probe, both truths.
 
     Returns
@@ -689,7 +694,7 @@ def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
         for key in pkeys:
             b = truth[v]["teacup"][key]
             lighting, status = runner.fit("paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b)
-            rec = _recovery(lighting, fit["teacup"], v) if lighting is not None else None
+            rec = _recovery(lighting, fit["teacup"], v, quality) if lighting is not None else None
             pca = tables[v]["teacup"][key].get("paper", {})
             fig12[v][key] = {"random": _cell(b, rec, lighting, status), "pca": pca}
             if v == "renderer" and key == f12key and lighting is not None:
@@ -794,7 +799,7 @@ def _fig1_data(cfg, fit, cache, progress):
         phi = 2 * np.pi * (np.arange(n) + 0.25) / n
         dirs = np.stack([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.full(n, np.sin(el))], axis=1)
         light = Lighting(np.zeros((1, 0)), dirs, np.full((n, 1), 1.0 / n))  # equal sources, total irradiance 1
-        img = flag_tr.from_image(light.render(flag))
+        img = flag_tr.from_image(light.render(flag, quality=cfg.render_quality))
         fig1_images.append((f"{n} DS", flag_tr.to_image(img)))
         lit = float(np.median(img))  # the lit ground: the same for every n (total irradiance 1)
         shadow_depth.append(float(1.0 - np.min(img[away]) / max(lit, 1e-30)))

@@ -406,7 +406,7 @@ def _table4(cfg, methods, fitdata, runner, log):
                 if lighting is None:
                     target[obj] = {"status": status, "wall_s": wall}
                     continue
-                rec = tr.from_image(lighting.render(tr))  # an image of the lighting (DESIGN.md §9)
+                rec = tr.from_image(lighting.render(tr, quality=cfg.render_quality))  # an image of it (DESIGN.md §9)
                 cell = {"status": "ok", "rms255": rms255(b, rec[rows]), "rel_l2": image_errors(b, rec[rows])["rel_l2"],
                         "rms255_vs_lambertian_reference": rms255(ref[rows], rec[rows]),
                         "fit_s": fit_seconds(lighting)[0], "wall_s": wall, "n_sources": int(lighting.n_sources)}
@@ -423,7 +423,8 @@ def _table4(cfg, methods, fitdata, runner, log):
                     cell["n_trusted"] = int(trusted.sum())
                     plain = lightings["plain"].get(label, {}).get(obj)
                     if plain is not None:
-                        row[obj]["rms255_trusted_pixels"] = rms255(b[trusted], tr.from_image(plain.render(tr))[rows][trusted])
+                        plain_rec = tr.from_image(plain.render(tr, quality=cfg.render_quality))
+                        row[obj]["rms255_trusted_pixels"] = rms255(b[trusted], plain_rec[rows][trusted])
                 target[obj] = cell
                 lightings[variant_key].setdefault(label, {})[obj] = lighting
                 recs[variant_key].setdefault(obj, []).append((label, tr.to_image(rec), cell["rms255"]))
@@ -434,7 +435,7 @@ def _table4(cfg, methods, fitdata, runner, log):
     return table4, table4_robust, lightings, recs, weights
 
 
-def _table5(methods, fitdata, lightings, log):
+def _table5(methods, fitdata, lightings, log, quality):
     """Table 5: transfer chair1 → chair2 and back, with each target's registered camera: (table5, transfer images)."""
     table5 = []
     transfer_imgs = {}
@@ -449,7 +450,7 @@ def _table5(methods, fitdata, lightings, log):
                 if lighting is None:
                     cell[variant_key] = {"status": "no lighting (the fit failed)"}
                     continue
-                rec = fd["transport"].from_image(lighting.render(fd["transport"]))
+                rec = fd["transport"].from_image(lighting.render(fd["transport"], quality=quality))
                 cell[variant_key] = {"status": "ok", "rms255": rms255(fd["b"], rec[fd["rows"]]),
                                      "rms255_vs_lambertian_reference": rms255(fd["ref"][fd["rows"]], rec[fd["rows"]])}
                 if variant_key == "plain":
@@ -478,7 +479,11 @@ def _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, ca
                 continue
             lighting, status = runner.fit(f"{label} (true camera) on {obj}", method_class(name)(**params), prep_true.transport, b_true)
             registered = next((r[obj] for r in table4 if r["method"] == label), {})
-            entry[label] = {"true_camera": rms255(b_true, prep_true.transport.from_image(lighting.render(scene))) if lighting is not None else None,
+            true_rms = None
+            if lighting is not None:
+                image = lighting.render(scene, quality=cfg.render_quality)
+                true_rms = rms255(b_true, prep_true.transport.from_image(image))
+            entry[label] = {"true_camera": true_rms,
                             "registered": registered.get("rms255"), "status": status}
         budget[obj] = entry
         log(f"[photos] {obj}: best image in span(T) vs photo: {entry['floor_registered']:.2f} (registered camera), "
@@ -589,7 +594,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     table4, table4_robust, lightings, recs, weights = _table4(cfg, methods, fitdata, runner, log)
     step("table 4 (recovery)")
 
-    table5, transfer_imgs = _table5(methods, fitdata, lightings, log)
+    table5, transfer_imgs = _table5(methods, fitdata, lightings, log, cfg.render_quality)
     step("table 5 (transfer)")
 
     budget = _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, cache, progress, log)
