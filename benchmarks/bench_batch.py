@@ -58,7 +58,7 @@ def _frames(tr, folder, n, seed):
         el, az = np.radians(rng.uniform(20, 70)), rng.uniform(0, 2 * np.pi)
         sun = [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
         path = folder / f"frame{i:03d}.exr"
-        write_image(path, tr.to_image(Lighting(sky, [sun], [[1.0]]).render(tr)))
+        write_image(path, tr.to_image(Lighting(sky, [sun], [[1.0]]).render_on_grid(tr)))
         frames.append(Frame(path))
     return frames
 

@@ -63,7 +63,7 @@ def frames(transport, tmp_path_factory):
     sky[0, 0] = 0.2 * np.sqrt(4 * np.pi)  # radiance 0.2 everywhere
     paths = []
     for i, sun in enumerate(SUNS):
-        image = transport.to_image(Lighting(sky, [sun], [[3.0]]).render(transport))
+        image = transport.to_image(Lighting(sky, [sun], [[3.0]]).render_on_grid(transport))
         paths.append(folder / f"frame{i}.exr")
         write_image(paths[-1], image)
     broken = folder / "frame6.exr"
@@ -98,12 +98,12 @@ def test_batch_fits_every_frame_and_reports_the_broken_one(cluster, scene, trans
         here = get_method("sparse").fit(transport, b)
         there = Lighting.load(tmp_path / "lighting" / f"{row['frame']}.json")
         assert there.params["batch"]["image"] == str(path)
-        np.testing.assert_allclose(there.render(transport), here.render(transport), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(there.render_on_grid(transport), here.render_on_grid(transport), rtol=1e-6, atol=1e-9)
         dominant = here.dominant_direction()
         assert row["elevation_deg"] == pytest.approx(dominant["elevation_deg"], abs=1e-6)
         assert row["irradiance"] == pytest.approx(dominant["irradiance"], rel=1e-6)
         assert row["strongest_azimuth_deg"] == pytest.approx(here.strongest_source()["azimuth_deg"], abs=1e-6)
-        assert row["rms255"] == pytest.approx(rms255(b, here.render(transport)), rel=1e-5)
+        assert row["rms255"] == pytest.approx(rms255(b, here.render_on_grid(transport)), rel=1e-5)
         assert row["n_pixels"] == transport.n_pixels
     with open(result.table_csv, newline="") as f:
         table = list(csv.DictReader(f))
@@ -164,7 +164,7 @@ def test_cli_batch_exit_status_manifest_cameras_and_masks(cluster, scene, transp
     moved_image = build_transport(scene.with_camera(moved), N, SPP, cache=False)
     write_image(
         tmp_path / "moved_frame.exr",
-        moved_image.to_image(Lighting(np.zeros((1, 0)), [SUNS[1]], [[3.0]]).render(moved_image)),
+        moved_image.to_image(Lighting(np.zeros((1, 0)), [SUNS[1]], [[3.0]]).render_on_grid(moved_image)),
     )
     manifest = tmp_path / "frames.csv"
     manifest.write_text(f"frame,camera,mask\n{paths[1]},,mask.npy\nmoved_frame.exr,moved.json,\n")

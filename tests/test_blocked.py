@@ -100,10 +100,10 @@ def test_weighted_subset_reads_only_its_rows(blocked, incore, rng):
 def test_methods_fit_the_same_lighting_out_of_core(blocked, incore, name, params, rng):
     directions = np.array([[0.3, 0.4, 0.866], [-0.5, 0.1, 0.86]])
     truth = Lighting(np.zeros((1, 9)), directions / np.linalg.norm(directions, axis=1, keepdims=True), [[2.0], [0.7]])
-    image = incore.to_image(truth.render(incore) + 0.2)
+    image = incore.to_image(truth.render_on_grid(incore) + 0.2)
     a = get_method(name, **params).fit(incore, image)
     b = get_method(name, **params).fit(blocked, image)
-    ra, rb = a.render(incore), b.render(incore)
+    ra, rb = a.render_on_grid(incore), b.render_on_grid(incore)
     assert np.linalg.norm(ra - rb) <= 1e-5 * np.linalg.norm(ra)
 
 

@@ -241,7 +241,9 @@ def test_insert_writes_the_composite_and_alpha_together(tmp_path, capsys):
                 "--alpha",
                 str(alpha),
                 "--quiet",
-                *SMALL,
+                *SMALL[:3],  # insert renders without a transport: no --directions, no --spp
+                "--quality",
+                "draft",
             ]
         )
         == 0

@@ -435,8 +435,8 @@ def test_render_with_a_bad_lighting_file_is_one_error_line_and_no_output(folder,
                 "--size",
                 "8",
                 "8",
-                "--directions",
-                "10",
+                "--quality",
+                "draft",
             ]
         )
     )
@@ -448,8 +448,8 @@ def test_render_with_a_bad_lighting_file_is_one_error_line_and_no_output(folder,
     [
         ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "0", "10"],
         ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--size", "16", "8193"],
-        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--spp", "3"],
-        ["render", "teacup", "--lighting", "LIGHT", "--out", "OUT.exr", "--directions", "0"],
+        ["synth", "teacup", "--envmap", "interior", "--out", "OUT.exr", "--spp", "3"],
+        ["synth", "teacup", "--envmap", "interior", "--out", "OUT.exr", "--directions", "0"],
         ["envmap", "LIGHT", "--out", "OUT.exr", "--width", "3"],
     ],
 )

@@ -222,7 +222,7 @@ def test_non_square_camera_agrees_with_the_transport(variant, ratio):
     scene = teacup.with_camera(cam)
     omega = np.array([0.45, -0.3, 0.84]) / np.linalg.norm([0.45, -0.3, 0.84])
     transport = build_transport(scene, omega=omega[None], spp=16, cache=False)
-    ours = Lighting(np.zeros((1, 0)), omega[None], np.array([[2.0]])).render(transport)
+    ours = Lighting(np.zeros((1, 0)), omega[None], np.array([[2.0]])).render_on_grid(transport)
     image = ref.render_mitsuba(scene, sources=[(omega, 2.0)], spp=256).mean(axis=2)
     mitsuba_px = image.ravel()[transport.pixel_index]
     # measured RMS 2.73 (1.01) and 2.79 (1.2), the anti-aliasing floor of 4 × 4 strata (2.38 with
@@ -340,5 +340,7 @@ def test_render_lighting_splits_negative_sh(variant):
     closed = albedo * 2.0 * y00 + albedo / np.pi * omega[2] * 1.5
     assert image.mean() == pytest.approx(closed, rel=3e-3)  # measured 4e-4
     transport = build_transport(scene, 977, 1, cache=False)
-    ours = lighting.render(transport)
-    assert ours.mean() == pytest.approx(closed, rel=2e-2)  # the 977-direction quadrature of the SH terms
+    on_grid = lighting.render_on_grid(transport)
+    assert on_grid.mean() == pytest.approx(closed, rel=2e-2)  # the 977-direction quadrature of the SH terms
+    ours = lighting.render(scene)  # the SH part integrated per shading point: measured 1e-4
+    assert ours.mean() == pytest.approx(closed, rel=1e-3)

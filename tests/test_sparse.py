@@ -42,7 +42,7 @@ def fitted(box_transport, grid_sources):
 def test_exact_recovery_of_grid_sources(box_transport, grid_sources, fitted):
     ks, colours, image = grid_sources
     method, lighting = fitted
-    assert rms255(image, lighting.render(box_transport)) < 1.0
+    assert rms255(image, lighting.render_on_grid(box_transport)) < 1.0
     # The three strongest recovered sources sit on the true grid directions, with the true colours.
     strongest = np.argsort(-lighting.irradiance.mean(axis=1))[:3]
     for k, colour in zip(ks, colours):
@@ -188,7 +188,7 @@ def test_off_grid_source_is_refined_to_a_fraction_of_a_cell(pole_transport_fine)
     nearest = np.max(tr.omega @ sun)
     assert _angle(sun, tr.omega[np.argmax(tr.omega @ sun)]) > 0.25 * spacing  # really off the grid
     truth = Lighting(np.array([[0.3 * 2 * np.sqrt(np.pi)] + [0.0] * 8]), sun[None], np.array([[3.0]]))
-    image = truth.render(tr)
+    image = truth.render_on_grid(tr)
     grid = SparseMethod(refine=False).fit(tr, image)
     method = SparseMethod()
     refined = method.fit(tr, image)
@@ -196,7 +196,7 @@ def test_off_grid_source_is_refined_to_a_fraction_of_a_cell(pole_transport_fine)
     assert _angle(strongest, sun) < 0.2 * spacing
     assert method.n_traces_ <= method.max_traces
     assert refined.params["refined"] and refined.params["n_traces"] == method.n_traces_
-    assert rms255(image, refined.render(tr)) < rms255(image, grid.render(tr))
+    assert rms255(image, refined.render_on_grid(tr)) < rms255(image, grid.render_on_grid(tr))
     assert nearest < 1.0
 
 
@@ -245,7 +245,7 @@ def test_lighting_round_trip_and_params(box_transport, fitted, tmp_path):
     method, lighting = fitted
     lighting.save(tmp_path / "l.json")
     again = Lighting.load(tmp_path / "l.json")
-    assert np.allclose(again.render(box_transport), lighting.render(box_transport))
+    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport))
     for key in ("lambda", "lambda_ratio", "lambda_max", "lambda_rule", "cv_path", "observability", "source_observability"):
         assert key in again.params
     assert {"basis_s", "solve_s"} <= set(lighting.timings)
@@ -257,7 +257,7 @@ def test_fixed_lambda_ratio_skips_cross_validation(box_transport, grid_sources, 
     again = fixed.fit(box_transport, grid_sources[2])
     assert fixed.cv_path_.shape == (0, 3)
     assert np.array_equal(fixed.support_, method.support_)
-    assert np.allclose(again.render(box_transport), lighting.render(box_transport))
+    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport))
     top = SparseMethod(refine=False, lambda_ratio=1.0)
     none = top.fit(box_transport, grid_sources[2])
     # λ_max: the free-SH selection takes no source; the cone keeps only what smooth light cannot explain.
@@ -287,7 +287,7 @@ def test_a_light_on_a_convex_object_comes_out_as_a_source(sphere_transport, elev
     sun = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
     sky = np.zeros((1, 9))
     sky[0, 0] = 0.05 * np.sqrt(4 * np.pi)  # L = 0.05: ~5% of the horizontal irradiance
-    image = Lighting(sky, sun[None], [[np.pi]]).render(tr)
+    image = Lighting(sky, sun[None], [[np.pi]]).render_on_grid(tr)
     noisy = image + 0.002 * image.max() * np.random.default_rng(int(elev_deg)).standard_normal(image.shape)
     lighting = SparseMethod().fit(tr, tr.to_image(noisy))
     dominant = lighting.dominant_direction()

@@ -120,7 +120,7 @@ class Camera:
         """Vertical field of view in degrees."""
         return float(np.degrees(2.0 * np.arctan(0.5 * self.height / self.K[1, 1])))
 
-    def pixel_samples(self, spp, rows=None):
+    def pixel_samples(self, spp, pixels=None):
         """Stratified sub-pixel sample positions.
 
         Each pixel is split into s × s strata (spp = s²) and sampled at the stratum centres, which
@@ -129,25 +129,25 @@ class Camera:
         Parameters
         ----------
         spp : int
-            Samples per pixel, a square number.
-        rows : (start, stop), optional
-            Only the pixel rows start ≤ v < stop (a band of the image; the same values as those
-            rows of the whole image's samples).
+            A square number.
+        pixels : (m,) array_like of int, optional
+            Flat row-major indices of the pixels to sample, in this order (default: all of them).
 
         Returns
         -------
-        uv : (n_rows·width·spp, 2) float64
-            (u, v) continuous pixel coordinates, pixel-major (row-major pixels, then strata).
+        uv : (m·spp, 2) float64
+            (u, v) continuous pixel coordinates, pixel-major (the pixels, then strata); m = height·width
+            by default, in row-major order.
         """
         s = int(round(np.sqrt(spp)))
         if s * s != spp or s < 1:
             raise InputError(f"spp must be a square number (1, 4, 9, 16, ...); got {spp}")
-        start, stop = (0, self.height) if rows is None else rows
         offs = (np.arange(s) + 0.5) / s
         sv, su = np.meshgrid(offs, offs, indexing="ij")
-        pix_v, pix_u = np.meshgrid(np.arange(start, stop), np.arange(self.width), indexing="ij")
-        u = pix_u.reshape(-1, 1) + su.reshape(1, -1)
-        v = pix_v.reshape(-1, 1) + sv.reshape(1, -1)
+        flat = np.arange(self.height * self.width) if pixels is None else np.asarray(pixels, dtype=np.int64)
+        rows, cols = np.divmod(flat, self.width)
+        u = cols.reshape(-1, 1) + su.reshape(1, -1)
+        v = rows.reshape(-1, 1) + sv.reshape(1, -1)
         return np.stack([u.ravel(), v.ravel()], axis=1)
 
     def rays(self, uv):

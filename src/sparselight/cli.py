@@ -63,6 +63,13 @@ def _add_transport_args(p):
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
 
 
+def _add_quality_arg(p):
+    from .render import DEFAULT_QUALITY, QUALITY, quality_help
+
+    p.add_argument("--quality", choices=list(QUALITY), default=DEFAULT_QUALITY,
+                   help=f"of the rendered image (default %(default)s): {quality_help()}")
+
+
 def _parser():
     from .methods import method_names
 
@@ -106,12 +113,14 @@ def _parser():
     p.add_argument("--robust", choices=["huber", "tukey", "cauchy"], help="iteratively reweighted fit with this loss (glossy surfaces, registration error)")
     p.add_argument("--robust-iter", type=int, default=5, metavar="K", help="reweighting iterations with --robust (default 5)")
     _add_transport_args(p)
+    _add_quality_arg(p)
 
     p = add("render", "render SCENE under a lighting file (relighting, illumination transfer)")
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("--lighting", type=Path, required=True, help="a lighting file written by 'recover'")
     p.add_argument("--out", type=Path, required=True, help="output image (.exr, .png or .npy)")
-    _add_transport_args(p)
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
+    _add_quality_arg(p)
 
     p = add("insert", "insert virtual objects into IMAGE of SCENE, lit and shadowed by a recovered lighting (AR)")
     p.add_argument("scene", metavar="SCENE")
@@ -122,7 +131,8 @@ def _parser():
     p.add_argument("--alpha", type=Path, help="also write the objects' coverage of each pixel, linear (.exr or .npy)")
     p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
     p.add_argument("--camera", type=Path, metavar="CAMERA.json", help="use this camera instead of the scene's (as for 'recover')")
-    _add_transport_args(p)
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
+    _add_quality_arg(p)
 
     p = add("synth", "render an image of SCENE under an environment map")
     p.add_argument("scene", metavar="SCENE")
@@ -412,10 +422,11 @@ def cmd_recover(ctx):
         ctx.say(prep.summary())
     lighting = prep.fit(method)
     ctx.outputs.add(a.out, lighting.save)
-    fitted = lighting.render(tr)
+    fitted = lighting.render_on_grid(tr)  # the fit's own model: its RMS is the fit's
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     if a.render:
-        rendered = _radiance(ctx, tr.to_image(fitted), a.render)
+        image = lighting.render(scene, quality=a.quality, progress=not ctx.quiet)  # an image of it, off the grid
+        rendered = _radiance(ctx, image, a.render)
         ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
     ctx.outputs.commit()
     ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
@@ -454,8 +465,7 @@ def cmd_render(ctx):
     ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
     lighting = Lighting.load(a.lighting)
     scene = ctx.scene(a.scene)
-    tr = ctx.transport(scene)
-    image = _radiance(ctx, tr.to_image(lighting.render(tr)), a.out)
+    image = _radiance(ctx, lighting.render(scene, quality=a.quality, progress=not ctx.quiet), a.out)
     ctx.outputs.add(a.out, lambda p: write_image(p, image))
     ctx.outputs.commit()
     ctx.say(f"rendered {scene.name} under {a.lighting} -> {a.out}")
@@ -478,8 +488,7 @@ def cmd_insert(ctx):
     scene, image = _scene_and_photo(ctx)
     if image.ndim == 3 and image.shape[2] == 3 and lighting.channels == 1:
         image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
-    tr = ctx.transport(scene)
-    out = insert_objects(image, tr, lighting, objects, cache=ctx.cache, progress=not ctx.quiet, name=str(a.image))
+    out = insert_objects(image, scene, lighting, objects, quality=a.quality, progress=not ctx.quiet, name=str(a.image))
     ctx.outputs.add(a.out, lambda p: write_image(p, out.composite))
     if a.alpha:
         ctx.outputs.add(a.alpha, lambda p: write_image(p, out.alpha.astype("float32")))

@@ -244,6 +244,15 @@ def _cell(truth, rec, lighting, status):
     return {"status": status, "rms255": e["rms255"], "rel_l2": e["rel_l2"], "fit_s": fit_s, "solve_s": solve_s, "n_sources": int(lighting.n_sources)}
 
 
+def _recovery(lighting, transport, truth, quality):
+    """A lighting's image on the transport's geometry pixels, (d,): against the renderer's truth an image of
+    the lighting (DESIGN.md §9, `Lighting.render` at ``quality``), against the in-model truth the transport's
+    own model."""
+    if truth == "renderer":
+        return transport.from_image(lighting.render(transport, quality=quality))
+    return lighting.render_on_grid(transport)
+
+
 def _mean_rms(cells):
     """{"mean_rms255", "cases"} over the cells that hold an RMS."""
     v = [c["rms255"] for c in cells if c and "rms255" in c]
@@ -370,7 +379,8 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     # Tables 1 and 2, against the renderer's truth and in-model; recs: the renderer variant's recoveries (Figs. 5, 6)
     tables, lightings, images = {}, {}, {}
     for v in _VARIANTS:
-        tables[v], lightings[v], images[v] = _recovery_tables(v, truth[v], fit, pkeys, labels, methods, method_info, runner, log)
+        tables[v], lightings[v], images[v] = _recovery_tables(
+            v, truth[v], fit, pkeys, labels, methods, method_info, runner, log, cfg.render_quality)
         step(f"tables 1-2 ({v})")
     recs = images["renderer"]
 
@@ -378,11 +388,12 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     step("Mitsuba AD peer")
 
     all_labels = labels + list(PEER_LABELS)
-    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log)
+    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings,
+                                                                   peer_images, log, cfg.render_quality)
     transfer_means, sparse_vs_paper = _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log)
     step("transfer")
 
-    fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log)
+    fig12, fig12_imgs, f12key = _fig12_data(truth, fit, pkeys, tables, recs, runner, log, cfg.render_quality)
     step("fig 12")
 
     basis = PaperBasis(fit["teacup"])  # the teacup's reduced problem (Eq. 7), shared by Figs. 13 and 2
@@ -529,7 +540,7 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     return truth, info
 
 
-def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner, log):
+def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner, log, quality):
     """Tables 1 (teacup) and 2 (table-chairs) against one truth: every method fitted to every scene and probe.
 
     Parameters
@@ -561,7 +572,7 @@ def _recovery_tables(v, truth, fit, pkeys, labels, methods, method_info, runner,
                     cells[label] = {"status": "unavailable"}
             for label, mname, params in methods:
                 lighting, status = runner.fit(label, method_class(mname)(**params), tr, b)
-                rec = lighting.render(tr) if lighting is not None else None
+                rec = _recovery(lighting, tr, v, quality) if lighting is not None else None
                 cells[label] = _cell(b, rec, lighting, status)
                 if lighting is not None:
                     lightings_v[name].setdefault(key, {})[label] = lighting
@@ -590,7 +601,7 @@ def _peer_rows(cfg, scenes, fit, truth, pkeys, variant, tables, recs, log):
     return peer_info, peer_images
 
 
-def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log):
+def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_images, log, quality):
     """Transfer under every probe (renderer truth); Table 3 is its kitchen stand-in column, plus its in-model variant.
 
     The lighting each method recovered from one scene is rendered on the other and compared with
@@ -620,7 +631,7 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
                     tra = peer_images.get((src, dst, key, label))
                 else:
                     lighting = lightings["renderer"][src].get(key, {}).get(label)
-                    tra = lighting.render(fit[dst]) if lighting is not None else None
+                    tra = _recovery(lighting, fit[dst], "renderer", quality) if lighting is not None else None
                 if tra is None:
                     cells[label] = {"status": tables["renderer"][src][key][label]["status"]}
                     continue
@@ -638,7 +649,7 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
             if lighting is None:
                 cells[label] = {"status": tables["in_model"][src][tkey][label]["status"]}
                 continue
-            cells[label] = {"status": "ok", **image_errors(b, lighting.render(fit[dst]))}
+            cells[label] = {"status": "ok", **image_errors(b, lighting.render_on_grid(fit[dst]))}
         log(f"[paper] table 3 (in_model) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
     return transfer_all, transfer, transfer_imgs, tkey
 
@@ -663,7 +674,7 @@ def _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log):
     return transfer_means, sparse_vs_paper
 
 
-def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
+def _fig12_data(truth, fit, pkeys, tables, recs, runner, log, quality):
     """Fig. 12: the paper's method with a random projection instead of PCA, teacup, every probe, both truths.
 
     Returns
@@ -683,7 +694,7 @@ def _fig12_data(truth, fit, pkeys, tables, recs, runner, log):
         for key in pkeys:
             b = truth[v]["teacup"][key]
             lighting, status = runner.fit("paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b)
-            rec = lighting.render(fit["teacup"]) if lighting is not None else None
+            rec = _recovery(lighting, fit["teacup"], v, quality) if lighting is not None else None
             pca = tables[v]["teacup"][key].get("paper", {})
             fig12[v][key] = {"random": _cell(b, rec, lighting, status), "pca": pca}
             if v == "renderer" and key == f12key and lighting is not None:
@@ -725,7 +736,7 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
             continue
         rms_fit, rms_clean = [], []
         for k in ks:
-            rec = basis.truncate(b, lighting_all, k).render(tr)
+            rec = basis.truncate(b, lighting_all, k).render_on_grid(tr)
             rms_fit.append(rms255(b, rec))
             if v == "photo_like":
                 rms_clean.append(rms255(fig13_inputs["renderer"], rec))
@@ -737,8 +748,8 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
     for v in ("in_model", "renderer"):
         ref = lightings[v]["teacup"].get(f13key, {}).get("paper")
         if ref is not None and all_fits.get(v) is not None:
-            rec100 = basis.truncate(fig13_inputs[v], all_fits[v], 100).render(tr)
-            fig13[v]["check_k100_vs_table_rms255"] = rms255(ref.render(tr), rec100)
+            rec100 = basis.truncate(fig13_inputs[v], all_fits[v], 100).render_on_grid(tr)
+            fig13[v]["check_k100_vs_table_rms255"] = rms255(ref.render_on_grid(tr), rec100)
     fig13["photo"] = photo_info
     return fig13
 
@@ -758,7 +769,7 @@ def _fig2_data(basis, truth, pkeys, lightings, log):
     if ref is not None:
         s1 = fig2["x_l1"] / basis.norms / fig2["scale"]
         own = basis.truncate(b2, Lighting(np.zeros((1, 0)), tr.omega[s1 > 0], s1[s1 > 0][:, None]), 100)
-        fig2["check_vs_paper_method_rms255"] = rms255(ref.render(tr), own.render(tr))
+        fig2["check_vs_paper_method_rms255"] = rms255(ref.render_on_grid(tr), own.render_on_grid(tr))
     fig2["probe"] = f2key
     return fig2
 
@@ -788,7 +799,7 @@ def _fig1_data(cfg, fit, cache, progress):
         phi = 2 * np.pi * (np.arange(n) + 0.25) / n
         dirs = np.stack([np.cos(el) * np.cos(phi), np.cos(el) * np.sin(phi), np.full(n, np.sin(el))], axis=1)
         light = Lighting(np.zeros((1, 0)), dirs, np.full((n, 1), 1.0 / n))  # equal sources, total irradiance 1
-        img = light.render(flag_tr)
+        img = flag_tr.from_image(light.render(flag, quality=cfg.render_quality))
         fig1_images.append((f"{n} DS", flag_tr.to_image(img)))
         lit = float(np.median(img))  # the lit ground: the same for every n (total irradiance 1)
         shadow_depth.append(float(1.0 - np.min(img[away]) / max(lit, 1e-30)))
@@ -887,7 +898,7 @@ def _l1_vs_l2(basis, b, log):
     A, y, scale, m = basis.reduced(b)
 
     def render(x):
-        return basis.lighting(b, x / basis.norms / scale).render(tr)
+        return basis.lighting(b, x / basis.norms / scale).render_on_grid(tr)
 
     def l1(lam):
         return l1ls_nonneg(A, y, lam).x

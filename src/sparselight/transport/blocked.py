@@ -125,9 +125,15 @@ def _tracer_for(scene):
     return _TRACERS[key]
 
 
+def _band(scene, start, stop):
+    """Flat indices of the pixels of image rows start … stop − 1, row-major."""
+    width = scene.camera.width
+    return np.arange(start * width, stop * width, dtype=np.int64)
+
+
 def _row_counts(scene, spp, start, stop):
     """Geometry pixels in each image row start … stop − 1: (stop − start,) int64."""
-    _, pixel_index, _, _ = primary_samples(scene, spp, rows=(start, stop), tracer=_tracer_for(scene))
+    _, pixel_index, _, _ = primary_samples(scene, spp, pixels=_band(scene, start, stop), tracer=_tracer_for(scene))
     return np.bincount(pixel_index // scene.camera.width - start, minlength=stop - start).astype(np.int64)
 
 
@@ -144,7 +150,7 @@ def _block_samples(scene, spp, first_row, row_start, a, b, band_pixels):
     parts = []
     tracer = _tracer_for(scene)
     for r0 in range(first_row, min(last_row, height), step):
-        _, pix, chroma, samples = primary_samples(scene, spp, rows=(r0, min(r0 + step, last_row)), tracer=tracer)
+        _, pix, chroma, samples = primary_samples(scene, spp, pixels=_band(scene, r0, min(r0 + step, last_row)), tracer=tracer)
         parts.append((pix, chroma, samples))
     offset = a - int(row_start[first_row])
     n = b - a

@@ -1,0 +1,441 @@
+"""Rendering a `Lighting` on a scene without the fitting grid (DESIGN.md §9): what every image of a lighting is.
+
+A transport (`sparselight.transport`) is what the methods fit: N directional cells, the smooth
+part of a lighting seen through them, a probe's light snapped to a cell. An *image* of a lighting
+is rendered here instead, from the lighting itself, on the scene's own geometry:
+
+    I_p = 1/S Σ_s ρ_s/π · E_s,    E_s = Σ_k E_k max(0, n_s·ω_k) V(x_s, ω_k) + ∫_{H⁺} L_sh(ω) (n_s·ω)⁺ V(x_s, ω) dω
+
+over the S sub-pixel samples s of pixel p (`transport._embree.primary_samples`: stratum centres,
+a box filter; the camera ray's first hit x_s, its geometric normal n_s turned toward the camera;
+a miss contributes 0). ρ_s is the albedo of the face hit: per channel for an RGB lighting (exact
+where a pixel straddles objects of different colour, which a transport's chroma is not), the gray
+albedo (mean of RGB) for a one-channel lighting, as in the transport.
+
+- **Sub-pixel samples.** Every pixel first gets S = ``spp`` samples. Where they disagree — a hit
+  and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
+  the pixel, or a step rather than a ramp in any of those between the pixel and its row or
+  column neighbours (`_edges`) — the pixel is rendered again with S = ``edge_spp`` samples
+  (adaptive anti-aliasing; 15-30 % of the pixels of the builtin scenes at 128²).
+- **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
+  ray per sample and source; no noise, no cell.
+- **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
+  (DESIGN.md §1), is integrated per sample by R rays. In the frame (t, b, n_s) with b
+  horizontal, ω = sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n_s is above the horizon for
+  |φ′| < h(θ′) = arccos(−n_z cos θ′ / (s sin θ′)), s = |n_s × ẑ|. A point u ∈ [0, 1)² gives
+  sin² θ′ = u₁ (cosine-weighted about n_s) and φ′ = h(θ′)(2u₂ − 1), so every ray is above the
+  horizon and
+
+      E_sh,s ≈ (1/R) Σ_r h(θ′_r) · L_sh(ω_r) · V(x_s, ω_r),
+
+  since ∫_{H⁺} L (n·ω)⁺ V dω = ∫₀^{π/2} ∫_{−h}^{h} L V sin θ′ cos θ′ dφ′ dθ′ = ∫∫ h L V du₁ du₂
+  (with h = π the familiar (π/R) Σ L V of cosine-weighted sampling). The M = S·R rays of a pixel
+  use the M points of one rank-1 lattice u_i = ((i + ½)/M, frac(i/φ)) (φ the golden ratio),
+  shifted by a Cranley–Patterson rotation Δ_p ~ U[0, 1)² drawn per pixel from ``seed``
+  (Cranley & Patterson 1976, SIAM J. Numer. Anal. 13(6)); sample s takes the points
+  i ≡ rank(s) (mod S), rank by the base-2 radical inverse, so that the samples on one side of an
+  edge still hold points spread over the whole lattice. A pixel's samples see nearly the same
+  sky, so the pixel integrates with all M points: M (``rays``) is what sets the noise.
+
+**Bias: none beyond the geometry.** A rotated lattice point is uniform on the square, so each ray
+is an unbiased estimate of its sample's integral for every seed-independent scene, and sources are
+exact (``tests/test_render.py`` checks means over seeds against closed forms). What remains is
+the camera's: each pixel's box-filter integral is the mean over its stratum centres (the midpoint
+rule), which aliases where an edge falls between samples and the detector above does not see
+it, and rays are float32, offset 1e-5 × the scene diagonal off their surface.
+
+**Noise** is the sky's only: none under a constant sky on an unoccluded horizontal surface (every
+ray carries the same radiance), largest where visibility cuts a shading point's hemisphere, and
+falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32, 0.20 RMS on the 255 scale for
+M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the standard deviation over
+seeds), time and error against Mitsuba are in `QUALITY`, measured by ``benchmarks/bench_render.py``.
+
+Embree calls are batched (`_RAYS_PER_BATCH` sky rays, or one block of sources over all samples)
+over `transport._embree.THREADS` threads with one BLAS thread; rays are float32, as Embree's.
+"""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .errors import InputError
+from .sphere import _legendre_norm, sh_count
+from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
+
+__all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
+
+# Presets (spp sub-pixel samples, R sky rays per sample): chosen by `benchmarks/bench_render.py`
+# (its docstring has the table). ``error`` is the mean RMS (255 scale) against Mitsuba at 4096 spp
+# on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
+# time at 128² on this project's two shared cores.
+QUALITY = {
+    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "error": None, "noise": None, "seconds": None},
+    "default": {"spp": 16, "edge_spp": 256, "rays": 512, "error": None, "noise": None, "seconds": None},
+    "final": {"spp": 64, "edge_spp": 1024, "rays": 2048, "error": None, "noise": None, "seconds": None},
+}
+DEFAULT_QUALITY = "default"
+
+_QUADRATURE = 32  # Gauss–Legendre nodes per segment of θ′ for the unoccluded irradiance E₀
+_QUADRATURE_VALUES = 1 << 22  # SH values per batch of normals there
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # 1/φ, the Fibonacci lattice's second coordinate step
+_VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of its own
+_TFAR = np.float32(1e37)  # sky rays run to infinity
+_RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
+_SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
+_SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of them and their rays' temporaries)
+# Pixels whose samples disagree get the preset's edge_spp samples instead (`_edges`):
+_EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
+_EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
+_EDGE_SHADING = 1.0 / 255  # direct light of the samples spans more than this × the image's maximum
+
+
+def quality_help():
+    """One line per preset for ``--help``: samples, rays and what was measured."""
+    parts = []
+    for name, q in QUALITY.items():
+        measured = "" if q["seconds"] is None else (
+            f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
+        parts.append(f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel{measured})")
+    return "; ".join(parts)
+
+
+def _preset(quality):
+    if quality not in QUALITY:
+        raise InputError(f"quality must be one of {', '.join(QUALITY)}; got {quality!r}")
+    q = QUALITY[quality]
+    if q["rays"] % q["edge_spp"] or q["edge_spp"] % q["spp"]:
+        raise ValueError(f"quality {quality!r}: spp must divide edge_spp and edge_spp the rays per pixel; got {q}")
+    return q["spp"], q["edge_spp"], q["rays"]
+
+
+def _lattice(n):
+    """The n points of the rank-1 Fibonacci lattice on [0, 1)², (n, 2) float64."""
+    i = np.arange(n, dtype=np.float64)
+    return np.stack([(i + 0.5) / n, np.mod(i * _GOLDEN, 1.0)], axis=1)
+
+
+def _radical_inverse_ranks(n):
+    """(n,) int: the rank of each k < n by its base-2 radical inverse (the bit reversal of k when n is a power of 2).
+
+    Sample k of a pixel (its strata in row-major order) takes the lattice points i ≡ rank(k) (mod n):
+    strata that are near each other, such as the ones on one side of an edge, then hold points
+    spread over the whole lattice instead of a run of neighbouring ones.
+    """
+    k = np.arange(n)
+    inverse = np.zeros(n)
+    base, digits = 0.5, k.copy()
+    while np.any(digits):
+        inverse += base * (digits & 1)
+        digits >>= 1
+        base /= 2
+    return np.argsort(np.argsort(inverse, kind="stable"))
+
+
+def _tangents(normal):
+    """Unit tangents t, b (n, 3) float32 of unit normals (n, 3): b horizontal, t with t_z = sin of n's tilt ≥ 0.
+
+    For n = (n_x, n_y, n_z) with s = √(n_x² + n_y²) > 0: b = (−n_y, n_x, 0)/s and
+    t = (−n_z n_x/s, −n_z n_y/s, s), so that a direction sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n has
+    height s sin θ′ cos φ′ + n_z cos θ′. A vertical normal (s < 1e-7) gets t = x̂, b = ŷ.
+    """
+    x, y, z = normal[:, 0], normal[:, 1], normal[:, 2]
+    s = np.sqrt(x * x + y * y)
+    tilted = s > _VERTICAL
+    inv = np.divide(1.0, s, out=np.zeros_like(s), where=tilted)
+    one, zero = np.ones_like(s), np.zeros_like(s)
+    b = np.stack([np.where(tilted, -y * inv, zero), np.where(tilted, x * inv, one), zero], axis=1)
+    t = np.stack([np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)],
+                 axis=1)
+    return t, b, np.where(tilted, s, zero)
+
+
+def _sh_radiance(order, omega, sh):
+    """Σ_j sh[c, j] Y_j(ω): (n, C) float32 for unit directions (n, 3) float32 and coefficients (C, J).
+
+    The real SH of `sparselight.sphere.real_sh`, evaluated without trigonometry by the Cartesian
+    recurrences (Sloan 2013, "Efficient spherical harmonic evaluation", JCGT 2(2)):
+    sin^m θ · (cos mφ, sin mφ) = (Re, Im) (x + iy)^m, and P_l^m(z)/sin^m θ by the usual recurrence in l.
+    """
+    x, y, z = omega[:, 0], omega[:, 1], omega[:, 2]
+    K = _legendre_norm(order)
+    Y = np.empty((sh_count(order), len(omega)), dtype=np.float32)  # one contiguous row per harmonic
+    cos_m, sin_m = np.ones_like(x), np.zeros_like(x)  # Re, Im of (x + iy)^m
+    for m in range(order + 1):
+        if m:
+            cos_m, sin_m = x * cos_m - y * sin_m, x * sin_m + y * cos_m
+        p_prev, p = None, np.full_like(z, float(np.prod(np.arange(1, 2 * m, 2))))  # P_m^m / sin^m θ = (2m − 1)!!
+        for deg in range(m, order + 1):
+            if deg == m + 1:
+                p_prev, p = p, (2 * m + 1) * z * p
+            elif deg > m + 1:
+                p_prev, p = p, ((2 * deg - 1) * z * p - (deg + m - 1) * p_prev) / (deg - m)
+            j = deg * deg + deg  # the index of Y_deg,0
+            if m == 0:
+                np.multiply(p, K[deg, 0], out=Y[j])
+            else:
+                np.multiply(cos_m * p, np.sqrt(2.0) * K[deg, m], out=Y[j + m])
+                np.multiply(sin_m * p, np.sqrt(2.0) * K[deg, m], out=Y[j - m])
+    return (sh.astype(np.float32) @ Y).T
+
+
+def _unoccluded_irradiance(normals, sh):
+    """E₀(n) = ∫_{H⁺} L_sh(ω) (n·ω)⁺ dω for unit normals (K, 3) float64: (K, C) float64.
+
+    In the frame of `_tangents`, E₀ = ∫₀^{π/2} sin θ′ cos θ′ ∫_{−h(θ′)}^{h(θ′)} L dφ′ dθ′ (module
+    docstring). For fixed θ′, L is a trigonometric polynomial of degree ≤ L_max in φ′: its Fourier
+    coefficients come exactly from 2 L_max + 1 equispaced azimuths, and its integral over
+    [−h, h] is 2h a₀ + Σ_m 2 a_m sin(m h)/m. The θ′ integral is Gauss–Legendre (`_QUADRATURE`
+    nodes) on [0, θ*] and [θ*, π/2], θ* = arcsin |n_z| where the horizon starts to cut the arc
+    (h = π before it for n_z > 0, h = 0 for n_z < 0); the second with θ′ = θ* + (π/2 − θ*) t², since
+    h has a square-root edge at θ*. Accurate to ~1e-7 of E₀ (``tests/test_render.py``).
+    """
+    order = int(round(np.sqrt(sh.shape[1]))) - 1
+    n_phi = 2 * order + 1
+    phi = 2.0 * np.pi * np.arange(n_phi) / n_phi
+    x, w = np.polynomial.legendre.leggauss(_QUADRATURE)
+    x, w = (x + 1.0) / 2.0, w / 2.0  # on [0, 1]
+    out = np.zeros((len(normals), sh.shape[0]))
+    per_batch = max(1, _QUADRATURE_VALUES // (2 * _QUADRATURE * n_phi * sh.shape[1]))
+    for start in range(0, len(normals), per_batch):
+        n = normals[start : start + per_batch]
+        t, b, s = _tangents(n)
+        nz = n[:, 2:3]
+        star = np.arcsin(np.clip(np.abs(nz), 0.0, 1.0))  # (k, 1)
+        full = np.where(nz > 0, star * x, 0.0)  # θ′ on [0, θ*], where the whole arc is above the horizon
+        part = star + (np.pi / 2 - star) * x**2
+        theta = np.concatenate([full, part], axis=1)  # (k, 2Q)
+        dtheta = np.concatenate([np.where(nz > 0, star, 0.0) * w, (np.pi / 2 - star) * 2 * x * w], axis=1)
+        sin_t, cos_t = np.sin(theta), np.cos(theta)
+        num, den = -nz * cos_t, s[:, None] * sin_t
+        c = np.divide(num, den, out=np.where(num > 0, 2.0, -2.0), where=den > 0)
+        half = np.concatenate([np.full(full.shape, np.pi), np.arccos(np.clip(c[:, _QUADRATURE:], -1.0, 1.0))], axis=1)
+        around = np.cos(phi)[:, None] * t[:, None, None] + np.sin(phi)[:, None] * b[:, None, None]  # (k, 1, P, 3)
+        omega = sin_t[..., None, None] * around + cos_t[..., None, None] * n[:, None, None]  # (k, 2Q, P, 3)
+        L = _sh_radiance(order, omega.reshape(-1, 3).astype(np.float32), sh).astype(np.float64)
+        L = L.reshape(omega.shape[:3] + (-1,))  # (k, 2Q, P, C)
+        arc = 2 * half[..., None] * L.mean(axis=2)  # the constant term over [−h, h]
+        for m in range(1, order + 1):
+            a_m = (2.0 / n_phi) * np.tensordot(L, np.cos(m * phi), axes=([2], [0]))
+            arc += a_m * (2.0 * np.sin(m * half) / m)[..., None]
+        out[start : start + per_batch] = np.einsum("kq,kqc->kc", sin_t * cos_t * dtheta, arc)
+    return out
+
+
+def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, spp, progress_bar):
+    """E_sh per sample (n, C) float64: its unoccluded value less the lattice estimate of what is blocked.
+
+    ``unoccluded`` (n, C) is E₀(n_s) (`_unoccluded_irradiance`), ``shift`` (n, 2) the
+    Cranley–Patterson rotation of each sample's pixel, ``slot`` (n,) the sample's index s within
+    its pixel (module docstring).
+    """
+    n = len(origin)
+    order = int(round(np.sqrt(sh.shape[1]))) - 1
+    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [k, r]: point k + spp·r
+    points = points[_radical_inverse_ranks(spp)]  # sample s takes the points k = rank(s) + spp·r
+    shift = shift.astype(np.float32)
+    out = np.zeros((n, sh.shape[0]))
+    per_batch = max(1, _RAYS_PER_BATCH // rays)
+
+    def batch(start):
+        stop = min(start + per_batch, n)
+        u = points[slot[start:stop]] + shift[start:stop, None, :]  # (b, R, 2), each in [0, 2)
+        u -= u >= 1.0  # the rotation, mod 1
+        nrm = normal[start:stop]
+        t, b, tilt = _tangents(nrm)
+        sin_t = np.sqrt(u[..., 0])  # sin² θ′ = u₁: cosine-weighted polar angle about n
+        cos_t = np.sqrt(1.0 - u[..., 0])
+        # the azimuths φ′ about n with ω_z > 0 are |φ′| < h = arccos(−n_z cos θ′ / (s sin θ′))
+        num, den = -nrm[:, 2:3] * cos_t, tilt[:, None] * sin_t
+        c = np.divide(num, den, out=np.where(num > 0, np.float32(2), np.float32(-2)), where=den > 0)
+        half = np.arccos(np.clip(c, -1.0, 1.0))  # (b, R) in [0, π]
+        phi = half * (2.0 * u[..., 1] - 1.0)
+        a, bb = sin_t * np.cos(phi), sin_t * np.sin(phi)
+        omega = np.empty(u.shape[:2] + (3,), dtype=np.float32)
+        for k in range(3):
+            omega[..., k] = a * t[:, None, k] + bb * b[:, None, k] + cos_t * nrm[:, None, k]
+        omega = omega.reshape(-1, 3)
+        # rays with no azimuth above the horizon (h = 0) get tfar < tnear: Embree skips them
+        tfar = np.where(half.ravel() > 0, _TFAR, -_TFAR).astype(np.float32)
+        free = tracer.occlusion_mask(np.repeat(origin[start:stop], rays, axis=0), omega, tfar) == -1
+        weight = (half.ravel() * ~free).reshape(stop - start, 1, rays)  # h · (1 − V): the blocked rays' weight
+        radiance = _sh_radiance(order, omega, sh).reshape(stop - start, rays, -1)
+        out[start:stop] = unoccluded[start:stop] - np.matmul(weight, radiance)[:, 0] / rays
+        return stop - start
+
+    with ThreadPoolExecutor(THREADS) as pool:
+        for done in pool.map(batch, range(0, n, per_batch)):
+            progress_bar.update(done * rays)
+    return out
+
+
+def _source_irradiance(tracer, origin, normal, directions, irradiance, name, progress_bar):
+    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per sample (n, C) float64, shadow rays in blocks of sources."""
+    n = len(origin)
+    out = np.zeros((n, irradiance.shape[1]))
+    unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
+    block = max(1, _SOURCE_BYTES // (4 * n))
+    for start in range(0, len(directions), block):
+        stop = min(start + block, len(directions))
+        shade = trace_sources(tracer, unit, directions[start:stop], n, 1, False, name)  # (n, k) float32
+        out += shade.astype(np.float64) @ irradiance[start:stop]
+        progress_bar.update(n * (stop - start))
+    return out
+
+
+def _bends(image, tolerance):
+    """(H, W) bool: where |2 v_p − v_left − v_right| or the same down the column exceeds 2 × ``tolerance``.
+
+    ``image`` (H, W, F), ``tolerance`` (F,) or a number. Zero on a linear ramp (which a pixel's box
+    filter integrates exactly); large on both sides of a step between neighbouring pixels.
+    """
+    v = np.pad(image, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    across = np.abs(2 * v[1:-1, 1:-1] - v[1:-1, :-2] - v[1:-1, 2:])
+    down = np.abs(2 * v[1:-1, 1:-1] - v[:-2, 1:-1] - v[2:, 1:-1])
+    return np.any(np.maximum(across, down) > 2 * np.asarray(tolerance), axis=2)
+
+
+def _pixel_stats(samples, direct, spp, eye):
+    """What `_edges` needs of some pixels' samples: (geometric (d,) bool, spread (d,), features (d, 8 + C)).
+
+    ``geometric``: some samples hit and some miss; the normals spread over more than
+    `_EDGE_NORMAL_DEG` from their mean; the albedo differs; the distance from the eye differs by
+    over `_EDGE_DEPTH` of its smallest. ``spread``: the span of the samples' direct (source)
+    radiance, largest over channels. ``features``: coverage, mean normal (3), mean RGB albedo (3),
+    mean distance, mean direct radiance (C).
+    """
+    d = len(samples["normal"]) // spp
+    hit = np.any(samples["normal"] != 0, axis=1).reshape(d, spp)
+    n_hit = np.maximum(hit.sum(axis=1), 1)[:, None]
+    normal = samples["normal"].reshape(d, spp, 3).astype(np.float64)
+    mean = normal.sum(axis=1)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30)
+    cos = np.where(hit, np.einsum("psk,pk->ps", normal, mean), 1.0)
+    albedo = samples["albedo"].reshape(d, spp, 3)
+    big = np.where(hit[..., None], albedo, -np.inf).max(axis=1)
+    small = np.where(hit[..., None], albedo, np.inf).min(axis=1)
+    depth = np.linalg.norm(samples["origin"].astype(np.float64) - eye, axis=1).reshape(d, spp)
+    near = np.where(hit, depth, np.inf).min(axis=1)
+    far = np.where(hit, depth, -np.inf).max(axis=1)
+    direct = direct.reshape(d, spp, -1)
+    geometric = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
+                 | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near))
+    mean_depth = np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0]
+    features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit, mean_depth[:, None],
+                               direct.mean(axis=1)], axis=1)
+    return geometric, np.ptp(direct, axis=1).max(axis=1), features
+
+
+def _edges(pixel_index, geometric, spread, features, shape, scale):
+    """Flat indices of the pixels to sample again, finer, from `_pixel_stats` of every pixel seen.
+
+    Within a pixel: ``geometric``, or the direct radiance spanning over `_EDGE_SHADING` × ``scale``
+    (the image's largest value). Across pixels: a step (`_bends`: not a ramp) between a pixel
+    and its row or column neighbours in any feature, by the same tolerances (the distance's
+    relative to the median distance): a boundary that falls between the few samples of a pixel
+    shows there, and a pixel none of whose samples hit may be next to one. The sky's part is
+    noisy and is left out.
+    """
+    grid = np.zeros((shape[0] * shape[1], features.shape[1]))
+    grid[pixel_index] = features
+    depth_scale = max(float(np.median(features[:, 7])), 1e-30)
+    tolerance = np.concatenate([[1e-6], np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))), np.full(3, 1e-6),
+                                [_EDGE_DEPTH * depth_scale], np.full(features.shape[1] - 8, _EDGE_SHADING * scale)])
+    across = _bends(grid.reshape(shape[0], shape[1], -1), tolerance).ravel()  # background pixels included
+    within = geometric | (spread > _EDGE_SHADING * scale)
+    return np.union1d(pixel_index[within], np.flatnonzero(across))
+
+
+def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
+    """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_pixel_stats` or None).
+
+    ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel;
+    pixel_index keeps those of ``pixels`` that some sample sees geometry in.
+    """
+    channels = lighting.channels
+    _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
+    hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
+    origin, normal = samples["origin"][hit], samples["normal"][hit]
+    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
+    directions, source_e = lighting.directions[up], lighting.irradiance[up]
+    albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
+    brdf = albedo.astype(np.float64) / np.pi
+    direct = np.zeros((len(samples["normal"]), channels))
+    if len(directions) and len(hit):
+        direct[hit] = brdf * _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
+    radiance = direct.copy()
+    if lighting.sh.shape[1] and np.any(lighting.sh != 0) and len(hit):
+        # E₀ once per face and side seen (a face seen from its back has the flipped normal)
+        face = samples["face"][hit]
+        faces = np.asarray(scene.face_normals)[face]
+        key = 2 * face + (np.einsum("ij,ij->i", normal, faces) < 0)
+        keys, which = np.unique(key, return_inverse=True)
+        side = np.where(keys % 2, -1.0, 1.0)[:, None] * np.asarray(scene.face_normals)[keys // 2]
+        unoccluded = _unoccluded_irradiance(side, lighting.sh)[which]
+        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]],
+                                                hit % spp, lighting.sh, rays // spp, spp, bar)
+    values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
+    return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
+
+
+def _blocks(pixels, spp):
+    """Consecutive runs of ``pixels`` of at most `_SAMPLES_PER_BLOCK` samples each."""
+    per = max(1, _SAMPLES_PER_BLOCK // spp)
+    for start in range(0, len(pixels), per):
+        yield pixels[start : start + per]
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progress=False):
+    """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
+
+    Parameters
+    ----------
+    scene : Scene
+    lighting : Lighting
+        One or three channels; SH radiance and directional sources (DESIGN.md §4).
+    quality : {'draft', 'default', 'final'}, default='default'
+        Sub-pixel samples and sky rays per pixel (`QUALITY`).
+    seed : int, default=0
+        Seed of the sky rays' per-pixel rotations; different seeds give independent noise.
+    progress : bool, default=False
+        Show a progress bar over the rays.
+
+    Returns
+    -------
+    image : (H, W) for one channel, (H, W, 3) for RGB, float32
+        Linear radiance in the lighting's units; pixels that see no geometry are 0.
+
+    Raises
+    ------
+    InputError
+        When ``quality`` is not a preset, or the camera sees no geometry.
+    """
+    spp, edge_spp, rays = _preset(quality)
+    cam = scene.camera
+    shape = (cam.height, cam.width)
+    tracer = EmbreeTracer(scene.triangles)
+    shift = np.random.default_rng(seed).random((cam.height * cam.width, 2))
+    image = np.zeros((cam.height * cam.width, lighting.channels), dtype=np.float32)
+    adaptive = edge_spp > spp
+
+    from tqdm import tqdm
+
+    with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
+        parts = [_shade(scene, tracer, lighting, spp, rays, shift, block, bar, stats=adaptive)
+                 for block in _blocks(np.arange(cam.height * cam.width), spp)]
+        pixel_index = np.concatenate([p[0] for p in parts])
+        if len(pixel_index) == 0:
+            raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
+        values = np.concatenate([p[1] for p in parts])
+        image[pixel_index] = values
+        if adaptive:
+            stats = [np.concatenate([p[2][k] for p in parts]) for k in range(3)]
+            edges = _edges(pixel_index, *stats, shape, max(float(values.max()), 1e-30))
+            del parts, stats
+            image[edges] = 0.0  # a pixel none of whose finer samples hits sees no geometry
+            for block in _blocks(edges, edge_spp):
+                fine_index, fine, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, block, bar)
+                image[fine_index] = fine
+    image = image.reshape(cam.height, cam.width, lighting.channels)
+    return image[..., 0] if lighting.channels == 1 else image
