@@ -14,9 +14,15 @@ x_k = ∫_cell k L dω (`sparselight.envmap.envmap_to_weights`).
 For RGB albedo, channel c of the image is ``chroma[:, c] * (T x_c)`` where chroma is the ratio of
 the pixel's RGB albedo to its gray albedo; this is exact wherever a pixel's samples share one
 albedo colour (everywhere but boundaries between objects of different colour).
+
+With ``bounces=K`` > 1 (DESIGN.md §9), T also carries the light reflected up to K − 1 times off the
+scene's Lambertian surfaces before reaching the surface seen: `sparselight.transport._bounce`
+(a surface cache, gather operators traced once, bounced by sparse products; its estimator, bias,
+noise, cost and what it does with coloured albedo). K = 1 is the transport above, bit for bit.
 """
 
 import time
+from dataclasses import asdict
 from functools import cached_property
 from pathlib import Path
 
@@ -27,14 +33,16 @@ from .._arrays import readonly
 from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
 from . import _memory
+from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, check_bounces
 from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
 __all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "DEFAULT_DIRECTIONS", "DEFAULT_SPP",
-           "MAX_DIRECTIONS", "MAX_SPP"]
+           "DEFAULT_BOUNCES", "MAX_DIRECTIONS", "MAX_SPP", "MAX_BOUNCES", "BounceSettings"]
 
 DEFAULT_DIRECTIONS = 977  # the paper's grid (Sec. 6.1.2: "about one thousand")
 DEFAULT_SPP = 4  # 2 × 2 stratified sub-pixel samples
+DEFAULT_BOUNCES = 1  # direct light only: the paper's model (Eq. 2)
 MAX_DIRECTIONS = 20000
 MAX_SPP = 64
 _BLOCK_ROWS = 4096  # rows of T converted to float64 at a time for exact Gram products
@@ -79,9 +87,11 @@ class Transport:
         RGB albedo over gray albedo per pixel (ones for gray scenes).
     spp : int
         Sub-pixel samples per pixel.
+    bounces : int
+        K, surface interactions per light path (1: direct light only; DESIGN.md §9).
     """
 
-    def __init__(self, scene, omega, solid_angle, T, pixel_index, chroma, samples, spp):
+    def __init__(self, scene, omega, solid_angle, T, pixel_index, chroma, samples, spp, *, bounce=None):
         self.scene = scene
         self.omega = readonly(np.asarray(omega, dtype=np.float64))
         self.solid_angle = readonly(np.asarray(solid_angle, dtype=np.float64))
@@ -90,13 +100,16 @@ class Transport:
         self.chroma = readonly(np.asarray(chroma, dtype=np.float32))
         self._samples = {k: readonly(v) for k, v in samples.items()}
         self.spp = int(spp)
+        self._bounce = bounce  # `BounceOperator` of the interreflections (K > 1), else None
+        self.bounces = 1 if bounce is None else bounce.bounces
         self.timings = {}
         self._cache_entry = None  # this transport's disk-cache entry (`CacheEntry`), if any
         self._harmonic = {}  # harmonic_images per order
 
     def __repr__(self):
         h, w = self.image_shape
-        return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp})"
+        k = f", bounces={self.bounces}" if self.bounces > 1 else ""
+        return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{k})"
 
     @property
     def n_pixels(self):
@@ -155,14 +168,18 @@ class Transport:
         if len(rows) == 0:
             raise InputError("no pixels left to fit (the mask excludes every geometry pixel)")
         T = self.T[rows]
+        scale = None
         if weights is not None:
             w = np.asarray(weights, dtype=np.float64)
             if w.shape != rows.shape or np.any(w < 0) or not np.all(np.isfinite(w)):
                 raise ValueError(f"weights must be finite, non-negative and of shape {rows.shape}; got {w.shape}")
-            T = T * np.sqrt(w).astype(np.float32)[:, None]
+            scale = np.sqrt(w)
+            T = T * scale.astype(np.float32)[:, None]
         sample_rows = (rows[:, None] * self.spp + np.arange(self.spp)).ravel()
         samples = {k: v[sample_rows] for k, v in self._samples.items()}
-        sub = Transport(self.scene, self.omega, self.solid_angle, T, self.pixel_index[rows], self.chroma[rows], samples, self.spp)
+        bounce = None if self._bounce is None else self._bounce.subset(rows, scale)
+        sub = Transport(self.scene, self.omega, self.solid_angle, T, self.pixel_index[rows], self.chroma[rows], samples,
+                        self.spp, bounce=bounce)
         if weights is not None:
             sub._samples["weight"] = (samples["weight"] * np.repeat(np.sqrt(w), self.spp)).astype(np.float32)
         sub.__dict__["_tracer"] = self._tracer
@@ -207,10 +224,14 @@ class Transport:
         Returns
         -------
         images : (d, K) float32
-            Pixel values for unit irradiance from each direction (module docstring).
+            Pixel values for unit irradiance from each direction (module docstring), with this
+            transport's interreflections (its cache's direct irradiance traced at ``omega`` too).
         """
         omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
-        return trace_sources(self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name)
+        images = trace_sources(self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name)
+        if self._bounce is not None:
+            images += self._bounce.images(self._tracer, omega, progress, self.scene.name)
+        return images
 
     def harmonic_images(self, order=2):
         """Images under real-SH radiance Y_j (paper Sec. 4.2, Alg. 1 step 2; DESIGN.md §2 step 4).
@@ -312,9 +333,10 @@ def object_coverage(scene, spp=4):
 
 
 
-def _describe(scene, n_directions, spp):
+def _describe(scene, n_directions, spp, bounces=1):
     cam = scene.camera
-    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}"
+    k = f", bounces={bounces}" if bounces > 1 else ""
+    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}{k}"
 
 
 def _check_memory_before_tracing(scene, n_directions, spp):
@@ -345,7 +367,8 @@ def _check_memory_before_tracing(scene, n_directions, spp):
     _memory.check_memory(*max(primary, shadow), _describe(scene, n_directions, spp))
 
 
-def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True, progress=False):
+def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True, progress=False,
+                    bounces=DEFAULT_BOUNCES, bounce_settings=None):
     """Ray trace (or load from the cache) the light transport of a scene.
 
     Parameters
@@ -366,6 +389,13 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
         written warns once and the transport is returned uncached.
     progress : bool, default=False
         Show a progress bar while tracing.
+    bounces : int, default=1
+        K, surface interactions on a path from the camera (DESIGN.md §9; Mitsuba's ``max_depth`` is
+        K + 1): 1 is direct light only (paper Eq. 2); K > 1 adds up to K − 1 diffuse
+        interreflections (`sparselight.transport._bounce`), on top of the direct transport (itself
+        read from or written to the cache). Its cache entry is keyed by K and ``bounce_settings``.
+    bounce_settings : BounceSettings, optional
+        Rays and cache points of the interreflections (defaults: `BounceSettings`); unused for K = 1.
 
     Returns
     -------
@@ -374,7 +404,7 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
     Raises
     ------
     InputError
-        For out-of-range N or spp, a camera that sees no geometry, and a transport that would not
+        For out-of-range N, spp or K, a camera that sees no geometry, and a transport that would not
         fit in memory (`sparselight.transport._memory`: half the available memory, or
         ``$SPARSELIGHT_MAX_MEMORY``), checked before it is allocated.
     """
@@ -389,23 +419,80 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
             raise InputError("light directions must lie on the upper hemisphere (z > 0)")
         solid_angle = np.full(len(omega), 2 * np.pi / len(omega))
     _check_spp(spp)
-    n = len(omega)
+    check_bounces(bounces)
+    settings = BounceSettings() if bounce_settings is None else bounce_settings
+    if not isinstance(settings, BounceSettings):
+        raise InputError(f"bounce_settings must be a BounceSettings; got {type(settings).__name__}")
+    return _build(scene, omega, solid_angle, spp, cache, progress, int(bounces), settings)
 
+
+def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=None):
+    """`build_transport` after its checks: from the cache, or traced (and then cached)."""
+    n = len(omega)
+    what = _describe(scene, n, spp, bounces)
     entry = None
     if cache:
-        entry = CacheEntry.for_transport(default_cache_dir() if cache is True else Path(cache), scene, omega, spp)
+        extra = settings.key(bounces) if bounces > 1 else None
+        folder = default_cache_dir() if cache is True else Path(cache)
+        entry = CacheEntry.for_transport(folder, scene, omega, spp, extra)
         if entry.npz.is_file():  # loading reads the arrays into memory
-            _memory.check_memory(entry.npz.stat().st_size, f"its cache entry {entry.npz.name}",
-                                 _describe(scene, n, spp))
+            _memory.check_memory(entry.npz.stat().st_size, f"its cache entry {entry.npz.name}", what)
         loaded = entry.load(scene)
         if loaded is not None:
             arrays, samples, meta = loaded
+            bounce = None
+            if bounces > 1:
+                bounce = BounceOperator.from_arrays({k[len("bounce_"):]: v for k, v in arrays.items()
+                                                     if k.startswith("bounce_")}, bounces, settings, scene.diagonal)
             transport = Transport(scene, arrays["omega"], arrays["solid_angle"], arrays["T"], arrays["pixel_index"],
-                                  arrays["chroma"], samples, int(meta["spp"]))
+                                  arrays["chroma"], samples, int(meta["spp"]), bounce=bounce)
             transport.timings = {**meta.get("timings", {}), "cached": True}
             transport._cache_entry = CacheEntry(entry.npz, entry.meta, meta["sha256"])
             return transport
 
+    if bounces > 1:
+        transport = _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what)
+    else:
+        transport = _build_direct(scene, omega, solid_angle, spp, progress)
+    if entry is not None:
+        arrays = {k: getattr(transport, k) for k in ("omega", "solid_angle", "T", "pixel_index", "chroma")}
+        meta = {"scene": scene.name, "scene_hash": scene.content_hash, "n_directions": transport.n_directions,
+                "spp": transport.spp, "shape": list(transport.image_shape), "timings": transport.timings}
+        if bounces > 1:
+            arrays.update({f"bounce_{k}": v for k, v in transport._bounce.arrays().items()})
+            meta.update(bounces=bounces, bounce_settings=asdict(settings))
+        try:
+            transport._cache_entry = entry.save(arrays, transport._samples, meta)
+        except OSError as exc:  # a cache folder that cannot be written: go on without it
+            warn_unwritable(entry.npz.parent, exc)
+    return transport
+
+
+def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what):
+    """T_K = T₁ + the interreflections (`_bounce`), T₁ from the cache or traced (and cached)."""
+    direct = _build(scene, omega, solid_angle, spp, cache, progress)
+    tracer = direct._tracer
+    t0 = time.perf_counter()
+    operator, timings = build_bounce(scene, tracer, direct._samples, spp, direct.pixel_index, bounces, settings, what)
+    operator.check_memory(len(omega), what)
+    t1 = time.perf_counter()
+    E0 = operator.cache_irradiance(tracer, omega, progress, scene.name)
+    t2 = time.perf_counter()
+    T = operator.indirect(E0)
+    del E0
+    np.add(T, direct.T, out=T)
+    t3 = time.perf_counter()
+    transport = Transport(scene, omega, solid_angle, T, direct.pixel_index, direct.chroma, direct._samples, spp,
+                          bounce=operator)
+    transport.__dict__["_tracer"] = tracer
+    transport.timings = {"direct": direct.timings, **timings, "bounce_operator_s": t1 - t0,
+                         "bounce_cache_shadow_s": t2 - t1, "bounce_sum_s": t3 - t2}
+    return transport
+
+
+def _build_direct(scene, omega, solid_angle, spp, progress):
+    """T₁ traced (paper Eq. 2; module docstring)."""
+    n = len(omega)
     _check_memory_before_tracing(scene, n, spp)
     t0 = time.perf_counter()
     tracer, pixel_index, chroma, samples = primary_samples(scene, spp)
@@ -418,12 +505,4 @@ def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, 
     transport = Transport(scene, omega, solid_angle, T, pixel_index, chroma, samples, spp)
     transport.__dict__["_tracer"] = tracer
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
-    if entry is not None:
-        arrays = {k: getattr(transport, k) for k in ("omega", "solid_angle", "T", "pixel_index", "chroma")}
-        try:
-            transport._cache_entry = entry.save(arrays, transport._samples, {
-                "scene": scene.name, "scene_hash": scene.content_hash, "n_directions": transport.n_directions,
-                "spp": transport.spp, "shape": list(transport.image_shape), "timings": transport.timings})
-        except OSError as exc:  # a cache folder that cannot be written: go on without it
-            warn_unwritable(entry.npz.parent, exc)
     return transport
