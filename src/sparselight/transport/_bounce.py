@@ -31,11 +31,14 @@ shifted (Cranley–Patterson rotation) per origin, so each origin's estimate is 
 rays cover the hemisphere evenly. Everything is seeded (``BounceSettings.seed``): a build is
 deterministic.
 
-The cache points are drawn where the gather rays land: from each sub-pixel sample a pilot path of
-K − 1 cosine-sampled rays is traced, and M of its hits (all levels pooled) are kept, uniformly at
-random. Their density follows the density of the lookups, which is what the nearest-point rule
-needs, and large surfaces that no path reaches (most of a ground plane) get no points.
-M = clip(d, 4096, 131072) (one point per geometry pixel), at most the number of pilot hits.
+The cache points are drawn where the gather rays land: from each sub-pixel sample ⌈M/(S·d)⌉ pilot paths of
+min(K − 1, 2) cosine-sampled rays are traced, and M of its hits (both levels pooled) are kept,
+uniformly at random. Their density follows the density of the lookups (the final gather's at
+level 1, the cache's own at level 2 and, approximately, deeper), which is what the nearest-point
+rule needs, and large surfaces that no path reaches (most of a ground plane) get no points.
+M = clip(d, 4096, 131072) (one point per geometry pixel), at most the number of pilot hits. The
+operators are then the same for every K ≥ 3 (same seed, same random draws): T_{K+1} − T_K =
+P G^{K−1} E₀ ≥ 0 exactly, so T_K grows monotonically with K.
 
 Colour. T stays one (d, N) matrix with the pixels' chroma (`sparselight.transport`); an exact RGB
 interreflection would need one transport per channel, (d, N, 3), because light reflected j times
@@ -96,6 +99,9 @@ _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # 1/φ
 # Cache points: one per geometry pixel, within these bounds (module docstring).
 _MIN_CACHE_POINTS = 4096
 _MAX_CACHE_POINTS = 131072
+# Levels of the pilot paths: the final gather looks up level 1, the cache's gathers levels 2 and
+# deeper. With at most 2, the operator is the same for every K ≥ 3, so T_K is nested in K.
+_PILOT_LEVELS = 2
 _NEIGHBOURS = 8  # cache points considered per lookup (`_CacheIndex`)
 _RAYS_PER_CHUNK = 1 << 20  # gather rays traced at a time (bounds the temporary arrays)
 # Memory of the gather: per ray traced at a time (origins, directions, hits, points, normals in
@@ -394,10 +400,11 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     _memory.check_memory(_BYTES_PER_GATHER_RAY * channels * n_rays + _BYTES_PER_TRACED_RAY * _RAYS_PER_CHUNK,
                          f"interreflections: {n_rays:,} gather rays", what)
 
-    # pilot paths: where the gather rays land, K − 1 levels
+    # pilot paths: where the gather rays land, min(K − 1, 2) levels
     pool_points, pool_normals = [], []
-    o, n = origin[live], normal[live]
-    for _ in range(bounces - 1):
+    paths = max(1, -(-m_rule // max(1, len(live))))  # per sample: at least M level-1 paths in all
+    o, n = np.repeat(origin[live], paths, axis=0), np.repeat(normal[live], paths, axis=0)
+    for _ in range(min(bounces - 1, _PILOT_LEVELS)):
         if not len(o):
             break
         dirs = cosine_directions(n, 1, rng)[:, 0]
