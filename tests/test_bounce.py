@@ -190,3 +190,77 @@ def test_bad_bounces_are_refused(bounces):
 def test_bad_bounce_settings_are_refused(settings):
     with pytest.raises(InputError, match="BounceSettings"):
         BounceSettings(**settings)
+
+
+# -- the command line ------------------------------------------------------------------------------------
+SMALL = ["--size", "24", "24", "--directions", "60", "--spp", "1"]
+
+
+def _run(capsys, *argv):
+    from sparselight.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_bounces_flow_through_synth_recover_render_and_insert(tmp_path, capsys, monkeypatch):
+    import json
+
+    from sparselight.envmap import bundled_probe, envmap_to_weights
+    from sparselight.io import read_image
+
+    monkeypatch.setenv("SPARSELIGHT_CACHE_DIR", str(tmp_path / "cache"))
+    img = {k: tmp_path / f"synth{k}.npy" for k in (1, 3)}
+    for k, path in img.items():
+        assert _run(capsys, "synth", "table-chairs", "--envmap", "pedestrian_overpass", "--out", path, "--bounces", k, "--quiet",
+                    *SMALL)[0] == 0
+    tr = build_transport(builtin_scene("table-chairs", 24, 24), 60, 1, bounces=3)
+    want = tr.to_image(tr.render_weights(envmap_to_weights(bundled_probe("pedestrian_overpass"), tr.omega)))
+    np.testing.assert_allclose(read_image(img[3]), want, rtol=1e-6)
+    assert read_image(img[3]).sum() > 1.02 * read_image(img[1]).sum()  # interreflections add light
+
+    light = tmp_path / "light.json"
+    code, out, err = _run(capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light, "--bounces", 3,
+                          "--json", *SMALL)
+    assert code == 0 and json.loads(out)["rms255"] < 5
+    code, _, err = _run(capsys, "render", "table-chairs", "--lighting", light, "--out", tmp_path / "r.npy", "--bounces",
+                        3, *SMALL)
+    assert code == 0 and "3 bounces (cached)" in err
+
+    # an inserted white box reflects light onto the floor beside it: brighter with K = 2 than with K = 1
+    objects = tmp_path / "box.json"
+    objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [1.2, 0.0, 0.4], "scale": 0.4,
+                                                "albedo": 1.0}]}))
+    comp = {}
+    for k in (1, 2):
+        lk = tmp_path / f"light{k}.json"
+        assert _run(capsys, "recover", "table-chairs", img[1], "--method", "paper", "--out", lk, "--quiet", *SMALL)[0] == 0
+        comp[k] = tmp_path / f"comp{k}.npy"
+        assert _run(capsys, "insert", "table-chairs", img[1], "--lighting", lk, "--objects", objects, "--out", comp[k],
+                    "--alpha", tmp_path / f"alpha{k}.npy", "--bounces", k, "--quiet", *SMALL)[0] == 0
+    alpha = np.load(tmp_path / "alpha1.npy")
+    assert alpha.sum() > 5
+    beside = (alpha == 0) & (np.abs(read_image(comp[1]) - read_image(img[1])).max(axis=2) > 0)  # the ball's shadow
+    gain = read_image(comp[2]) - read_image(comp[1])
+    assert gain[alpha == 0].sum() > 0 and gain[beside].mean() > 0
+
+
+@pytest.mark.parametrize("command", [["synth", "teacup", "--envmap", "pedestrian_overpass"], ["render", "teacup", "--lighting", "x"],
+                                     ["synth", "teacup", "--envmap", "pedestrian_overpass", "--renderer", "mitsuba"]])
+@pytest.mark.parametrize("bounces", ["0", "65"])
+def test_cli_refuses_bad_bounces_naming_the_option(tmp_path, capsys, command, bounces):
+    from sparselight.lighting import Lighting
+
+    light = tmp_path / "x.json"
+    Lighting(np.eye(1, 9), np.zeros((0, 3)), np.zeros((0, 1)), "test").save(light)
+    argv = [a if a != "x" else light for a in command]
+    code, _, err = _run(capsys, *argv, "--out", tmp_path / "o.npy", "--bounces", bounces, *SMALL)
+    assert code == 2 and f"--bounces {bounces}: expected an integer in [1, 64]" in err and err.count("\n") == 1
+
+
+def test_cli_experiment_takes_bounces():
+    from sparselight.cli import _parser
+
+    assert _parser().parse_args(["experiment", "photos", "--out", "x", "--bounces", "3"]).bounces == 3
+    assert _parser().parse_args(["experiment", "paper", "--out", "x"]).bounces == 1

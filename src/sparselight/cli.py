@@ -53,6 +53,22 @@ def _add_transport_args(p):
     p.add_argument("--directions", type=int, default=DEFAULT_DIRECTIONS, metavar="N", help=f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}, as in the paper)")
     p.add_argument("--spp", type=int, default=DEFAULT_SPP, metavar="S", help=f"sub-pixel samples, a square number (default {DEFAULT_SPP})")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
+    _add_bounces_arg(p)
+
+
+def _add_bounces_arg(p):
+    p.add_argument("--bounces", type=int, default=1, metavar="K",
+                   help="surface interactions per light path (default 1: direct light only; K adds K - 1 diffuse "
+                        "interreflections; Mitsuba's max_depth is K + 1)")
+
+
+def _bounces(args):
+    """``--bounces`` K, checked: an integer in [1, MAX_BOUNCES]."""
+    from .transport import MAX_BOUNCES
+
+    if not 1 <= args.bounces <= MAX_BOUNCES:
+        raise InputError(f"--bounces {args.bounces}: expected an integer in [1, {MAX_BOUNCES}] (1 = direct light only)")
+    return args.bounces
 
 
 def _parser():
@@ -124,7 +140,6 @@ def _parser():
     p.add_argument("--gray", action="store_true", help="write the luminance-free gray image (mean of RGB)")
     p.add_argument("--renderer", choices=["transport", "mitsuba"], default="transport", help="sparselight's transport (default) or Mitsuba 3's path tracer (optional extra)")
     p.add_argument("--mitsuba-spp", type=int, default=1024, metavar="S", help="samples per pixel for --renderer mitsuba")
-    p.add_argument("--bounces", type=int, default=1, metavar="B", help="light bounces for --renderer mitsuba (1 = direct light only)")
     _add_transport_args(p)
 
     p = add("scene", "describe a scene, or export its meshes and a resolved scene file")
@@ -144,6 +159,7 @@ def _parser():
     p.add_argument("--out", type=Path, required=True, help="output folder for the report")
     p.add_argument("--quick", action="store_true", help="smaller images, fewer directions, two probes (a smoke test)")
     p.add_argument("--probes", type=Path, help="folder of full-size probes (default ../shared/probes when present, else the bundled copies); other .exr/.hdr files in it are extra columns of the full run")
+    _add_bounces_arg(p)
 
     p = add("register", "register a camera to a photo from 2-D/3-D point pairs (paper Sec. 6.3.2)")
     p.add_argument("scene", metavar="SCENE", help="gives the intrinsics and image size")
@@ -291,9 +307,12 @@ class _Context:
         from .transport import build_transport
 
         t = time.perf_counter()
-        tr = build_transport(scene, self.args.directions, self.args.spp, cache=self.cache, progress=not self.quiet)
+        tr = build_transport(scene, self.args.directions, self.args.spp, cache=self.cache, progress=not self.quiet,
+                             bounces=_bounces(self.args))
         cached = " (cached)" if tr.timings.get("cached") else ""
-        self.say(f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}{cached}, {time.perf_counter() - t:.1f} s")
+        bounces = f", {tr.bounces} bounces" if tr.bounces > 1 else ""
+        self.say(f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}{bounces}"
+                 f"{cached}, {time.perf_counter() - t:.1f} s")
         return tr
 
 
@@ -464,9 +483,9 @@ def cmd_synth(ctx):
     if a.renderer == "mitsuba":
         from .reference import render_mitsuba
 
-        if a.mitsuba_spp < 1 or a.bounces < 1:
-            raise InputError("--mitsuba-spp and --bounces must be >= 1")
-        image = render_mitsuba(scene, envmap=env, spp=a.mitsuba_spp, bounces=a.bounces)
+        if a.mitsuba_spp < 1:
+            raise InputError("--mitsuba-spp must be >= 1")
+        image = render_mitsuba(scene, envmap=env, spp=a.mitsuba_spp, bounces=_bounces(a))
     else:
         tr = ctx.transport(scene)
         image = tr.to_image(tr.render_weights(envmap_to_weights(env, tr.omega)))
@@ -546,7 +565,8 @@ def cmd_experiment(ctx):
         from .experiments.paper import run_paper_experiments as run
     else:
         from .experiments.photos import run_photo_experiments as run
-    report = run(a.out, quick=a.quick, probes=a.probes, cache=ctx.cache, progress=not ctx.quiet, log=ctx.say)
+    report = run(a.out, quick=a.quick, probes=a.probes, cache=ctx.cache, progress=not ctx.quiet, log=ctx.say,
+                 bounces=_bounces(a))
     ctx.summary.update(report)
 
 

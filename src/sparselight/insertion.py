@@ -16,8 +16,10 @@ shadows. Where an object covers the pixel (α = 1) it is the object's rendering 
 edge R₁ already mixes the object and the scene behind it as the pixel's sub-samples see them,
 and the photo's residual I − R₀, what the model does not explain, is kept for the uncovered
 fraction (Debevec's α R₁ + (1 − α)(I + R₁ − R₀) is the same expression). Renderings follow the
-transport's model: Lambertian, direct light only, so the objects neither reflect light onto the
-scene nor receive light from it.
+transport's model: Lambertian, and with a direct-light transport (K = 1) the objects neither
+reflect light onto the scene nor receive light from it; with a transport of K > 1 bounces
+(``build_transport(..., bounces=K)``) both are rendered with K, so the objects also reflect light
+onto the scene and receive it from it.
 """
 
 from dataclasses import dataclass
@@ -74,8 +76,8 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
     objects : sequence of SceneObject
         The virtual objects, in the scene's world coordinates.
     cache, progress
-        As for `build_transport`, which ray traces the scene with the objects (same directions and
-        sub-pixel samples as ``transport``).
+        As for `build_transport`, which ray traces the scene with the objects (same directions,
+        sub-pixel samples and bounces as ``transport``).
     name : str, default="image"
         What error messages call the image (e.g. its file name).
 
@@ -108,7 +110,8 @@ def insert_objects(image, transport, lighting, objects, *, cache=True, progress=
         raise InputError("the transport covers only some of the pixels that see the scene (a subset, e.g. of a masked photo): "
                          "pass the transport of the whole image")
     augmented = Scene(scene.objects + objects, scene.camera, name="+".join([scene.name] + [o.name for o in objects]))
-    with_objects = build_transport(augmented, omega=transport.omega, spp=transport.spp, cache=cache, progress=progress)
+    with_objects = build_transport(augmented, omega=transport.omega, spp=transport.spp, cache=cache, progress=progress,
+                                   bounces=transport.bounces, bounce_settings=transport.bounce_settings)
     before = transport.to_image(lighting.render(transport)).astype(np.float64)
     after = with_objects.to_image(lighting.render(with_objects)).astype(np.float64)
     alpha = object_coverage(augmented, transport.spp)[..., len(scene.objects):].sum(axis=2)

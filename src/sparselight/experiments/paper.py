@@ -141,14 +141,15 @@ class _Config(ExperimentConfig):
     peer_budget_s: float  # the peer's wall-clock budget per fit (s)
     peer_max_iter: int  # the peer's iteration cap when run to convergence
     peer_eval_spp: int  # spp of the Mitsuba renders of the peer's maps (ldsampler, one render)
+    bounces: int = _BOUNCES  # K of every transport and every Mitsuba render (``--bounces``)
 
     @staticmethod
-    def make(quick):
+    def make(quick, bounces=_BOUNCES):
         if quick:
-            return _Config(quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=256,
+            return _Config(bounces=bounces, quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=256,
                            fig13_ks=(5, 10, 20, 30, 50, 100, 200, 300), mitsuba_seeds=(0, 1), fallback_factor=4,
                            method_budget_s=45.0, ring=120, peer_budget_s=2.0, peer_max_iter=100, peer_eval_spp=256)
-        return _Config(quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=4096,
+        return _Config(bounces=bounces, quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=4096,
                        fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), mitsuba_seeds=(0, 1),
                        fallback_factor=4, method_budget_s=400.0, ring=360, peer_budget_s=20.0, peer_max_iter=400,
                        peer_eval_spp=1024)
@@ -212,22 +213,22 @@ def _mitsuba_status():
         return None, f"{type(exc).__name__}: {exc}"
 
 
-def _truth_key(scene, probe_sha, spp, seed):
+def _truth_key(scene, probe_sha, spp, seed, bounces=_BOUNCES):
     h = hashlib.sha256(_TRUTH_VERSION.encode())
-    for part in (scene.content_hash, probe_sha, str(spp), str(_BOUNCES), str(seed), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), repr(ENV_FLOOR)):
+    for part in (scene.content_hash, probe_sha, str(spp), str(bounces), str(seed), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), repr(ENV_FLOOR)):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:32]
 
 
-def _mitsuba_render_cached(scene, env, probe_sha, spp, seed, folder):
+def _mitsuba_render_cached(scene, env, probe_sha, spp, seed, folder, bounces=_BOUNCES):
     """Mitsuba render (H, W, 3) float32, from the on-disk cache when present; (image, cached)."""
     from ..reference import render_mitsuba
 
-    path = folder / f"mitsuba-{_truth_key(scene, probe_sha, spp, seed)}.npy" if folder is not None else None
+    path = folder / f"mitsuba-{_truth_key(scene, probe_sha, spp, seed, bounces)}.npy" if folder is not None else None
     shape = (scene.camera.height, scene.camera.width, 3)
     return cached_render(path, shape, lambda: render_mitsuba(
-        scene, envmap=env, spp=spp, bounces=_BOUNCES, seed=seed, sampler=_MITSUBA_SAMPLER,
+        scene, envmap=env, spp=spp, bounces=bounces, seed=seed, sampler=_MITSUBA_SAMPLER,
         envmap_supersample=_MITSUBA_SUPERSAMPLE), "Mitsuba truth")
 
 
@@ -292,11 +293,11 @@ def _run_peer(cfg, scenes, fit, truth, pkeys, variant, log):
             b = truth["renderer"][name][key]
             try:
                 res = peer.fit_envmap(scenes[name], fit[name].pixel_index, b, budget_s=cfg.peer_budget_s, max_iter=cfg.peer_max_iter,
-                                      bounces=_BOUNCES, log=lambda line, tag=tag: log(f"[paper]   {tag}: {line}"))
+                                      bounces=cfg.bounces, log=lambda line, tag=tag: log(f"[paper]   {tag}: {line}"))
                 states = dict(zip(PEER_LABELS, (res.budget, res.converged)))
                 for label, state in states.items():
                     for dst in SCENES:
-                        img = render_mitsuba(scenes[dst], envmap_bitmap=state.rgb, spp=cfg.peer_eval_spp, bounces=_BOUNCES,
+                        img = render_mitsuba(scenes[dst], envmap_bitmap=state.rgb, spp=cfg.peer_eval_spp, bounces=cfg.bounces,
                                              seed=_PEER_EVAL_SEED, sampler=_MITSUBA_SAMPLER)
                         images[(name, dst, key, label)] = fit[dst].from_image(img.mean(axis=2))
             except Exception as exc:  # the peer's failure is a result, not a crash
@@ -312,7 +313,7 @@ def _run_peer(cfg, scenes, fit, truth, pkeys, variant, log):
 
 
 # -- the run ------------------------------------------------------------------------------------------
-def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress=True, log=print):
+def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress=True, log=print, bounces=_BOUNCES):
     """Regenerate the paper's synthetic tables and figures; write a report into ``out``.
 
     Parameters
@@ -335,6 +336,10 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         Progress bars while ray tracing.
     log : callable, default=print
         Receives one line per step.
+    bounces : int, default=1
+        K surface interactions (DESIGN.md §9) of the fitting transports and of the Mitsuba truth
+        alike (and of the peer's forward model): 1 is the paper's direct-light model; K > 1 the
+        same experiment with interreflections in both (`build_transport`'s ``bounces``).
 
     Returns
     -------
@@ -342,7 +347,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         The contents of ``results.json``.
     """
     t_start = time.perf_counter()
-    cfg = _Config.make(bool(quick))
+    cfg = _Config.make(bool(quick), bounces)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     step = StepTimer()
@@ -405,7 +410,7 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         "experiment": "paper",
         "quick": cfg.quick,
         "config": {"size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
-                   "mitsuba_seeds": list(cfg.mitsuba_seeds), "bounces": _BOUNCES, "fallback_factor": cfg.fallback_factor,
+                   "mitsuba_seeds": list(cfg.mitsuba_seeds), "bounces": cfg.bounces, "fallback_factor": cfg.fallback_factor,
                    "method_budget_s": cfg.method_budget_s, "gray": True},
         "probes": [{"key": p["spec"].key, "paper": p["spec"].paper, "source": p["source"], "path": p["path"], "sha256": p["sha256"],
                     "shape": list(p["env"].shape)} for p in probe_list],
@@ -461,7 +466,7 @@ def _transports(cfg, cache, progress, log):
     fit = {}
     for name, scene in scenes.items():
         log(f"[paper] transport {name}: N={cfg.n_directions}, spp {cfg.spp}")
-        fit[name] = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
+        fit[name] = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress, bounces=cfg.bounces)
         _ = fit[name].gram  # computed once, shared by every method
     return scenes, fit
 
@@ -488,7 +493,8 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     truth = {"renderer": {}, "in_model": {}}
     noise, floors, truth_cached = {}, {}, []
     if variant is not None:
-        renderer_label = (f"Mitsuba 3 ({variant}, path tracer, direct light only: bounces=1, {_MITSUBA_SAMPLER}, "
+        light = "direct light only: bounces=1" if cfg.bounces == 1 else f"bounces={cfg.bounces}"
+        renderer_label = (f"Mitsuba 3 ({variant}, path tracer, {light}, {_MITSUBA_SAMPLER}, "
                           f"mean of {len(cfg.mitsuba_seeds)} renders × {cfg.mitsuba_spp} spp)")
         log(f"[paper] ground truth: {renderer_label}")
     else:
@@ -499,7 +505,8 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     for name, scene in scenes.items():
         tr = fit[name]
         if variant is None:
-            fine[name] = build_transport(scene, cfg.fallback_factor * cfg.n_directions, cfg.spp, cache=cache, progress=progress)
+            fine[name] = build_transport(scene, cfg.fallback_factor * cfg.n_directions, cfg.spp, cache=cache,
+                                         progress=progress, bounces=cfg.bounces)
             assert np.array_equal(fine[name].pixel_index, tr.pixel_index)
         for key, env in penv.items():
             truth["in_model"].setdefault(name, {})[key] = tr.render_weights(_gray_weights(env, tr.omega))
@@ -507,7 +514,8 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
                 renders = []
                 t0 = time.perf_counter()
                 for seed in cfg.mitsuba_seeds:
-                    img, was_cached = _mitsuba_render_cached(scene, env, psha[key], cfg.mitsuba_spp, seed, folder)
+                    img, was_cached = _mitsuba_render_cached(scene, env, psha[key], cfg.mitsuba_spp, seed, folder,
+                                                             cfg.bounces)
                     truth_cached.append(was_cached)
                     renders.append(img)
                 gray = [tr.from_image(r.mean(axis=2)) for r in renders]

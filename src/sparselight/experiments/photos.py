@@ -160,13 +160,14 @@ REGISTRATION_TOL = {"displacement_rms_px": 2.0, "centre_rel": 0.2, "rotation_deg
 @dataclass(frozen=True)
 class _Config(ExperimentConfig):
     robust_iter: int  # reweightings of RobustMethod
+    model_bounces: int = 1  # K of the fitting transports (``--bounces``); the photos have BOUNCES
 
     @classmethod
-    def make(cls, quick):
+    def make(cls, quick, model_bounces=1):
         if quick:
-            return cls(quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=64, robust_iter=2,
+            return cls(model_bounces=model_bounces, quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=64, robust_iter=2,
                        fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300))
-        return cls(quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=1024, robust_iter=3,
+        return cls(model_bounces=model_bounces, quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=1024, robust_iter=3,
                    fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 250, 300, 400, 500, 700, 977))
 
 
@@ -343,7 +344,8 @@ def _photographs(cfg, scenes, glossy, lambert, out, cache, progress, log):
         # read the photo back as any user would, build the registered transport, select pixels
         photo = read_image(jpg)  # linear RGB, sRGB-decoded 8-bit
         reg_scene = scene.with_camera(reg.camera)
-        tr = build_transport(reg_scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
+        tr = build_transport(reg_scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress,
+                             bounces=cfg.model_bounces)
         prep = prepare_photo(tr, photo)
         b = prep.pixels.mean(axis=1)  # gray: mean of linear RGB
         rows = prep.rows
@@ -468,7 +470,8 @@ def _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, ca
     for obj in OBJECTS:
         fd = fitdata[obj]
         scene = scenes[obj]
-        tr_true = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress)
+        tr_true = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress,
+                                  bounces=cfg.model_bounces)
         prep_true = prepare_photo(tr_true, read_image(out / photos[obj]["jpeg"]))
         b_true = prep_true.pixels.mean(axis=1)
         entry = {"floor_registered": rms255(fd["b"], span_floor_image(fd["prep"].transport, fd["b"])),
@@ -519,7 +522,7 @@ def _fig13_data(cfg, fitdata, lightings, runner, log):
 # -- the experiment ------------------------------------------------------------------------------------------
 
 
-def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress=True, log=print):
+def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress=True, log=print, bounces=1):
     """Synthesise photos of chair1, chair2 and couch and run the paper's real-data experiments on them.
 
     Parameters
@@ -542,6 +545,9 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
         Progress bars while ray tracing.
     log : callable, default=print
         Receives one line per step.
+    bounces : int, default=1
+        K surface interactions (DESIGN.md §9) of the fitting transports; the photos themselves are
+        rendered with `BOUNCES` (interreflections are in them, as in real photographs).
 
     Returns
     -------
@@ -559,7 +565,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     from . import photos_report
 
     t_start = time.perf_counter()
-    cfg = _Config.make(bool(quick))
+    cfg = _Config.make(bool(quick), bounces)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     step = StepTimer()
@@ -571,7 +577,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     for w in caught:
         log(f"[photos] warning: {w.message}")
     log(f"[photos] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp}, "
-        f"Mitsuba {variant} {cfg.mitsuba_spp} spp, {BOUNCES} bounces -> {out}")
+        f"Mitsuba {variant} {cfg.mitsuba_spp} spp, {BOUNCES} bounces, model {cfg.model_bounces} -> {out}")
     env, probe_info = _load_probe(probes, log)
     folder = cache_folder(cache, "mitsuba")
     step("setup")
@@ -603,7 +609,7 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
 
     results = {
         "config": {"quick": cfg.quick, "size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
-                   "mitsuba_variant": variant, "bounces": BOUNCES, "table_bsdf": TABLE_BSDF, "exposure_percentile": EXPOSURE_PERCENTILE,
+                   "mitsuba_variant": variant, "bounces": BOUNCES, "model_bounces": cfg.model_bounces, "table_bsdf": TABLE_BSDF, "exposure_percentile": EXPOSURE_PERCENTILE,
                    "exposure_target": EXPOSURE_TARGET, "shot_noise_var_per_unit": SHOT_NOISE, "read_noise_sigma": READ_NOISE,
                    "jpeg_quality": JPEG_QUALITY, "click_sigma_px": CLICK_SIGMA_PX, "seed": SEED, "robust_loss": ROBUST_LOSS,
                    "robust_iter": cfg.robust_iter, "gray": "mean of linear RGB", "all_renders_cached": bool(cached) and all(cached)},

@@ -112,6 +112,11 @@ class Transport:
         return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{k})"
 
     @property
+    def bounce_settings(self):
+        """The `BounceSettings` of the interreflections (K > 1), else None."""
+        return None if self._bounce is None else self._bounce.settings
+
+    @property
     def n_pixels(self):
         return self.T.shape[0]
 

@@ -55,7 +55,7 @@ Bias and noise
 - Cache interpolation (bias): E(y) is replaced by E at the nearest cache point, an error of about
   |∇E| times the local spacing of the cache, largest across the shadow edges of the direct light
   on the reflecting surfaces; over a pixel's rays it averages out to first order. It does not fall
-  with R, only with M. A hit with no point of its side among its 8 nearest cache points is lost
+  with R, only with M. A hit with no point of its side among its 64 nearest cache points is lost
   (energy biased low; its share is ``timings["bounce_lost"]``).
 - Noise: each pixel's final gather has the variance of a stratified estimate over S·R_s rays of
   ρ E on the hemisphere, falling like 1/(S R_s) or faster; the cache's own gathers (R_c rays)
@@ -102,7 +102,10 @@ _MAX_CACHE_POINTS = 131072
 # Levels of the pilot paths: the final gather looks up level 1, the cache's gathers levels 2 and
 # deeper. With at most 2, the operator is the same for every K ≥ 3, so T_K is nested in K.
 _PILOT_LEVELS = 2
-_NEIGHBOURS = 8  # cache points considered per lookup (`_CacheIndex`)
+# Cache points considered where the nearest one faces elsewhere (`_CacheIndex`): 8, then 64 for the
+# hits (under 1 % on the builtin scenes) with none of their side among those 8.
+_NEIGHBOURS = (8, 64)
+_SAME_NORMAL = np.cos(np.radians(25.0))  # the nearest cache point is taken when its normal is this close
 _RAYS_PER_CHUNK = 1 << 20  # gather rays traced at a time (bounds the temporary arrays)
 # Memory of the gather: per ray traced at a time (origins, directions, hits, points, normals in
 # float64, ids), and per gather ray kept (its sparse entry per channel: row, column, value, twice
@@ -228,11 +231,12 @@ def _trace(tracer, scene, origins, directions):
 class _CacheIndex:
     """Nearest cache point on the same side of the surface, for hit points.
 
-    Among the `_NEIGHBOURS` nearest cache points (3-D distance), those whose normal is within 90°
-    of the hit's side normal are candidates, and the one of least |Δx|² + s²|Δn|² is chosen, with
-    s twice the distance to the farthest of the neighbours (a local scale, so that on a curved
-    surface or at a crease a point of the same orientation wins over a nearer one across the
-    crease). No candidate: −1 (the hit is lost).
+    The nearest cache point (3-D distance) is taken when its normal is within `_SAME_NORMAL` of the
+    hit's side normal (most hits: the same smooth surface). Otherwise, among the 8 nearest (then 64:
+    `_NEIGHBOURS`), those whose normal is within 90° of the hit's are candidates, and the one of
+    least |Δx|² + s²|Δn|² is chosen, s twice the distance to the farthest of them (a local scale, so
+    that at a crease or across a thin slab a point of the same orientation wins over a nearer one on
+    the other face). No candidate: −1 (the hit is lost).
     """
 
     def __init__(self, points, normals):
@@ -241,17 +245,26 @@ class _CacheIndex:
         self._tree = cKDTree(self.points)
 
     def lookup(self, points, normals):
-        k = min(_NEIGHBOURS, len(self.points))
+        _, out = self._tree.query(points, k=1, workers=THREADS)
+        out = np.asarray(out, dtype=np.int64).reshape(len(points))
+        redo = np.flatnonzero(np.einsum("nj,nj->n", self.normals[out], normals) < _SAME_NORMAL)
+        for k in _NEIGHBOURS:
+            if not len(redo):
+                break
+            out[redo] = self._best_of(points[redo], normals[redo], min(k, len(self.points)))
+            redo = redo[out[redo] < 0]
+        return out
+
+    def _best_of(self, points, normals, k):
+        """The best of the k nearest cache points by the score of the class docstring, −1 where none faces the same way."""
         dist, idx = self._tree.query(points, k=k, workers=THREADS)
         dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
         cos = np.einsum("nkj,nj->nk", self.normals[idx], normals)
-        scale2 = (2.0 * dist[:, -1:]) ** 2
-        score = dist**2 + scale2 * (2.0 - 2.0 * cos)
+        score = dist**2 + (2.0 * dist[:, -1:]) ** 2 * (2.0 - 2.0 * cos)
         score[cos <= 0] = np.inf
         best = np.argmin(score, axis=1)
-        out = idx[np.arange(len(points)), best]
-        out[~np.isfinite(score[np.arange(len(points)), best])] = -1
-        return out
+        rows = np.arange(len(points))
+        return np.where(np.isfinite(score[rows, best]), idx[rows, best], -1)
 
 
 # -- the operator -------------------------------------------------------------------------------------
@@ -383,7 +396,10 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
         Seconds of each step and ``bounce_lost``, the share of gather hits with no cache point.
     """
     settings = settings or BounceSettings()
-    rng = np.random.default_rng(settings.seed)
+    # one stream per step, so that two scenes that differ somewhere (an inserted object) draw the same
+    # final-gather rays from the same pixels and the same pilot paths until the paths meet the change
+    pilot_rng, subset_rng, cache_rng, pixel_rng = (np.random.default_rng(s)
+                                                   for s in np.random.SeedSequence(settings.seed).spawn(4))
     t0 = time.perf_counter()
     d = len(pixel_index)
     origin = samples["origin"].astype(np.float64)
@@ -407,7 +423,7 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     for _ in range(min(bounces - 1, _PILOT_LEVELS)):
         if not len(o):
             break
-        dirs = cosine_directions(n, 1, rng)[:, 0]
+        dirs = cosine_directions(n, 1, pilot_rng)[:, 0]
         face, point, side = _trace(tracer, scene, o, dirs)
         hit = face >= 0
         pool_points.append(point[hit])
@@ -421,11 +437,11 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
         return BounceOperator(bounces, np.zeros((0, 3)), np.zeros((0, 3)), sparse.csr_matrix((0, 0)),
                               sparse.csr_matrix((d, 0)), channels, settings, scene.diagonal), \
             {"bounce_pilot_s": t1 - t0, "bounce_points": 0, "bounce_lost": 0.0}
-    chosen = np.sort(rng.choice(len(pool_points), size=m, replace=False))  # sorted: pixel order, for locality
+    chosen = np.sort(subset_rng.choice(len(pool_points), size=m, replace=False))  # sorted: pixel order, for locality
     points, normals = pool_points[chosen], pool_normals[chosen]
     index = _CacheIndex(points, normals)
 
-    def gather(origins, normals_, n_rays, row_of, row_weight, n_rows):
+    def gather(origins, normals_, n_rays, row_of, row_weight, n_rows, rng):
         """Sparse (n_rows, C·M) float32, the channel blocks side by side: Σ over R cosine rays from
         each origin i of row_weight[i] (C,) · ρ_c(hit) at (row_of[i], c·M + the hit's cache point).
 
@@ -454,7 +470,7 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
 
     # cache gather G, block-diagonal over the channels
     G, hits_c, lost_c = gather(points + offset * normals, normals, settings.cache_rays, np.arange(m),
-                               np.full((m, channels), 1.0 / settings.cache_rays), m)
+                               np.full((m, channels), 1.0 / settings.cache_rays), m, cache_rng)
     if channels > 1:  # channel c's rows gather channel c: G was built as (M, C·M)
         G = sparse.block_diag([G[:, c * m:(c + 1) * m] for c in range(channels)], format="csr", dtype=np.float32)
     t2 = time.perf_counter()
@@ -466,7 +482,7 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
         sface = _sample_faces(scene, spp, pixel_index)[live]
         albedo_s = face_albedo[np.where(sface >= 0, sface, 0)] * (sface >= 0)[:, None]
     P, hits_p, lost_p = gather(origin[live], normal[live], r_s, live // spp,
-                               albedo_s / (np.pi * spp * r_s * channels), d)
+                               albedo_s / (np.pi * spp * r_s * channels), d, pixel_rng)
     t3 = time.perf_counter()
     timings = {"bounce_pilot_s": t1 - t0, "bounce_cache_gather_s": t2 - t1, "bounce_pixel_gather_s": t3 - t2,
                "bounce_points": m, "bounce_lost": (lost_c + lost_p) / max(1, hits_c + hits_p)}
