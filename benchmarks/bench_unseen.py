@@ -14,8 +14,10 @@ benchmark draws new ones from a seed, so that nothing in it could have been tune
   random elevation (15–70°) and azimuth, so its direction is on no grid.
 - **Truth**: Mitsuba 3 path tracing the scene's triangles under the probe, direct light only
   (the image model of the paper, Eq. 1), ``--mitsuba-spp`` samples, RGB. ``--bounces 8`` adds
-  interreflections, which no method models: then the printed "true light" column, the probe
-  itself rendered by sparselight (direct light only, N directions), is the floor of the model.
+  interreflections; ``--model-bounces K [K ...]`` fits and renders with K-bounce transports
+  (`build_transport`'s ``bounces``), one set of rows per K, so that ``--bounces 8 --model-bounces
+  1 8`` shows what modelling them gains. The printed "true light" column, the probe itself
+  rendered by sparselight (N directions, K bounces), is the floor of the model.
 - **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, and ``sparse`` with λ by
   cross-validation (``lambda_rule="cv"``, column "sparse cv"), N directions, 2×2 sub-pixels.
   Recovered lightings are rendered by sparselight's transport (off-grid sources ray traced).
@@ -30,7 +32,7 @@ probe's two lamps), which the first measure then reports as a miss. ``--figures 
 truth/recovery panel per transfer.
 
     python benchmarks/bench_unseen.py [--pairs 2] [--seed 2026] [--directions 977] [--mitsuba-spp 1024]
-        [--probes DIR] [--figures DIR]
+        [--bounces 1] [--model-bounces 1 [K ...]] [--probes DIR] [--figures DIR]
 """
 
 import argparse
@@ -140,6 +142,8 @@ def main():
     ap.add_argument("--directions", type=int, default=977)
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
     ap.add_argument("--bounces", type=int, default=1, help="Mitsuba light bounces (1: direct light, the methods' model)")
+    ap.add_argument("--model-bounces", type=int, nargs="+", default=[1], metavar="K",
+                    help="bounces of the fitting (and rendering) transports, one set of rows per K (default 1)")
     ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     ap.add_argument("--figures", type=Path, help="write a transfer panel per case here")
@@ -160,15 +164,16 @@ def main():
         for name, sc in zip(names, scenes):
             kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
             print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
-        transports = [build_transport(sc, args.directions, SPP, cache=args.cache) for sc in scenes]
-        print(f"\n{'pair':<9} {'probe':<32} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse  sparse cv':>40}")
-        rows, angles = [], []
+        models = {k: [build_transport(sc, args.directions, SPP, cache=args.cache, bounces=k) for sc in scenes]
+                  for k in args.model_bounces}
+        print(f"\n{'pair':<9} {'probe':<32} {'K':>2} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse  sparse cv':>40}")
+        rows, angles = {k: [] for k in models}, {k: [] for k in models}
         for p in range(args.pairs):
             for probe, env in probe_list:
                 sun = find_sun(env)
                 truths = [render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp, bounces=args.bounces) for i in (2 * p, 2 * p + 1)]
-                for a, b in ((0, 1), (1, 0)):
-                    ta, tb = transports[2 * p + a], transports[2 * p + b]
+                for (a, b), k in ((ab, k) for ab in ((0, 1), (1, 0)) for k in models):
+                    ta, tb = models[k][2 * p + a], models[k][2 * p + b]
                     row, case_angles, panels = {}, {}, []
                     for m, (name, params) in METHODS.items():
                         lighting = get_method(name, **params).fit(ta, ta.from_image(truths[a]))
@@ -179,26 +184,27 @@ def main():
                             case_angles[m] = sun_angles(lighting, sun[0])
                     probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))
                     row["true light"] = (rms255(ta.from_image(truths[a]), probe_light.render(ta)), rms255(tb.from_image(truths[b]), probe_light.render(tb)))
-                    rows.append(row)
+                    rows[k].append(row)
                     if case_angles:
-                        angles.append(case_angles)
+                        angles[k].append(case_angles)
                     label = f"{names[2 * p + a]}→{names[2 * p + b]}"
                     sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in SUN_COLUMNS) if case_angles else "no sun"
-                    print(f"{label:<9} {probe:<32} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>40}", flush=True)
+                    print(f"{label:<9} {probe:<32} {k:>2} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>40}", flush=True)
                     if args.figures:
-                        stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_{len(rows)}"
-                        save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}")
-    print(f"\n{'mean':<42} " + " ".join(f"{np.mean([r[m][0] for r in rows]):9.2f} / {np.mean([r[m][1] for r in rows]):8.2f}" for m in COLUMNS))
-    for m in ("sparse", "sparse cv"):
-        ratio = np.mean([r[m][1] for r in rows]) / np.mean([r["paper"][1] for r in rows])
-        print(f"{m} / paper mean transfer RMS: {ratio:.2f}; {m} recovery no worse than paper's in "
-              f"{sum(r[m][0] <= r['paper'][0] for r in rows)} of {len(rows)} cases")
-    if angles:
-        print("\nsun angle (°), strongest source (nearest strong source):")
-        for m in SUN_COLUMNS:
-            v = np.array([c[m] for c in angles if m in c])
-            print(f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} ({v[:, 1].max():.2f}), "
-                  f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}")
+                        stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_K{k}_{len(rows[k])}"
+                        save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}, K = {k}")
+    for k in models:
+        print(f"\n{'mean, fitting transport K = ' + str(k):<45} " + " ".join(f"{np.mean([r[m][0] for r in rows[k]]):9.2f} / {np.mean([r[m][1] for r in rows[k]]):8.2f}" for m in COLUMNS))
+        for m in ("sparse", "sparse cv"):
+            ratio = np.mean([r[m][1] for r in rows[k]]) / np.mean([r["paper"][1] for r in rows[k]])
+            print(f"{m} / paper mean transfer RMS: {ratio:.2f}; {m} recovery no worse than paper's in "
+                  f"{sum(r[m][0] <= r['paper'][0] for r in rows[k])} of {len(rows[k])} cases")
+        if angles[k]:
+            print("sun angle (°), strongest source (nearest strong source):")
+            for m in SUN_COLUMNS:
+                v = np.array([c[m] for c in angles[k] if m in c])
+                print(f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} ({v[:, 1].max():.2f}), "
+                      f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}")
 
 
 if __name__ == "__main__":

@@ -194,6 +194,7 @@ def test_bad_bounce_settings_are_refused(settings):
 
 # -- the command line ------------------------------------------------------------------------------------
 SMALL = ["--size", "24", "24", "--directions", "60", "--spp", "1"]
+PROBE = "pedestrian_overpass"
 
 
 def _run(capsys, *argv):
@@ -213,16 +214,16 @@ def test_cli_bounces_flow_through_synth_recover_render_and_insert(tmp_path, caps
     monkeypatch.setenv("SPARSELIGHT_CACHE_DIR", str(tmp_path / "cache"))
     img = {k: tmp_path / f"synth{k}.npy" for k in (1, 3)}
     for k, path in img.items():
-        assert _run(capsys, "synth", "table-chairs", "--envmap", "pedestrian_overpass", "--out", path, "--bounces", k, "--quiet",
+        assert _run(capsys, "synth", "table-chairs", "--envmap", PROBE, "--out", path, "--bounces", k, "--quiet",
                     *SMALL)[0] == 0
     tr = build_transport(builtin_scene("table-chairs", 24, 24), 60, 1, bounces=3)
-    want = tr.to_image(tr.render_weights(envmap_to_weights(bundled_probe("pedestrian_overpass"), tr.omega)))
+    want = tr.to_image(tr.render_weights(envmap_to_weights(bundled_probe(PROBE), tr.omega)))
     np.testing.assert_allclose(read_image(img[3]), want, rtol=1e-6)
     assert read_image(img[3]).sum() > 1.02 * read_image(img[1]).sum()  # interreflections add light
 
     light = tmp_path / "light.json"
-    code, out, err = _run(capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light, "--bounces", 3,
-                          "--json", *SMALL)
+    code, out, err = _run(capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light,
+                          "--bounces", 3, "--json", *SMALL)
     assert code == 0 and json.loads(out)["rms255"] < 5
     code, _, err = _run(capsys, "render", "table-chairs", "--lighting", light, "--out", tmp_path / "r.npy", "--bounces",
                         3, *SMALL)
@@ -235,7 +236,8 @@ def test_cli_bounces_flow_through_synth_recover_render_and_insert(tmp_path, caps
     comp = {}
     for k in (1, 2):
         lk = tmp_path / f"light{k}.json"
-        assert _run(capsys, "recover", "table-chairs", img[1], "--method", "paper", "--out", lk, "--quiet", *SMALL)[0] == 0
+        assert _run(capsys, "recover", "table-chairs", img[1], "--method", "paper", "--out", lk, "--quiet",
+                    *SMALL)[0] == 0
         comp[k] = tmp_path / f"comp{k}.npy"
         assert _run(capsys, "insert", "table-chairs", img[1], "--lighting", lk, "--objects", objects, "--out", comp[k],
                     "--alpha", tmp_path / f"alpha{k}.npy", "--bounces", k, "--quiet", *SMALL)[0] == 0
@@ -246,8 +248,8 @@ def test_cli_bounces_flow_through_synth_recover_render_and_insert(tmp_path, caps
     assert gain[alpha == 0].sum() > 0 and gain[beside].mean() > 0
 
 
-@pytest.mark.parametrize("command", [["synth", "teacup", "--envmap", "pedestrian_overpass"], ["render", "teacup", "--lighting", "x"],
-                                     ["synth", "teacup", "--envmap", "pedestrian_overpass", "--renderer", "mitsuba"]])
+@pytest.mark.parametrize("command", [["synth", "teacup", "--envmap", PROBE], ["render", "teacup", "--lighting", "x"],
+                                     ["synth", "teacup", "--envmap", PROBE, "--renderer", "mitsuba"]])
 @pytest.mark.parametrize("bounces", ["0", "65"])
 def test_cli_refuses_bad_bounces_naming_the_option(tmp_path, capsys, command, bounces):
     from sparselight.lighting import Lighting

@@ -256,7 +256,7 @@ class _CacheIndex:
         return out
 
     def _best_of(self, points, normals, k):
-        """The best of the k nearest cache points by the score of the class docstring, −1 where none faces the same way."""
+        """The best of the k nearest cache points by the class docstring's score; −1 where none faces the same way."""
         dist, idx = self._tree.query(points, k=k, workers=THREADS)
         dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
         cos = np.einsum("nkj,nj->nk", self.normals[idx], normals)
