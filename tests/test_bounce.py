@@ -144,9 +144,9 @@ def test_noise_falls_with_the_final_gather_rays(cavity):
     for rays in (16, 256):
         _, ind = indirect(cavity, 2, pixel_rays=rays, cache_points=16384)
         spread[rays] = np.std(ind / want, axis=0).mean()
-    # 16× the rays: 1/4 of the noise for independent rays, less with the stratification; the cache's
-    # fixed interpolation error is a floor
-    assert spread[256] < 0.4 * spread[16]
+    # 16× the rays: at least the 1/4 of the noise of independent rays (1/√R); the stratified rays do
+    # better (measured 0.32 -> 0.027 RMS, 0.08×), above the floor of the cache's fixed interpolation
+    assert spread[256] < 0.25 * spread[16]
 
 
 def test_source_images_and_subsets_carry_the_interreflections():
