@@ -199,9 +199,12 @@ def test_quick_run_without_mitsuba_uses_labelled_fallback(tmp_path, cache_dir, m
         for label in PEER_LABELS
     )
     assert "UNAVAILABLE" in md
-    # Against the fallback truth (our transport at 4 N: no path-tracing noise), sparse is far below paper.
-    # Measured: mean sparse/paper 0.37 in transfer, 0.27 in recovery.
-    assert doc["sparse_vs_paper"]["transfer"]["ratio"] < 0.6 and doc["sparse_vs_paper"]["recovery"]["ratio"] < 0.5
+    # Against the fallback truth (our transport at 4 N: no path-tracing noise), sparse is below paper.
+    # Measured: mean sparse/paper 0.69 in transfer and 0.79 in recovery (0.37 and 0.27 while the
+    # images of the lightings were rendered on the grid, like this truth; the quick runs now render
+    # them with the draft renderer, whose noise both methods share).
+    assert doc["sparse_vs_paper"]["transfer"]["ratio"] < 0.8, doc["sparse_vs_paper"]["transfer"]
+    assert doc["sparse_vs_paper"]["recovery"]["ratio"] < 0.9, doc["sparse_vs_paper"]["recovery"]
 
 
 def test_paper_numbers_cover_the_comparison():
