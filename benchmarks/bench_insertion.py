@@ -50,8 +50,13 @@ def main():
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     args = ap.parse_args()
     probe_list, where = probes(args.probes)
-    print(f"# Insertion against Mitsuba: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {where}\n")
-    print(f"{'scene':<13} {'probe':<20} {'pixels':>6}  " + "  ".join(f"{m + ' changed/all':>20}" for m in ("no insertion", "no shadows") + METHODS))
+    print(
+        f"# Insertion against Mitsuba: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {where}\n"
+    )
+    print(
+        f"{'scene':<13} {'probe':<20} {'pixels':>6}  "
+        + "  ".join(f"{m + ' changed/all':>20}" for m in ("no insertion", "no shadows") + METHODS)
+    )
     totals = {}
     for name, (centre, radius) in BALLS.items():
         scene = builtin_scene(name, args.size, args.size)
@@ -77,8 +82,12 @@ def main():
                 totals.setdefault(key, []).append((c, e))
                 row.append(f"{c:9.2f} / {e:8.2f}")
             print(f"{name:<13} {probe:<20} {int(changed.sum()):6d}  " + "  ".join(f"{r:>20}" for r in row))
-    print(f"\n{'mean':<34} {'':6s}  " + "  ".join(f"{np.mean([c for c, _ in v]):9.2f} / {np.mean([e for _, e in v]):8.2f}".rjust(20)
-                                                 for v in totals.values()))
+    print(
+        f"\n{'mean':<34} {'':6s}  "
+        + "  ".join(
+            f"{np.mean([c for c, _ in v]):9.2f} / {np.mean([e for _, e in v]):8.2f}".rjust(20) for v in totals.values()
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -132,13 +132,24 @@ def mitsuba_render(scene, probe_name, env, spp, seed, cache, bounces=1):
     """Mitsuba render, cached on disk under ``cache`` (keyed by scene, probe content, spp, seed, variant, bounces)."""
     path = None
     if cache:
-        parts = [scene.content_hash, probe_name, hashlib.sha256(env.tobytes()).hexdigest(), spp, seed, reference.mitsuba_variant()]
+        parts = [
+            scene.content_hash,
+            probe_name,
+            hashlib.sha256(env.tobytes()).hexdigest(),
+            spp,
+            seed,
+            reference.mitsuba_variant(),
+        ]
         key = hashlib.sha256(json.dumps(parts + ([bounces] if bounces > 1 else [])).encode()).hexdigest()[:24]
         path = Path(cache) / "mitsuba" / f"{key}.npy"
         path.parent.mkdir(parents=True, exist_ok=True)
     shape = (scene.camera.height, scene.camera.width, 3)
-    return cached_render(path, shape, lambda: reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed, bounces=bounces),
-                         "Mitsuba render")[0]
+    return cached_render(
+        path,
+        shape,
+        lambda: reference.render_mitsuba(scene, envmap=env, spp=spp, seed=seed, bounces=bounces),
+        "Mitsuba render",
+    )[0]
 
 
 def best_build_times(scene, n, spp, bounces, repeats):
@@ -171,11 +182,23 @@ def main(argv=None):
     )
     parser.add_argument("--cache", default=None, help="folder to keep transports and Mitsuba renders in between runs")
     parser.add_argument("--json", default=None, help="also write the results as JSON here")
-    parser.add_argument("--quick", action="store_true", help="smoke run: 64², N 250/1000, spp 1/4, two probes, 256 Mitsuba spp")
-    parser.add_argument("--bounces", type=int, default=1, metavar="K",
-                        help="also compare the K-bounce transport with Mitsuba at K bounces (default 1: direct light only)")
-    parser.add_argument("--time-repeats", type=int, default=0, metavar="R",
-                        help="with --bounces: also time R uncached builds of T_1 and T_K per scene, N and spp (best of R)")
+    parser.add_argument(
+        "--quick", action="store_true", help="smoke run: 64², N 250/1000, spp 1/4, two probes, 256 Mitsuba spp"
+    )
+    parser.add_argument(
+        "--bounces",
+        type=int,
+        default=1,
+        metavar="K",
+        help="also compare the K-bounce transport with Mitsuba at K bounces (default 1: direct light only)",
+    )
+    parser.add_argument(
+        "--time-repeats",
+        type=int,
+        default=0,
+        metavar="R",
+        help="with --bounces: also time R uncached builds of T_1 and T_K per scene, N and spp (best of R)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.directions, args.spp, args.mitsuba_spp = 64, [250, 1000], [1, 4], 256
@@ -211,8 +234,10 @@ def main(argv=None):
                     t0 = time.perf_counter()
                     transports[k] = build_transport(scene, n, spp, cache=args.cache or False, bounces=k)
                     t_build = time.perf_counter() - t0
-                    log(f"  transport N={n} spp={spp} bounces={k}: {t_build:.1f} s"
-                        + (" (cached)" if transports[k].timings.get("cached") else ""))
+                    log(
+                        f"  transport N={n} spp={spp} bounces={k}: {t_build:.1f} s"
+                        + (" (cached)" if transports[k].timings.get("cached") else "")
+                    )
                 direct = transports[1]
                 for k, transport in transports.items():
                     for name, env in probes.items():
@@ -220,7 +245,9 @@ def main(argv=None):
                         ours = transport.render_weights(weights)
                         a, b = noise[k, name]
                         ref = refs[k, name]
-                        one_noise = rms255(a.reshape(-1, 3)[transport.pixel_index], b, transport.pixel_index, ref) / np.sqrt(2.0)
+                        one_noise = rms255(
+                            a.reshape(-1, 3)[transport.pixel_index], b, transport.pixel_index, ref
+                        ) / np.sqrt(2.0)
                         results.append(
                             {
                                 "scene": scene.name,
@@ -238,14 +265,18 @@ def main(argv=None):
                 if args.bounces > 1 and args.time_repeats > 0:
                     t1, tk, load = best_build_times(scene, n, spp, args.bounces, args.time_repeats)
                     timing.append({"scene": scene.name, "N": n, "spp": spp, "t1_s": t1, "tK_s": tk, "load": load})
-                    log(f"  builds N={n} spp={spp}: T_1 {t1:.1f} s, T_{args.bounces} {tk:.1f} s (best of {args.time_repeats}, "
-                        f"load {load[0]:.1f} -> {load[1]:.1f})")
+                    log(
+                        f"  builds N={n} spp={spp}: T_1 {t1:.1f} s, T_{args.bounces} {tk:.1f} s (best of "
+                        f"{args.time_repeats}, "
+                        f"load {load[0]:.1f} -> {load[1]:.1f})"
+                    )
     direct_results = [r for r in results if r["bounces"] == 1]
 
     # -- tables ------------------------------------------------------------------------------
     spps = args.spp
     print(
-        f"\nRMS (255 scale, Mitsuba max = 255) of the transport image vs Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}²"
+        f"\nRMS (255 scale, Mitsuba max = 255) of the transport image vs Mitsuba ({args.mitsuba_spp} spp × 2 seeds), "
+        f"{args.size}²"
     )
     head = (
         f"{'scene':<14} {'probe':<24} {'N':>5} " + " ".join(f"{'spp=' + str(s):>8}" for s in spps) + f" {'mi noise':>9}"
@@ -272,30 +303,54 @@ def main(argv=None):
     print("\nMitsuba noise: one render's RMS, RMS(seed0 − seed1)/√2; the two-seed reference carries 1/√2 of it.")
     if args.bounces > 1:
         k = args.bounces
-        print(f"\nInterreflections: the {k}-bounce transport vs Mitsuba at {k} bounces (max_depth {k + 1}), against the direct "
-              f"transport vs Mitsuba direct (K = 1); mean RMS over probes")
-        head = (f"{'scene':<14} {'N':>5} {'spp':>4} {'K=1':>7} {'K=' + str(k):>7} {'ratio':>6} {'T1 vs K':>8} "
-                f"{'noise 1':>8} {'noise K':>8}")
+        print(
+            f"\nInterreflections: the {k}-bounce transport vs Mitsuba at {k} bounces (max_depth {k + 1}), against the "
+            "direct "
+            f"transport vs Mitsuba direct (K = 1); mean RMS over probes"
+        )
+        head = (
+            f"{'scene':<14} {'N':>5} {'spp':>4} {'K=1':>7} {'K=' + str(k):>7} {'ratio':>6} {'T1 vs K':>8} "
+            f"{'noise 1':>8} {'noise K':>8}"
+        )
         print(head)
         print("-" * len(head))
         for scene_name in dict.fromkeys(r["scene"] for r in results):
             for n in args.directions:
                 for spp in spps:
+
                     def mean(field, bounces, scene_name=scene_name, n=n, spp=spp):
-                        return np.mean([r[field] for r in results if (r["scene"], r["N"], r["spp"], r["bounces"])
-                                        == (scene_name, n, spp, bounces)])
+                        return np.mean(
+                            [
+                                r[field]
+                                for r in results
+                                if (r["scene"], r["N"], r["spp"], r["bounces"]) == (scene_name, n, spp, bounces)
+                            ]
+                        )
+
                     one, many = mean("rms", 1), mean("rms", k)
-                    print(f"{scene_name:<14} {n:>5} {spp:>4} {one:7.2f} {many:7.2f} {many / one:6.2f} {mean('rms_direct', k):8.2f} "
-                          f"{mean('mitsuba_noise', 1):8.2f} {mean('mitsuba_noise', k):8.2f}")
-        print("T1 vs K: the direct transport against the K-bounce truth (the model error that the interreflections remove).")
+                    print(
+                        f"{scene_name:<14} {n:>5} {spp:>4} {one:7.2f} {many:7.2f} {many / one:6.2f} "
+                        f"{mean('rms_direct', k):8.2f} "
+                        f"{mean('mitsuba_noise', 1):8.2f} {mean('mitsuba_noise', k):8.2f}"
+                    )
+        print(
+            "T1 vs K: the direct transport against the K-bounce truth (the model error that the interreflections "
+            "remove)."
+        )
         if timing:
-            print(f"\nBuild time, uncached, best of {args.time_repeats} (interleaved); load average (1 min) before -> after")
+            print(
+                f"\nBuild time, uncached, best of {args.time_repeats} (interleaved); load average (1 min) before -> "
+                "after"
+            )
             head = f"{'scene':<14} {'N':>5} {'spp':>4} {'T_1 s':>7} {'T_' + str(k) + ' s':>7} {'ratio':>6} {'load':>11}"
             print(head)
             print("-" * len(head))
             for t in timing:
-                print(f"{t['scene']:<14} {t['N']:>5} {t['spp']:>4} {t['t1_s']:7.1f} {t['tK_s']:7.1f} {t['tK_s'] / t['t1_s']:6.2f} "
-                      f"{t['load'][0]:5.1f}->{t['load'][1]:.1f}")
+                print(
+                    f"{t['scene']:<14} {t['N']:>5} {t['spp']:>4} {t['t1_s']:7.1f} {t['tK_s']:7.1f} "
+                    f"{t['tK_s'] / t['t1_s']:6.2f} "
+                    f"{t['load'][0]:5.1f}->{t['load'][1]:.1f}"
+                )
     print(f"total {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps({"results": results, "timing": timing} if timing else results, indent=1))

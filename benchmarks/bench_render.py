@@ -61,8 +61,13 @@ def load():
 
 def sun_and_sky():
     """A sun at 50° elevation plus a bluish sky brighter at the zenith (SH degree 2, positive on H⁺), RGB."""
-    sun = np.array([np.cos(np.radians(50)) * np.cos(np.radians(30)), np.cos(np.radians(50)) * np.sin(np.radians(30)),
-                    np.sin(np.radians(50))])
+    sun = np.array(
+        [
+            np.cos(np.radians(50)) * np.cos(np.radians(30)),
+            np.cos(np.radians(50)) * np.sin(np.radians(30)),
+            np.sin(np.radians(50)),
+        ]
+    )
     # radiance (0.5 + 0.4 z + 0.1 x) × colour, projected on real SH by least squares at dense directions
     rng = np.random.default_rng(0)
     w = rng.normal(size=(4000, 3))
@@ -102,8 +107,10 @@ def recovered(scene, probe, cache):
     light_path = Path(cache) / "lightings" / f"{key}.json" if cache else None
     if light_path is not None and light_path.exists():
         return Lighting.load(light_path)
-    image = _cached(Path(cache) / "mitsuba" / f"{key}.npy" if cache else None,
-                    lambda: reference.render_mitsuba(scene, envmap=env, spp=FIT_SPP, seed=0))
+    image = _cached(
+        Path(cache) / "mitsuba" / f"{key}.npy" if cache else None,
+        lambda: reference.render_mitsuba(scene, envmap=env, spp=FIT_SPP, seed=0),
+    )
     tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=cache or False)
     lighting = get_method("sparse").fit(tr, tr.from_image(image))
     if light_path is not None:
@@ -146,12 +153,17 @@ def tables(rows, cfgs, timing, args):
         print(f"{first:<42} {grid:6.2f} " + " ".join(f"{c:9.2f}" for c in cells) + noise)
 
     for r in rows:
-        line(f"{r['scene']:<13} {r['lighting']}", r["grid"], [r[lab]["rms"] for lab in labels],
-             f" {r['mitsuba_noise']:9.2f}")
+        line(
+            f"{r['scene']:<13} {r['lighting']}",
+            r["grid"],
+            [r[lab]["rms"] for lab in labels],
+            f" {r['mitsuba_noise']:9.2f}",
+        )
     for what, f in (("mean", np.mean), ("max", np.max)):
         line(what, f([r["grid"] for r in rows]), [f([r[lab]["rms"] for r in rows]) for lab in labels])
-    print(f"\nper configuration, mean (max) over the {len(rows)} cases; noise = RMS of the std over {args.seeds} "
-          "seeds;")
+    print(
+        f"\nper configuration, mean (max) over the {len(rows)} cases; noise = RMS of the std over {args.seeds} seeds;"
+    )
     print("net = sqrt(RMS² − reference noise²), the error against a converged reference; times best of the seeds")
     for lab in labels:
         spp, edge, rays = cfgs[lab]
@@ -161,8 +173,10 @@ def tables(rows, cfgs, timing, args):
             return f"{np.mean(values):.2f} ({np.max(values):.2f})" if values else "n/a"
 
         t_big = "".join(f", {k}: {w:.1f} s wall / {c:.1f} s CPU" for k, (w, c) in timing.get(lab, {}).items())
-        print(f"  {lab:<9} {spp}/{edge} spp, {rays} rays/px: RMS {stat('rms')}, net {stat('rms_net')}, "
-              f"noise {stat('noise')}, {stat('seconds')} s wall, {stat('cpu_seconds')} s CPU at {args.size}²{t_big}")
+        print(
+            f"  {lab:<9} {spp}/{edge} spp, {rays} rays/px: RMS {stat('rms')}, net {stat('rms_net')}, "
+            f"noise {stat('noise')}, {stat('seconds')} s wall, {stat('cpu_seconds')} s CPU at {args.size}²{t_big}"
+        )
 
 
 def main(argv=None):
@@ -172,14 +186,20 @@ def main(argv=None):
     parser.add_argument("--probes", nargs="*", default=list(PROBES), help="bundled probes to recover lightings from")
     parser.add_argument("--mitsuba-spp", type=int, default=4096, help="per seed, power of 4 (default 4096)")
     parser.add_argument("--seeds", type=int, default=4, help="our renders per case, for the noise and best-of time")
-    parser.add_argument("--configs", nargs="*", default=[], metavar="SPP:EDGE:RAYS",
-                        help="more (spp, edge_spp, rays per pixel) to evaluate")
+    parser.add_argument(
+        "--configs",
+        nargs="*",
+        default=[],
+        metavar="SPP:EDGE:RAYS",
+        help="more (spp, edge_spp, rays per pixel) to evaluate",
+    )
     parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
     parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
     parser.add_argument("--cache", default=None)
     parser.add_argument("--json", default=None)
-    parser.add_argument("--quick", action="store_true",
-                        help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing")
+    parser.add_argument(
+        "--quick", action="store_true", help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing"
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.scenes, args.probes = 64, ["teacup"], ["pedestrian_overpass"]
@@ -204,8 +224,12 @@ def main(argv=None):
             ref = 0.5 * (a + b)
             if lighting.channels == 1:
                 ref = ref.mean(axis=2)
-            row = {"scene": name, "lighting": lname, "n_sources": lighting.n_sources,
-                   "mitsuba_noise": rms255(ref[mask], ref[mask] + 0.5 * (a - b)[mask].reshape(ref[mask].shape))}
+            row = {
+                "scene": name,
+                "lighting": lname,
+                "n_sources": lighting.n_sources,
+                "mitsuba_noise": rms255(ref[mask], ref[mask] + 0.5 * (a - b)[mask].reshape(ref[mask].shape)),
+            }
             grid = grid_tr.to_image(lighting.render_on_grid(grid_tr))
             row["grid"] = rms255(ref[mask], grid[mask])
             scale = 255.0 / ref[mask].max()
@@ -215,13 +239,20 @@ def main(argv=None):
                 noise = float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None
                 # the reference's noise adds in quadrature: sqrt(RMS² − its noise²) estimates the error
                 # against a converged reference
-                row[label] = {"rms": rms, "rms_net": float(np.sqrt(max(rms**2 - row["mitsuba_noise"] ** 2, 0.0))),
-                              "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]), "noise": noise,
-                              "seconds": best, "cpu_seconds": cpu}
+                row[label] = {
+                    "rms": rms,
+                    "rms_net": float(np.sqrt(max(rms**2 - row["mitsuba_noise"] ** 2, 0.0))),
+                    "rms_mean_of_seeds": rms255(ref[mask], imgs.mean(0)[mask]),
+                    "noise": noise,
+                    "seconds": best,
+                    "cpu_seconds": cpu,
+                }
             rows.append(row)
             cells = ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs)
-            log(f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; "
-                f"grid {row['grid']:.2f}; {cells}")
+            log(
+                f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; "
+                f"grid {row['grid']:.2f}; {cells}"
+            )
 
     timing = {}
     if args.time_size:
@@ -234,8 +265,10 @@ def main(argv=None):
             for lname, lighting in cases.items():
                 key = f"{args.time_size}² table-chairs {lname}"
                 timing.setdefault(label, {})[key] = ours(scene, lighting, cfg, args.repeat)[1:]
-                log(f"{key} {label}: {timing[label][key][0]:.1f} s wall, {timing[label][key][1]:.1f} s CPU "
-                    f"(best of {args.repeat}; {load()})")
+                log(
+                    f"{key} {label}: {timing[label][key][0]:.1f} s wall, {timing[label][key][1]:.1f} s CPU "
+                    f"(best of {args.repeat}; {load()})"
+                )
 
     tables(rows, cfgs, timing, args)
     print(f"\nend: {load()}; total {time.perf_counter() - t_start:.0f} s")

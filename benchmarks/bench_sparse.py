@@ -67,7 +67,9 @@ def rms(image, truth):
 
 
 def find_sun(env, *, radius_deg=5.0, rel=0.01, min_fraction=0.25):
-    """The probe's sun: texels ≥ ``rel`` × the brightest within ``radius_deg`` of it, if they hold ≥ ``min_fraction`` of the upper hemisphere's power.
+    """The probe's sun: texels ≥ ``rel`` × the brightest within ``radius_deg`` of it,
+
+    if they hold ≥ ``min_fraction`` of the upper hemisphere's power.
 
     Returns (direction (3,), mask (H, W) bool, irradiance (C,)) or None.
     """
@@ -104,7 +106,9 @@ def truth_images(env, sun, transports):
             dirs, irr = sun[0][None], sun[2][None]
         w = envmap_to_weights(env_rest, fine.omega)
         keep = np.any(w > 0, axis=1)
-        standin = Lighting(np.zeros((3, 0)), np.vstack([fine.omega[keep], dirs]), np.vstack([w[keep], irr])).render_on_grid(fine)
+        standin = Lighting(
+            np.zeros((3, 0)), np.vstack([fine.omega[keep], dirs]), np.vstack([w[keep], irr])
+        ).render_on_grid(fine)
         out[name] = {"in-model": in_model, "stand-in": standin}
     return out
 
@@ -123,9 +127,14 @@ def evaluate(method_factory, transports, truths, setting):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True,
-                        help="transport cache folder (default: sparselight's, $SPARSELIGHT_CACHE_DIR or ~/.cache/sparselight)")
-    parser.add_argument("--probes", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)")
+    parser.add_argument(
+        "--cache",
+        default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True,
+        help="transport cache folder (default: sparselight's, $SPARSELIGHT_CACHE_DIR or ~/.cache/sparselight)",
+    )
+    parser.add_argument(
+        "--probes", type=Path, default=SHARED_PROBES, help="folder of full-size probes (default ../shared/probes)"
+    )
     parser.add_argument("--quick", action="store_true", help="in-model setting only (no fine transports)")
     parser.add_argument("--setting", choices=("in-model", "stand-in"), help="run one setting only")
     parser.add_argument("--timing", action="store_true", help="timings only (no RMS tables)")
@@ -152,7 +161,14 @@ def main():
         env = read_envmap(probe)
         sun = find_sun(env)
         if args.quick:
-            truths = {n: {"in-model": Lighting.from_weights(transports[n]["fit"], envmap_to_weights(env, transports[n]["fit"].omega)).render_on_grid(transports[n]["fit"])} for n in SCENES}
+            truths = {
+                n: {
+                    "in-model": Lighting.from_weights(
+                        transports[n]["fit"], envmap_to_weights(env, transports[n]["fit"].omega)
+                    ).render_on_grid(transports[n]["fit"])
+                }
+                for n in SCENES
+            }
         else:
             truths = truth_images(env, sun, transports)
         for setting in settings:
@@ -168,12 +184,17 @@ def main():
                     for m in methods:
                         L = res[m][pair][2]
                         strongest = L.directions[np.argmax(L.irradiance.mean(axis=1))] if L.n_sources else None
-                        suns.append((probe.stem, pair[0], m, angle_deg(strongest, sun[0]) if strongest is not None else np.nan))
+                        suns.append(
+                            (probe.stem, pair[0], m, angle_deg(strongest, sun[0]) if strongest is not None else np.nan)
+                        )
             print(f"  done {probe.stem} {setting}", flush=True)
 
     for setting in settings if not args.timing else ():
         print(f"\n## Recovery and transfer RMS ({setting}; 255 = truth's max)\n")
-        print(f"{'probe':<20} {'fit → render':<26} {'rec paper':>9} {'rec sparse':>10} {'tra paper':>9} {'tra sparse':>10} {'ratio':>6} {'λ/λmax':>8} {'k':>4}")
+        print(
+            f"{'probe':<20} {'fit → render':<26} {'rec paper':>9} {'rec sparse':>10} {'tra paper':>9} "
+            f"{'tra sparse':>10} {'ratio':>6} {'λ/λmax':>8} {'k':>4}"
+        )
         tr_ratio, rec_ratio = [], []
         for s, probe, (a, b), r, L in rows:
             if s != setting:
@@ -181,12 +202,18 @@ def main():
             ratio = r["sparse"][1] / r["paper"][1]
             tr_ratio.append(ratio)
             rec_ratio.append(r["sparse"][0] / r["paper"][0])
-            print(f"{probe:<20} {a + ' → ' + b:<26} {r['paper'][0]:9.3f} {r['sparse'][0]:10.3f} {r['paper'][1]:9.3f} {r['sparse'][1]:10.3f} {ratio:6.2f} {L.params['lambda_ratio']:8.1e} {L.n_sources:4d}")
+            print(
+                f"{probe:<20} {a + ' → ' + b:<26} {r['paper'][0]:9.3f} {r['sparse'][0]:10.3f} {r['paper'][1]:9.3f} "
+                f"{r['sparse'][1]:10.3f} {ratio:6.2f} {L.params['lambda_ratio']:8.1e} {L.n_sources:4d}"
+            )
         for m in methods:
             rec = statistics.mean(v[3][m][0] for v in rows if v[0] == setting)
             tra = statistics.mean(v[3][m][1] for v in rows if v[0] == setting)
             print(f"{'mean':<20} {m:<26} recovery {rec:7.3f}  transfer {tra:7.3f}")
-        print(f"mean ratio sparse/paper: transfer {statistics.mean(tr_ratio):.3f}, recovery {statistics.mean(rec_ratio):.3f}")
+        print(
+            f"mean ratio sparse/paper: transfer {statistics.mean(tr_ratio):.3f}, recovery "
+            f"{statistics.mean(rec_ratio):.3f}"
+        )
 
     if suns:
         print("\n## Strongest recovered source vs the probe's sun (stand-in setting), degrees\n")
@@ -210,12 +237,19 @@ def best_of(factory, transport, image, repeats=3):
 
 
 def print_timings(transports, timing_images, load_before):
-    print(f"\n## Timings against issue #8, N = {FIT[0]}, 128², {FIT[1]} sub-pixels (best of 3 after a warm-up; seconds)\n")
+    print(
+        f"\n## Timings against issue #8, N = {FIT[0]}, 128², {FIT[1]} sub-pixels (best of 3 after a warm-up; seconds)\n"
+    )
     print("fit = solve_s: everything that depends on the image (Tᵀb, the scaled lasso's solves, selection, refit, SH);")
     print("basis_s, the method's image-independent Gram data cached per transport (its harmonic projection; TᵀT")
     print("itself is cached on the transport), is excluded and printed once per scene.")
-    print("refine = refine_s: the off-grid refinement with its ray tracing. Targets: fit < 0.05 s, fit + refine < 2 s.\n")
-    print(f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} {'λ/λmax':>8} {'cv fit':>7} {'fixed-λ fit':>11}")
+    print(
+        "refine = refine_s: the off-grid refinement with its ray tracing. Targets: fit < 0.05 s, fit + refine < 2 s.\n"
+    )
+    print(
+        f"{'scene':<13} {'image':<20} {'fit':>7} {'':4} {'refine':>7} {'fit+ref':>8} {'':4} {'k':>4} {'traces':>6} "
+        f"{'λ/λmax':>8} {'cv fit':>7} {'fixed-λ fit':>11}"
+    )
     verdict = {"fit": [], "total": []}
     for name in SCENES:
         tr = transports[name]["fit"]
@@ -235,13 +269,23 @@ def print_timings(transports, timing_images, load_before):
             ok_fit, ok_total = fit < 0.05, fit + refine < 2.0
             verdict["fit"].append(ok_fit)
             verdict["total"].append(ok_total)
-            print(f"{name:<13} {label:<20} {fit:7.3f} {'PASS' if ok_fit else 'FAIL':4} {refine:7.3f} {fit + refine:8.3f} {'PASS' if ok_total else 'FAIL':4} "
-                  f"{L.params['n_support']:4d} {L.params['n_traces']:6d} {L.params['lambda_ratio']:8.1e} {cv['solve_s']:7.3f} {fixed['solve_s']:11.3f}")
-    print(f"\nfit < 0.05 s: {sum(verdict['fit'])}/{len(verdict['fit'])} PASS; fit + refine < 2 s: {sum(verdict['total'])}/{len(verdict['total'])} PASS")
+            print(
+                f"{name:<13} {label:<20} {fit:7.3f} {'PASS' if ok_fit else 'FAIL':4} {refine:7.3f} {fit + refine:8.3f} "
+                f"{'PASS' if ok_total else 'FAIL':4} "
+                f"{L.params['n_support']:4d} {L.params['n_traces']:6d} {L.params['lambda_ratio']:8.1e} "
+                f"{cv['solve_s']:7.3f} {fixed['solve_s']:11.3f}"
+            )
+    print(
+        f"\nfit < 0.05 s: {sum(verdict['fit'])}/{len(verdict['fit'])} PASS; fit + refine < 2 s: "
+        f"{sum(verdict['total'])}/{len(verdict['total'])} PASS"
+    )
     print("k: sources selected (n_support); cv fit: the same image with lambda_rule='cv' (5-fold cross-validation);")
     print("fixed-λ fit: with lambda_ratio given (no choice of λ).")
-    print(f"load average (1, 5, 15 min) before: {', '.join(f'{v:.1f}' for v in load_before)}; after: "
-          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores (shared machine: other jobs inflate these)")
+    print(
+        f"load average (1, 5, 15 min) before: {', '.join(f'{v:.1f}' for v in load_before)}; after: "
+        f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores (shared machine: other jobs inflate "
+        "these)"
+    )
 
 
 def forget_gram_data(transport):

@@ -59,7 +59,12 @@ from sparselight.sphere import equirect_directions  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 
 # column -> (method, hyper-parameters); "sparse cv" is sparse with its other λ rule
-METHODS = {"sh": ("sh", {}), "paper": ("paper", {}), "sparse": ("sparse", {}), "sparse cv": ("sparse", {"lambda_rule": "cv"})}
+METHODS = {
+    "sh": ("sh", {}),
+    "paper": ("paper", {}),
+    "sparse": ("sparse", {}),
+    "sparse cv": ("sparse", {"lambda_rule": "cv"}),
+}
 COLUMNS = tuple(METHODS) + ("true light",)  # the probe itself on the fitting grid: the model's floor
 SUN_COLUMNS = ("paper", "sparse", "sparse cv")
 SPP = 4  # sub-pixel samples of the fitting transport
@@ -90,7 +95,7 @@ def _primitive(rng):
 
 
 def sun_angles(lighting, sun):
-    """Degrees from the sun direction (3,) to the strongest source, and to the nearest source with ≥ ½ its irradiance."""
+    """Degrees from the sun direction (3,) to the strongest source, and to the nearest with ≥ ½ its irradiance."""
     power = lighting.irradiance.mean(axis=1)
     strong = lighting.directions[power >= 0.5 * power.max()]
     return angle_deg(lighting.directions[np.argmax(power)], sun), min(angle_deg(d, sun) for d in strong)
@@ -109,11 +114,19 @@ def random_scene(rng, folder, name):
     objects.append({"builtin": "ground", "size": 30.0, "albedo": float(rng.uniform(0.5, 0.85))})
     azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(25, 60))
     distance = rng.uniform(6.0, 8.0)
-    eye = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    eye = distance * np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+    )
     width = 128
     height = int(rng.choice([96, 112, 128]))
-    camera = {"eye": eye.round(4).tolist(), "target": [0.0, 0.0, 0.4], "up": [0, 0, 1],
-              "fov_y": float(rng.uniform(38, 50)), "width": width, "height": height}
+    camera = {
+        "eye": eye.round(4).tolist(),
+        "target": [0.0, 0.0, 0.4],
+        "up": [0, 0, 1],
+        "fov_y": float(rng.uniform(38, 50)),
+        "width": width,
+        "height": height,
+    }
     path = folder / f"{name}.json"
     path.write_text(json.dumps({"camera": camera, "objects": objects}, indent=1))
     return path
@@ -136,42 +149,65 @@ def sun_sky(rng, width=1024):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--pairs", type=int, default=2, help="scene pairs (each scene is fitted and is the other's transfer target)")
+    ap.add_argument(
+        "--pairs", type=int, default=2, help="scene pairs (each scene is fitted and is the other's transfer target)"
+    )
     ap.add_argument("--skies", type=int, default=2, help="synthetic sun-sky probes")
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--directions", type=int, default=977)
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
-    ap.add_argument("--bounces", type=int, default=1, help="Mitsuba light bounces (1: direct light, the methods' model)")
-    ap.add_argument("--model-bounces", type=int, nargs="+", default=[1], metavar="K",
-                    help="bounces of the fitting (and rendering) transports, one set of rows per K (default 1)")
+    ap.add_argument(
+        "--bounces", type=int, default=1, help="Mitsuba light bounces (1: direct light, the methods' model)"
+    )
+    ap.add_argument(
+        "--model-bounces",
+        type=int,
+        nargs="+",
+        default=[1],
+        metavar="K",
+        help="bounces of the fitting (and rendering) transports, one set of rows per K (default 1)",
+    )
     ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     ap.add_argument("--figures", type=Path, help="write a transfer panel per case here")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     real, where = probes(args.probes)
-    probe_list = [(f"{n} turned {a:.0f}°", rotate_envmap(env, a)) for (n, env), a in zip(real, rng.uniform(0, 360, len(real)))]
+    probe_list = [
+        (f"{n} turned {a:.0f}°", rotate_envmap(env, a)) for (n, env), a in zip(real, rng.uniform(0, 360, len(real)))
+    ]
     probe_list += [sun_sky(rng) for _ in range(args.skies)]
     if args.figures:
         from sparselight.plot import save_panels
 
         args.figures.mkdir(parents=True, exist_ok=True)
-    print(f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "
-          f"Mitsuba {args.mitsuba_spp} spp and {args.bounces} bounce(s), {where}, {args.skies} synthetic skies\n")
+    print(
+        f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "
+        f"Mitsuba {args.mitsuba_spp} spp and {args.bounces} bounce(s), {where}, {args.skies} synthetic skies\n"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         names = [f"s{i}" for i in range(2 * args.pairs)]
         scenes = [load_scene(random_scene(rng, Path(tmp), name)) for name in names]
         for name, sc in zip(names, scenes):
             kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
             print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
-        models = {k: [build_transport(sc, args.directions, SPP, cache=args.cache, bounces=k) for sc in scenes]
-                  for k in args.model_bounces}
-        print(f"\n{'pair':<9} {'probe':<32} {'K':>2} " + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS) + f" {'sun angle (°) paper  sparse  sparse cv':>40}")
+        models = {
+            k: [build_transport(sc, args.directions, SPP, cache=args.cache, bounces=k) for sc in scenes]
+            for k in args.model_bounces
+        }
+        print(
+            f"\n{'pair':<9} {'probe':<32} {'K':>2} "
+            + " ".join(f"{m + ' rec/transfer':>20}" for m in COLUMNS)
+            + f" {'sun angle (°) paper  sparse  sparse cv':>40}"
+        )
         rows, angles = {k: [] for k in models}, {k: [] for k in models}
         for p in range(args.pairs):
             for probe, env in probe_list:
                 sun = find_sun(env)
-                truths = [render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp, bounces=args.bounces) for i in (2 * p, 2 * p + 1)]
+                truths = [
+                    render_mitsuba(scenes[i], envmap=env, spp=args.mitsuba_spp, bounces=args.bounces)
+                    for i in (2 * p, 2 * p + 1)
+                ]
                 for (a, b), k in ((ab, k) for ab in ((0, 1), (1, 0)) for k in models):
                     ta, tb = models[k][2 * p + a], models[k][2 * p + b]
                     row, case_angles, panels = {}, {}, []
@@ -184,28 +220,53 @@ def main():
                         if sun is not None and m != "sh" and lighting.n_sources:
                             case_angles[m] = sun_angles(lighting, sun[0])
                     probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))
-                    row["true light"] = (rms255(ta.from_image(truths[a]), probe_light.render_on_grid(ta)), rms255(tb.from_image(truths[b]), probe_light.render_on_grid(tb)))
+                    row["true light"] = (
+                        rms255(ta.from_image(truths[a]), probe_light.render_on_grid(ta)),
+                        rms255(tb.from_image(truths[b]), probe_light.render_on_grid(tb)),
+                    )
                     rows[k].append(row)
                     if case_angles:
                         angles[k].append(case_angles)
                     label = f"{names[2 * p + a]}→{names[2 * p + b]}"
-                    sun_text = "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in SUN_COLUMNS) if case_angles else "no sun"
-                    print(f"{label:<9} {probe:<32} {k:>2} " + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS) + f" {sun_text:>40}", flush=True)
+                    sun_text = (
+                        "  ".join("{:.1f} ({:.1f})".format(*case_angles.get(m, (np.nan, np.nan))) for m in SUN_COLUMNS)
+                        if case_angles
+                        else "no sun"
+                    )
+                    print(
+                        f"{label:<9} {probe:<32} {k:>2} "
+                        + " ".join(f"{row[m][0]:9.2f} / {row[m][1]:8.2f}" for m in COLUMNS)
+                        + f" {sun_text:>40}",
+                        flush=True,
+                    )
                     if args.figures:
                         stem = f"{label.replace('→', '_to_')}_{probe.split()[0]}_K{k}_{len(rows[k])}"
-                        save_panels(args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}, K = {k}")
+                        save_panels(
+                            args.figures / f"{stem}.png", truths[b], panels, title=f"transfer {label}, {probe}, K = {k}"
+                        )
     for k in models:
-        print(f"\n{'mean, fitting transport K = ' + str(k):<45} " + " ".join(f"{np.mean([r[m][0] for r in rows[k]]):9.2f} / {np.mean([r[m][1] for r in rows[k]]):8.2f}" for m in COLUMNS))
+        print(
+            f"\n{'mean, fitting transport K = ' + str(k):<45} "
+            + " ".join(
+                f"{np.mean([r[m][0] for r in rows[k]]):9.2f} / {np.mean([r[m][1] for r in rows[k]]):8.2f}"
+                for m in COLUMNS
+            )
+        )
         for m in ("sparse", "sparse cv"):
             ratio = np.mean([r[m][1] for r in rows[k]]) / np.mean([r["paper"][1] for r in rows[k]])
-            print(f"{m} / paper mean transfer RMS: {ratio:.2f}; {m} recovery no worse than paper's in "
-                  f"{sum(r[m][0] <= r['paper'][0] for r in rows[k])} of {len(rows[k])} cases")
+            print(
+                f"{m} / paper mean transfer RMS: {ratio:.2f}; {m} recovery no worse than paper's in "
+                f"{sum(r[m][0] <= r['paper'][0] for r in rows[k])} of {len(rows[k])} cases"
+            )
         if angles[k]:
             print("sun angle (°), strongest source (nearest strong source):")
             for m in SUN_COLUMNS:
                 v = np.array([c[m] for c in angles[k] if m in c])
-                print(f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} ({v[:, 1].max():.2f}), "
-                      f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}")
+                print(
+                    f"  {m}: median {np.median(v[:, 0]):.2f} ({np.median(v[:, 1]):.2f}), max {v[:, 0].max():.2f} "
+                    f"({v[:, 1].max():.2f}), "
+                    f"under 2° in {int((v[:, 0] < 2).sum())} ({int((v[:, 1] < 2).sum())}) of {len(v)}"
+                )
 
 
 if __name__ == "__main__":

@@ -70,7 +70,9 @@ def test_sdp_quadrature_is_exact(domain):
     assert A.shape == (36, 36, 121)
     assert np.abs(A - finer).max() < 1e-12
     assert np.array_equal(A, A.transpose(1, 0, 2))
-    assert _product_rule(20, domain)[1].sum() == pytest.approx(2 * np.pi if domain == "hemisphere" else 4 * np.pi, rel=1e-14)
+    assert _product_rule(20, domain)[1].sum() == pytest.approx(
+        2 * np.pi if domain == "hemisphere" else 4 * np.pi, rel=1e-14
+    )
 
 
 def test_sdp_constant_lighting_closed_form():
@@ -150,8 +152,10 @@ def test_sdp_negative_part_is_measured_and_reported(transport, sdp_single, capsy
         fraction = lighting.params["negative_power_fraction"][0]
         L = real_sh(10, omega) @ lighting.sh[0]
         with capsys.disabled():
-            print(f"\nSDP ({domain}), one directional source: min L = {min_radiance:.3f} (max L = {L.max():.3f}), "
-                  f"negative power fraction = {fraction:.3f}, RMS = {rms255(lighting.render_on_grid(transport), b):.2f}")
+            print(
+                f"\nSDP ({domain}), one directional source: min L = {min_radiance:.3f} (max L = {L.max():.3f}), "
+                f"negative power fraction = {fraction:.3f}, RMS = {rms255(lighting.render_on_grid(transport), b):.2f}"
+            )
         assert min_radiance == pytest.approx(L.min(), abs=0.02 * np.abs(L).max())
         independent = np.sum(weight * np.maximum(-L, 0)) / np.sum(weight * np.abs(L))
         assert fraction == pytest.approx(independent, abs=0.01)
@@ -309,7 +313,9 @@ def test_haar_rgb_is_per_channel_and_round_trips(transport, rng):
     assert lighting.channels == 3 and method.coef_.shape == (3, 102)
     assert rms255(lighting.render_on_grid(transport), image) < 1.0
     gray = HaarMethod().fit(transport, b[:, 2])
-    assert np.allclose(gray.render_on_grid(transport), lighting.render_on_grid(transport)[:, 2] / transport.chroma[:, 2], atol=1e-3)
+    assert np.allclose(
+        gray.render_on_grid(transport), lighting.render_on_grid(transport)[:, 2] / transport.chroma[:, 2], atol=1e-3
+    )
     doc = json.loads(json.dumps(lighting.to_dict()))
     again = Lighting.from_dict(doc)
     assert np.array_equal(again.render_on_grid(transport), lighting.render_on_grid(transport))

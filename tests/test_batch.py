@@ -98,7 +98,9 @@ def test_batch_fits_every_frame_and_reports_the_broken_one(cluster, scene, trans
         here = get_method("sparse").fit(transport, b)
         there = Lighting.load(tmp_path / "lighting" / f"{row['frame']}.json")
         assert there.params["batch"]["image"] == str(path)
-        np.testing.assert_allclose(there.render_on_grid(transport), here.render_on_grid(transport), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(
+            there.render_on_grid(transport), here.render_on_grid(transport), rtol=1e-6, atol=1e-9
+        )
         dominant = here.dominant_direction()
         assert row["elevation_deg"] == pytest.approx(dominant["elevation_deg"], abs=1e-6)
         assert row["irradiance"] == pytest.approx(dominant["irradiance"], rel=1e-6)

@@ -39,8 +39,17 @@ def open_sphere(albedo=0.8, size=24):
     """The sphere of radius R with its cap above z = R cos α removed, and a camera at its centre looking down."""
     theta = np.linspace(ALPHA, np.pi, N_LAT + 1)[:-1]  # rings, the rim first; the south pole apart
     phi = 2 * np.pi * np.arange(N_LON) / N_LON
-    rings = np.stack([np.outer(np.sin(theta), np.cos(phi)), np.outer(np.sin(theta), np.sin(phi)),
-                      np.outer(np.cos(theta), np.ones(N_LON))], axis=-1).reshape(-1, 3) * R
+    rings = (
+        np.stack(
+            [
+                np.outer(np.sin(theta), np.cos(phi)),
+                np.outer(np.sin(theta), np.sin(phi)),
+                np.outer(np.cos(theta), np.ones(N_LON)),
+            ],
+            axis=-1,
+        ).reshape(-1, 3)
+        * R
+    )
     vertices = np.vstack([rings, [[0.0, 0.0, -R]]])
     faces = []
     for i in range(N_LAT - 1):
@@ -156,8 +165,9 @@ def test_source_images_and_subsets_carry_the_interreflections():
     rows = np.arange(0, tr.n_pixels, 3)
     w = np.linspace(0.5, 2.0, len(rows))
     sub = tr.subset(rows, w)
-    np.testing.assert_allclose(sub.source_images(tr.omega[:3]), tr.T[rows, :3] * np.sqrt(w)[:, None], rtol=1e-5,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        sub.source_images(tr.omega[:3]), tr.T[rows, :3] * np.sqrt(w)[:, None], rtol=1e-5, atol=1e-7
+    )
     off_grid = np.array([[0.3, 0.2, 0.9]]) / np.linalg.norm([0.3, 0.2, 0.9])
     direct = build_transport(scene, 40, 1, cache=False)
     assert np.all(tr.source_images(off_grid) >= direct.source_images(off_grid) - 1e-7)
@@ -173,8 +183,10 @@ def test_cached_by_bounces_and_settings(tmp_path):
     np.testing.assert_array_equal(again.T, first.T)
     off_grid = np.array([[0.0, 0.6, 0.8]])
     np.testing.assert_array_equal(again.source_images(off_grid), first.source_images(off_grid))
-    other = [build_transport(scene, bounces=4, **kw), build_transport(scene, bounces=3, **kw,
-                                                                       bounce_settings=BounceSettings(pixel_rays=16))]
+    other = [
+        build_transport(scene, bounces=4, **kw),
+        build_transport(scene, bounces=3, **kw, bounce_settings=BounceSettings(pixel_rays=16)),
+    ]
     assert not any(t.timings.get("cached") for t in other)
     assert not np.array_equal(other[0].T, first.T) and not np.array_equal(other[1].T, first.T)
     assert build_transport(scene, bounces=1, **kw).timings.get("cached")  # the direct part, cached on the way
@@ -214,20 +226,24 @@ def test_cli_bounces_flow_through_synth_and_recover(tmp_path, capsys, monkeypatc
     monkeypatch.setenv("SPARSELIGHT_CACHE_DIR", str(tmp_path / "cache"))
     img = {k: tmp_path / f"synth{k}.npy" for k in (1, 3)}
     for k, path in img.items():
-        assert _run(capsys, "synth", "table-chairs", "--envmap", PROBE, "--out", path, "--bounces", k, "--quiet",
-                    *SMALL)[0] == 0
+        assert (
+            _run(capsys, "synth", "table-chairs", "--envmap", PROBE, "--out", path, "--bounces", k, "--quiet", *SMALL)[
+                0
+            ]
+            == 0
+        )
     tr = build_transport(builtin_scene("table-chairs", 24, 24), 60, 1, bounces=3)
     want = tr.to_image(tr.render_weights(envmap_to_weights(bundled_probe(PROBE), tr.omega)))
     np.testing.assert_allclose(read_image(img[3]), want, rtol=1e-6)
     assert read_image(img[3]).sum() > 1.02 * read_image(img[1]).sum()  # interreflections add light
 
     light = tmp_path / "light.json"
-    code, out, err = _run(capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light,
-                          "--bounces", 3, "--json", *SMALL)
+    code, out, err = _run(
+        capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light, "--bounces", 3, "--json", *SMALL
+    )
     assert code == 0 and json.loads(out)["rms255"] < 5
     # render and insert draw images of the lighting with `sparselight.render` (direct light only:
     # the renderer has no interreflections yet), so they take no --bounces.
-
 
 
 def test_cli_experiment_takes_bounces():

@@ -32,14 +32,18 @@ def test_synth_recover_render_envmap_round_trip(tmp_path, capsys):
     assert _run(capsys, "synth", "teacup", "--envmap", "pedestrian_overpass", "--out", img, "--quiet", *SMALL)[0] == 0
     assert read_image(img).shape == (32, 32, 3)
     light, rec = tmp_path / "light.json", tmp_path / "rec.exr"
-    code, out, _ = _run(capsys, "recover", "teacup", img, "--method", "paper", "--out", light, "--render", rec, "--json", *SMALL)
+    code, out, _ = _run(
+        capsys, "recover", "teacup", img, "--method", "paper", "--out", light, "--render", rec, "--json", *SMALL
+    )
     assert code == 0
     summary = json.loads(out)
     assert summary["method"] == "paper" and summary["rms255"] < 10 and summary["n_sources"] > 0
     assert json.loads(light.read_text())["format"] == "sparselight.lighting/1"
     assert read_image(rec).shape == (32, 32, 3)
     transfer = tmp_path / "transfer.png"
-    assert _run(capsys, "render", "table-chairs", "--lighting", light, "--out", transfer, "--quiet", *SMALL_RENDER)[0] == 0
+    assert (
+        _run(capsys, "render", "table-chairs", "--lighting", light, "--out", transfer, "--quiet", *SMALL_RENDER)[0] == 0
+    )
     assert read_image(transfer).shape == (32, 32, 3)
     env = tmp_path / "env.exr"
     assert _run(capsys, "envmap", light, "--out", env, "--width", "64", "--quiet")[0] == 0
@@ -51,9 +55,32 @@ def test_insert_a_ball_into_the_recovered_scene(tmp_path, capsys):
     assert _run(capsys, "synth", "teacup", "--envmap", "pedestrian_overpass", "--out", img, "--quiet", *SMALL)[0] == 0
     assert _run(capsys, "recover", "teacup", img, "--method", "paper", "--out", light, "--quiet", *SMALL)[0] == 0
     objects = tmp_path / "ball.json"
-    objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}]}))
+    objects.write_text(
+        json.dumps(
+            {
+                "objects": [
+                    {"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}
+                ]
+            }
+        )
+    )
     comp, alpha = tmp_path / "comp.exr", tmp_path / "alpha.npy"
-    code, out, _ = _run(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp, "--alpha", alpha, "--json", *SMALL_RENDER)
+    code, out, _ = _run(
+        capsys,
+        "insert",
+        "teacup",
+        img,
+        "--lighting",
+        light,
+        "--objects",
+        objects,
+        "--out",
+        comp,
+        "--alpha",
+        alpha,
+        "--json",
+        *SMALL_RENDER,
+    )
     assert code == 0 and json.loads(out)["covered_pixels"] > 0
     photo, composite, a = read_image(img), read_image(comp), np.load(alpha)
     assert composite.shape == photo.shape and a.shape == (32, 32)
@@ -66,9 +93,37 @@ def test_insert_a_ball_into_the_recovered_scene(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"objects": []}))
     comp2 = tmp_path / "comp2.exr"
-    assert "non-empty list" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", bad, "--out", comp2, *SMALL_RENDER)
-    assert "not found" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", tmp_path / "none.json", "--out", comp2, *SMALL_RENDER)
-    assert "as .exr or .npy" in _error(capsys, "insert", "teacup", img, "--lighting", light, "--objects", objects, "--out", comp2, "--alpha", tmp_path / "a.png", *SMALL_RENDER)
+    assert "non-empty list" in _error(
+        capsys, "insert", "teacup", img, "--lighting", light, "--objects", bad, "--out", comp2, *SMALL_RENDER
+    )
+    assert "not found" in _error(
+        capsys,
+        "insert",
+        "teacup",
+        img,
+        "--lighting",
+        light,
+        "--objects",
+        tmp_path / "none.json",
+        "--out",
+        comp2,
+        *SMALL_RENDER,
+    )
+    assert "as .exr or .npy" in _error(
+        capsys,
+        "insert",
+        "teacup",
+        img,
+        "--lighting",
+        light,
+        "--objects",
+        objects,
+        "--out",
+        comp2,
+        "--alpha",
+        tmp_path / "a.png",
+        *SMALL_RENDER,
+    )
     assert not comp2.exists()
 
 
@@ -92,7 +147,20 @@ def test_negative_sh_radiance_is_written_as_zero_with_a_note(tmp_path, capsys):
 def test_param_passes_hyper_parameters(tmp_path, capsys):
     img = tmp_path / "i.exr"
     _run(capsys, "synth", "flagpole", "--envmap", "interior", "--out", img, "--gray", "--quiet", *SMALL)
-    code, out, _ = _run(capsys, "recover", "flagpole", img, "--method", "nnl", "--param", "max_sources=7", "--out", tmp_path / "l.json", "--json", *SMALL)
+    code, out, _ = _run(
+        capsys,
+        "recover",
+        "flagpole",
+        img,
+        "--method",
+        "nnl",
+        "--param",
+        "max_sources=7",
+        "--out",
+        tmp_path / "l.json",
+        "--json",
+        *SMALL,
+    )
     assert code == 0 and json.loads(out)["n_sources"] <= 7
 
 
@@ -130,22 +198,37 @@ def test_user_errors_are_one_line_with_status_2(tmp_path, capsys):
     assert "30x20" in _error(capsys, "recover", "teacup", wrong, "--out", out, *SMALL)
     assert "NaN" in _error(capsys, "recover", "teacup", nan, "--out", out, *SMALL)
     assert "negative" in _error(capsys, "recover", "teacup", neg, "--out", out, *SMALL)
-    assert "unknown method 'magic'" in _error(capsys, "recover", "teacup", good, "--method", "magic", "--out", out, *SMALL)
+    assert "unknown method 'magic'" in _error(
+        capsys, "recover", "teacup", good, "--method", "magic", "--out", out, *SMALL
+    )
     assert "tea-pot" in _error(capsys, "scene", "tea-pot")
-    assert "number of directions" in _error(capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--directions", "0")
+    assert "number of directions" in _error(
+        capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--directions", "0"
+    )
     assert "spp" in _error(capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--spp", "3")
-    assert "lam" in _error(capsys, "recover", "teacup", good, "--method", "paper", "--param", "lam=-1", "--out", out, *SMALL)
+    assert "lam" in _error(
+        capsys, "recover", "teacup", good, "--method", "paper", "--param", "lam=-1", "--out", out, *SMALL
+    )
     assert "probe" in _error(capsys, "synth", "teacup", "--envmap", "nowhere.hdr", "--out", tmp_path / "a.exr")
     assert not out.exists() and not list(tmp_path.glob("*.part"))
 
 
 def test_camera_looking_away_and_broken_mesh(tmp_path, capsys):
-    (tmp_path / "away.json").write_text(json.dumps({
-        "camera": {"eye": [0, 0, 5], "target": [0, 0, 10], "up": [0, 1, 0], "width": 16, "height": 16},
-        "objects": [{"builtin": "ground", "size": 2}]}))
-    assert "sees no geometry" in _error(capsys, "synth", tmp_path / "away.json", "--envmap", "interior", "--out", tmp_path / "a.exr")
+    (tmp_path / "away.json").write_text(
+        json.dumps(
+            {
+                "camera": {"eye": [0, 0, 5], "target": [0, 0, 10], "up": [0, 1, 0], "width": 16, "height": 16},
+                "objects": [{"builtin": "ground", "size": 2}],
+            }
+        )
+    )
+    assert "sees no geometry" in _error(
+        capsys, "synth", tmp_path / "away.json", "--envmap", "interior", "--out", tmp_path / "a.exr"
+    )
     (tmp_path / "broken.obj").write_text("v 0 0 0\nf 1 2 3\n")
-    (tmp_path / "b.json").write_text(json.dumps({"camera": {"eye": [3, 3, 3], "target": [0, 0, 0]}, "objects": [{"mesh": "broken.obj"}]}))
+    (tmp_path / "b.json").write_text(
+        json.dumps({"camera": {"eye": [3, 3, 3], "target": [0, 0, 0]}, "objects": [{"mesh": "broken.obj"}]})
+    )
     assert "broken" in _error(capsys, "scene", tmp_path / "b.json")
     assert not (tmp_path / "a.exr").exists()
 
@@ -160,11 +243,15 @@ def test_corrupt_cache_entry_warns_and_rebuilds(tmp_path, capsys, cache_dir):
 
 
 def test_console_script_help_lists_every_command():
-    res = subprocess.run([sys.executable, "-m", "sparselight.cli", "--help"], capture_output=True, text=True, check=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "sparselight.cli", "--help"], capture_output=True, text=True, check=True
+    )
     for cmd in ("demo", "recover", "render", "insert", "synth", "scene", "envmap", "cache", "experiment", "register"):
         assert cmd in res.stdout
     for cmd in ("demo", "recover", "render", "insert", "synth"):
-        sub = subprocess.run([sys.executable, "-m", "sparselight.cli", cmd, "--help"], capture_output=True, text=True, check=True)
+        sub = subprocess.run(
+            [sys.executable, "-m", "sparselight.cli", cmd, "--help"], capture_output=True, text=True, check=True
+        )
         assert "example" in sub.stdout
 
 
@@ -176,8 +263,21 @@ def test_register_then_recover_a_photo_with_mask_and_robust_fit(tmp_path, capsys
     scene = builtin_scene("chair1", 48, 48)
     uv, _ = scene.camera.project(BUILTIN_SCENES["chair1"].markers)
     uv[2] += [12.0, -9.0]  # one bad click
-    (tmp_path / "points.json").write_text(json.dumps({"pairs": [[p.tolist(), q.tolist()] for p, q in zip(BUILTIN_SCENES["chair1"].markers, uv)]}))
-    code, out, _ = _run(capsys, "register", "chair1", tmp_path / "points.json", "--out", tmp_path / "camera.json", "--size", "48", "48", "--json")
+    (tmp_path / "points.json").write_text(
+        json.dumps({"pairs": [[p.tolist(), q.tolist()] for p, q in zip(BUILTIN_SCENES["chair1"].markers, uv)]})
+    )
+    code, out, _ = _run(
+        capsys,
+        "register",
+        "chair1",
+        tmp_path / "points.json",
+        "--out",
+        tmp_path / "camera.json",
+        "--size",
+        "48",
+        "48",
+        "--json",
+    )
     assert code == 0
     summary = json.loads(out)
     assert summary["outliers"] == [2] and summary["reprojection_rms_px"] < 0.01
@@ -185,14 +285,52 @@ def test_register_then_recover_a_photo_with_mask_and_robust_fit(tmp_path, capsys
     assert np.allclose(cam["R"], scene.camera.R, atol=1e-6)
 
     photo = tmp_path / "photo.png"  # an 8-bit sRGB "photo"
-    _run(capsys, "synth", "chair1", "--envmap", "interior", "--out", tmp_path / "lin.exr", "--quiet", "--size", "48", "48", "--directions", "150", "--spp", "1")
+    _run(
+        capsys,
+        "synth",
+        "chair1",
+        "--envmap",
+        "interior",
+        "--out",
+        tmp_path / "lin.exr",
+        "--quiet",
+        "--size",
+        "48",
+        "48",
+        "--directions",
+        "150",
+        "--spp",
+        "1",
+    )
     img = read_image(tmp_path / "lin.exr")
     write_image(photo, img / np.percentile(img, 99))
     mask = np.zeros((48, 48), np.uint8)
     mask[:10] = 1
     np.save(tmp_path / "mask.npy", mask)
-    code, out, _ = _run(capsys, "recover", "chair1", photo, "--camera", tmp_path / "camera.json", "--mask", tmp_path / "mask.npy",
-                        "--method", "sh", "--robust", "huber", "--out", tmp_path / "l.json", "--json", "--size", "48", "48", "--directions", "150", "--spp", "1")
+    code, out, _ = _run(
+        capsys,
+        "recover",
+        "chair1",
+        photo,
+        "--camera",
+        tmp_path / "camera.json",
+        "--mask",
+        tmp_path / "mask.npy",
+        "--method",
+        "sh",
+        "--robust",
+        "huber",
+        "--out",
+        tmp_path / "l.json",
+        "--json",
+        "--size",
+        "48",
+        "48",
+        "--directions",
+        "150",
+        "--spp",
+        "1",
+    )
     assert code == 0, out
     summary = json.loads(out)
     assert summary["excluded"]["mask"] == 480 and summary["excluded"]["saturated"] > 0
@@ -233,27 +371,94 @@ def test_user_scene_files_end_to_end_against_mitsuba(tmp_path, capsys):
         blocks.append(b)
     trimesh.util.concatenate(blocks).export(tmp_path / "blocks.stl")
     ground = {"builtin": "ground", "size": 24.0, "albedo": 0.75}
-    (tmp_path / "a.json").write_text(json.dumps({
-        "camera": {"eye": [4.5, -5.5, 4.0], "target": [0.3, 0.2, 0.6], "up": [0, 0, 1], "fov_y": 45, "width": 64, "height": 48},
-        "objects": [{"mesh": "sculpture.obj", "albedo": 0.7}, {"mesh": "post.ply", "albedo": [0.8, 0.6, 0.5]}, ground]}))
-    (tmp_path / "b.json").write_text(json.dumps({
-        "camera": {"eye": [-3.0, -6.0, 5.0], "target": [0, 0, 0.4], "up": [0, 0, 1], "fov_y": 42, "width": 56, "height": 56},
-        "objects": [{"mesh": "blocks.stl", "albedo": 0.8, "rotate_deg": [0, 0, 15]}, ground]}))
+    (tmp_path / "a.json").write_text(
+        json.dumps(
+            {
+                "camera": {
+                    "eye": [4.5, -5.5, 4.0],
+                    "target": [0.3, 0.2, 0.6],
+                    "up": [0, 0, 1],
+                    "fov_y": 45,
+                    "width": 64,
+                    "height": 48,
+                },
+                "objects": [
+                    {"mesh": "sculpture.obj", "albedo": 0.7},
+                    {"mesh": "post.ply", "albedo": [0.8, 0.6, 0.5]},
+                    ground,
+                ],
+            }
+        )
+    )
+    (tmp_path / "b.json").write_text(
+        json.dumps(
+            {
+                "camera": {
+                    "eye": [-3.0, -6.0, 5.0],
+                    "target": [0, 0, 0.4],
+                    "up": [0, 0, 1],
+                    "fov_y": 42,
+                    "width": 56,
+                    "height": 56,
+                },
+                "objects": [{"mesh": "blocks.stl", "albedo": 0.8, "rotate_deg": [0, 0, 15]}, ground],
+            }
+        )
+    )
     sun = np.array([np.sin(0.9) * np.cos(2.2), np.sin(0.9) * np.sin(2.2), np.cos(0.9)])  # between grid directions
     _sun_sky(tmp_path / "sky.exr", sun)
     grid = ["--directions", "400", "--spp", "4", "--quiet"]
     for s in "ab":
-        assert _run(capsys, "synth", tmp_path / f"{s}.json", "--envmap", tmp_path / "sky.exr", "--renderer", "mitsuba",
-                    "--mitsuba-spp", "256", "--out", tmp_path / f"truth_{s}.exr", *grid)[0] == 0
+        assert (
+            _run(
+                capsys,
+                "synth",
+                tmp_path / f"{s}.json",
+                "--envmap",
+                tmp_path / "sky.exr",
+                "--renderer",
+                "mitsuba",
+                "--mitsuba-spp",
+                "256",
+                "--out",
+                tmp_path / f"truth_{s}.exr",
+                *grid,
+            )[0]
+            == 0
+        )
     transfer = {}
     for method in ("sh", "sparse"):
         light = tmp_path / f"{method}.json"
-        assert _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--method", method, "--out", light, *grid)[0] == 0
+        assert (
+            _run(
+                capsys,
+                "recover",
+                tmp_path / "a.json",
+                tmp_path / "truth_a.exr",
+                "--method",
+                method,
+                "--out",
+                light,
+                *grid,
+            )[0]
+            == 0
+        )
         out_b = tmp_path / f"{method}_b.exr"
         assert _run(capsys, "render", tmp_path / "b.json", "--lighting", light, "--out", out_b, "--quiet")[0] == 0
         truth = read_image(tmp_path / "truth_b.exr")
-        transfer[method] = rms255(truth, read_image(tmp_path / f"{method}_b.exr"), truth.max(axis=2) > 0)  # geometry pixels
-    code, out, _ = _run(capsys, "recover", tmp_path / "a.json", tmp_path / "truth_a.exr", "--out", tmp_path / "again.json", "--json", *grid)
+        transfer[method] = rms255(
+            truth, read_image(tmp_path / f"{method}_b.exr"), truth.max(axis=2) > 0
+        )  # geometry pixels
+    code, out, _ = _run(
+        capsys,
+        "recover",
+        tmp_path / "a.json",
+        tmp_path / "truth_a.exr",
+        "--out",
+        tmp_path / "again.json",
+        "--json",
+        *grid,
+    )
     assert code == 0
     strongest = json.loads(out)["strongest_source"]  # the default method is sparse
     assert strongest["elevation_deg"] == pytest.approx(np.degrees(np.arcsin(strongest["direction"][2])))

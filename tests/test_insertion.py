@@ -34,7 +34,7 @@ def ball(center=CENTER):
 
 def pixel(scene, point):
     """(row, column) of the pixel that sees a world point."""
-    (u, v), = scene.camera.project(np.asarray([point], dtype=float))[0]
+    ((u, v),) = scene.camera.project(np.asarray([point], dtype=float))[0]
     return int(v), int(u)
 
 

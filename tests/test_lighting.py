@@ -29,7 +29,14 @@ def test_sh_lighting_renders_through_harmonic_images(box_transport, rng):
 
 
 def test_json_round_trip(tmp_path, rng):
-    L = Lighting(rng.normal(size=(3, 9)), [[0, 0, 1.0], [0.6, 0, 0.8]], rng.random((2, 3)), "paper", {"lam": 0.01}, {"solve_s": 0.1})
+    L = Lighting(
+        rng.normal(size=(3, 9)),
+        [[0, 0, 1.0], [0.6, 0, 0.8]],
+        rng.random((2, 3)),
+        "paper",
+        {"lam": 0.01},
+        {"solve_s": 0.1},
+    )
     path = tmp_path / "light.json"
     L.save(path)
     M = Lighting.load(path)
@@ -65,7 +72,15 @@ def test_sh_envmap_is_the_sh_function_on_the_upper_hemisphere():
     [
         ({"format": "other"}, "format"),
         ({"format": "sparselight.lighting/1", "channels": 1}, "sh"),
-        ({"format": "sparselight.lighting/1", "channels": 1, "sh": {"order": 2, "coefficients": [[1, 2]]}, "sources": []}, "coefficients|order"),
+        (
+            {
+                "format": "sparselight.lighting/1",
+                "channels": 1,
+                "sh": {"order": 2, "coefficients": [[1, 2]]},
+                "sources": [],
+            },
+            "coefficients|order",
+        ),
     ],
 )
 def test_invalid_lighting_files_are_rejected(doc, match):

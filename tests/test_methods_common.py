@@ -82,7 +82,9 @@ def test_lighting_json_round_trip_renders_the_same(name, box_transport, smooth_i
     lighting.save(tmp_path / "l.json")
     again = Lighting.load(tmp_path / "l.json")
     assert again.channels == 3
-    assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport), rtol=1e-9, atol=1e-12)
+    assert np.allclose(
+        again.render_on_grid(box_transport), lighting.render_on_grid(box_transport), rtol=1e-9, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -19,7 +19,11 @@ N_DIRECTIONS = 240
 
 def with_albedo(scene, albedo):
     """The same geometry and camera with one albedo for every object."""
-    return Scene([SceneObject(o.name, o.mesh, np.broadcast_to(albedo, (3,)).astype(float)) for o in scene.objects], scene.camera, scene.name)
+    return Scene(
+        [SceneObject(o.name, o.mesh, np.broadcast_to(albedo, (3,)).astype(float)) for o in scene.objects],
+        scene.camera,
+        scene.name,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +104,9 @@ def test_a_user_mask_excludes_exactly_its_pixels(T, sky, tmp_path):
     image = T.to_image(sky.render_on_grid(T))
     np.save(tmp_path / "mask.npy", mask)
     Image.fromarray(np.where(mask, 255, 0).astype(np.uint8)).save(tmp_path / "mask.png")
-    Image.fromarray(np.stack([np.zeros((h, w)), np.where(mask, 9, 0), np.zeros((h, w))], -1).astype(np.uint8)).save(tmp_path / "rgb.png")
+    Image.fromarray(np.stack([np.zeros((h, w)), np.where(mask, 9, 0), np.zeros((h, w))], -1).astype(np.uint8)).save(
+        tmp_path / "rgb.png"
+    )
     kept = ~mask.reshape(-1)[T.pixel_index]
     for m in (mask, tmp_path / "mask.npy", tmp_path / "mask.png", tmp_path / "rgb.png"):
         prep = prepare_photo(T, image, mask=m)
@@ -266,8 +272,13 @@ def test_robust_fit_ignores_a_specular_highlight(T, sky, name, params, truth_kin
         assert np.all(method.weights_[blob] < 0.5)
         assert np.mean(method.weights_[good] < 0.5) < 0.03  # Gaussian tail beyond ~2.6 σ: ~1%
         assert lighting.method == "robust"
-        assert lighting.params["base"] == name and lighting.params["base_params"] == get_method(name, **params).get_params()
-        assert lighting.params["loss"] == loss and lighting.params["n_rejected"] >= (len(blob) if loss == "tukey" else 0)
+        assert (
+            lighting.params["base"] == name
+            and lighting.params["base_params"] == get_method(name, **params).get_params()
+        )
+        assert lighting.params["loss"] == loss and lighting.params["n_rejected"] >= (
+            len(blob) if loss == "tukey" else 0
+        )
 
 
 def test_robust_fit_of_a_clean_image_is_the_plain_fit(T, T_colour, sky):

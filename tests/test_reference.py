@@ -26,13 +26,17 @@ mitsuba = pytest.mark.mitsuba
 
 
 def _quad(half):
-    return trimesh.Trimesh([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], [[0, 1, 2], [0, 2, 3]])
+    return trimesh.Trimesh(
+        [[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], [[0, 1, 2], [0, 2, 3]]
+    )
 
 
 def _plane_scene(albedo=0.8, camera=None, half=50.0):
     """A horizontal plane that fills the view: unoccluded, n = +z."""
     camera = camera or Camera.look_at([0.5, -2.0, 5.0], [0.0, 0.0, 0.0], fov_y=30, width=32, height=32)
-    return Scene([SceneObject("ground", _quad(half), np.broadcast_to(np.asarray(albedo, float), (3,)).copy())], camera, "plane")
+    return Scene(
+        [SceneObject("ground", _quad(half), np.broadcast_to(np.asarray(albedo, float), (3,)).copy())], camera, "plane"
+    )
 
 
 def _box_scene():
@@ -157,7 +161,10 @@ def test_variant_choice():
     available = {"scalar_rgb", "llvm_ad_rgb", "llvm_rgb", "scalar_spectral"}
     assert ref._choose_variant(available, "", lambda v: True) == "llvm_ad_rgb"
     assert ref._choose_variant(available, "", lambda v: v == "llvm_rgb") == "llvm_rgb"
-    assert ref._choose_variant(available, "scalar_rgb", lambda v: pytest.fail("forced variants are not probed")) == "scalar_rgb"
+    assert (
+        ref._choose_variant(available, "scalar_rgb", lambda v: pytest.fail("forced variants are not probed"))
+        == "scalar_rgb"
+    )
     with pytest.warns(RuntimeWarning, match="scalar_rgb"):
         assert ref._choose_variant(available, "", lambda v: False) == "scalar_rgb"
     for bad in ("scalar_spectral", "cuda_nonexistent_rgb"):
@@ -205,6 +212,7 @@ def test_camera_agreement_positions(variant, offset, ratio):
 
 def _interior(coverage):
     """(H, W) bool: pixels whose 3 × 3 neighbourhood is wholly covered or wholly empty (away from edges)."""
+
     def everywhere(m):
         pad = np.pad(m, 1, mode="edge")
         return np.all([pad[i : i + m.shape[0], j : j + m.shape[1]] for i in range(3) for j in range(3)], axis=0)
@@ -321,7 +329,10 @@ def test_one_texel_envmap_equals_directional_light(variant):
     np.testing.assert_allclose(transport.render_weights(weights[:, 0]), irradiance * transport.T[:, 0], rtol=1e-6)
     # and agrees with Mitsuba's directional render to the anti-aliasing floor of 4×4 strata (measured RMS 2.2;
     # 6.9 with 2×2)
-    assert _rms255(transport.to_image(transport.render_weights(weights[:, 0])), from_source[..., 0], transport.pixel_index) < 5.0
+    assert (
+        _rms255(transport.to_image(transport.render_weights(weights[:, 0])), from_source[..., 0], transport.pixel_index)
+        < 5.0
+    )
 
 
 @mitsuba

@@ -100,8 +100,9 @@ def test_sky_blocked_by_a_wall_is_unbiased():
     exact = float(np.mean(RHO / np.pi * Y00 * E))  # L₀ = Y₀₀ for sh = [1]
     blocked = float(np.mean(RHO / np.pi * Y00 * (np.pi - E)))
     assert blocked > 0.05 * exact
-    means = np.array([render_lighting(scene, sky([1.0]), quality="draft", seed=s).ravel()[pixels].mean()
-                      for s in range(SEEDS)])
+    means = np.array(
+        [render_lighting(scene, sky([1.0]), quality="draft", seed=s).ravel()[pixels].mean() for s in range(SEEDS)]
+    )
     err = means.std(ddof=1) / np.sqrt(SEEDS)
     assert np.ptp(means) > 0  # the estimator is random here
     assert abs(means.mean() - exact) <= 4.0 * err + 1e-5 * exact
@@ -161,17 +162,21 @@ def test_noise_falls_with_quality_and_seeds_are_reproducible():
         images = np.array([render_lighting(scene, lighting, quality=q, seed=s) for s in range(3)])
         noise[q] = float(np.sqrt(images.var(axis=0, ddof=1).mean()))
     assert 0 < noise["default"] < 0.7 * noise["draft"]
-    np.testing.assert_array_equal(render_lighting(scene, lighting, quality="draft", seed=4),
-                                  render_lighting(scene, lighting, quality="draft", seed=4))
+    np.testing.assert_array_equal(
+        render_lighting(scene, lighting, quality="draft", seed=4),
+        render_lighting(scene, lighting, quality="draft", seed=4),
+    )
 
 
 def test_lighting_render_is_this_renderer_and_on_grid_stays_in_model(box_transport):
     lighting = sky([1.0, 0.0, 0.5, 0.0])
     scene = box_transport.scene
-    np.testing.assert_array_equal(lighting.render(box_transport, quality="draft"),
-                                  render_lighting(scene, lighting, quality="draft"))
-    np.testing.assert_allclose(lighting.render_on_grid(box_transport),
-                               box_transport.harmonic_images(1) @ lighting.sh[0])
+    np.testing.assert_array_equal(
+        lighting.render(box_transport, quality="draft"), render_lighting(scene, lighting, quality="draft")
+    )
+    np.testing.assert_allclose(
+        lighting.render_on_grid(box_transport), box_transport.harmonic_images(1) @ lighting.sh[0]
+    )
     with pytest.raises(InputError, match="quality must be one of"):
         lighting.render(scene, quality="best")
     assert not np.any(Lighting(np.zeros((1, 0)), np.zeros((0, 3)), np.zeros((0, 1))).render(scene, quality="draft"))
@@ -183,8 +188,11 @@ def test_cartesian_sh_match_real_sh():
     omega /= np.linalg.norm(omega, axis=1, keepdims=True)
     for order in (0, 1, 2, 6, 10):
         sh = rng.normal(size=(3, (order + 1) ** 2))
-        np.testing.assert_allclose(_sh_radiance(order, omega.astype(np.float32), sh), real_sh(order, omega) @ sh.T,
-                                   atol=2e-6 * np.abs(sh).sum())
+        np.testing.assert_allclose(
+            _sh_radiance(order, omega.astype(np.float32), sh),
+            real_sh(order, omega) @ sh.T,
+            atol=2e-6 * np.abs(sh).sum(),
+        )
 
 
 @pytest.mark.mitsuba

@@ -206,7 +206,11 @@ def test_observability_is_zero_where_shadows_fall_out_of_view():
     pole = trimesh.creation.cylinder(radius=0.1, height=2.0, sections=16)
     pole.apply_translation([0, 0, 1.0])
     cam = Camera.look_at([3, 0, 8], [3, 0, 0], up=[0, 1, 0], fov_y=14, width=32, height=32)
-    scene = Scene([SceneObject("ground", plane_mesh(40), np.full(3, RHO)), SceneObject("pole", pole, np.full(3, RHO))], cam, "pole-out-of-view")
+    scene = Scene(
+        [SceneObject("ground", plane_mesh(40), np.full(3, RHO)), SceneObject("pole", pole, np.full(3, RHO))],
+        cam,
+        "pole-out-of-view",
+    )
     tr = build_transport(scene, 200, 1, cache=False)
     obs = observability(tr)
     assert obs.shape == (200,) and np.isclose(obs.max(), 1.0)
@@ -246,7 +250,15 @@ def test_lighting_round_trip_and_params(box_transport, fitted, tmp_path):
     lighting.save(tmp_path / "l.json")
     again = Lighting.load(tmp_path / "l.json")
     assert np.allclose(again.render_on_grid(box_transport), lighting.render_on_grid(box_transport))
-    for key in ("lambda", "lambda_ratio", "lambda_max", "lambda_rule", "cv_path", "observability", "source_observability"):
+    for key in (
+        "lambda",
+        "lambda_ratio",
+        "lambda_max",
+        "lambda_rule",
+        "cv_path",
+        "observability",
+        "source_observability",
+    ):
         assert key in again.params
     assert {"basis_s", "solve_s"} <= set(lighting.timings)
 

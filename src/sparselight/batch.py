@@ -241,7 +241,9 @@ def fit_frame(transport, frame, spec, out_path, key):
                 raise InputError(f"{frame.image}: image is {image.shape[1]}x{image.shape[0]} but the camera is {w}x{h}")
             prep = prepare_photo(transport, image, mask=frame.mask, eight_bit=spec["eight_bit"])
             lighting = prep.fit(get_method(spec["method"], **spec["params"]))
-            fitted = lighting.render_on_grid(transport).reshape(transport.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape)
+            fitted = (
+                lighting.render_on_grid(transport).reshape(transport.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape)
+            )
             rms = image_errors(prep.pixels, fitted)["rms255"]
         record = {"frame": frame.name, "image": str(frame.image), "key": key, "rms255": rms, "n_pixels": len(prep.rows)}
         lighting = Lighting(

@@ -103,7 +103,13 @@ class Camera:
 
     def to_dict(self):
         """The camera in the ``K``/``R``/``t`` form of a scene file."""
-        return {"K": self.K.tolist(), "R": self.R.tolist(), "t": self.t.tolist(), "width": self.width, "height": self.height}
+        return {
+            "K": self.K.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "width": self.width,
+            "height": self.height,
+        }
 
     def resized(self, width, height):
         """The same view at another resolution (intrinsics scaled)."""

@@ -19,7 +19,15 @@ from pathlib import Path
 from .errors import InputError
 
 _IMAGE_TYPES = (".exr", ".png", ".npy")
-_CACHED = ("demo", "recover", "render", "insert", "synth", "experiment", "batch")  # the commands that use the transport cache
+_CACHED = (
+    "demo",
+    "recover",
+    "render",
+    "insert",
+    "synth",
+    "experiment",
+    "batch",
+)  # the commands that use the transport cache
 
 _EPILOG = {
     "demo": "example:\n  sparselight demo --out demo_out\n  sparselight demo --out demo_out --quick",
@@ -43,14 +51,16 @@ _EPILOG = {
         "exit status: 0 when every frame was fitted (or resumed), 3 when some frames failed (see frames.csv),\n"
         "2 on a usage error."
     ),
-    "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper --out paper_out\n  sparselight experiment photos --out photos_out"
-                  "\n  sparselight experiment timelapse --out timelapse_out",
+    "experiment": "examples:\n  sparselight experiment paper --out paper_out --quick\n  sparselight experiment paper "
+    "--out paper_out\n  sparselight experiment photos --out photos_out"
+    "\n  sparselight experiment timelapse --out timelapse_out",
     "register": "example:\n  sparselight register chair1 points.json --out camera.json",
     "schema": "example:\n  sparselight schema scene > scene.schema.json",
     "insert": (
         "example:\n  sparselight recover teacup teacup.exr --out light.json\n"
         "  sparselight insert teacup teacup.exr --lighting light.json --objects ball.json --out teacup_ball.exr\n"
-        'with ball.json: {"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, "albedo": [0.9, 0.3, 0.2]}]}'
+        'with ball.json: {"objects": [{"builtin": "sphere", "translate": [-0.07, -0.05, 0.035], "scale": 0.025, '
+        '"albedo": [0.9, 0.3, 0.2]}]}'
     ),
 }
 
@@ -58,16 +68,33 @@ _EPILOG = {
 def _add_transport_args(p):
     from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP
 
-    p.add_argument("--directions", type=int, default=DEFAULT_DIRECTIONS, metavar="N", help=f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}, as in the paper)")
-    p.add_argument("--spp", type=int, default=DEFAULT_SPP, metavar="S", help=f"sub-pixel samples, a square number (default {DEFAULT_SPP})")
+    p.add_argument(
+        "--directions",
+        type=int,
+        default=DEFAULT_DIRECTIONS,
+        metavar="N",
+        help=f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}, as in the paper)",
+    )
+    p.add_argument(
+        "--spp",
+        type=int,
+        default=DEFAULT_SPP,
+        metavar="S",
+        help=f"sub-pixel samples, a square number (default {DEFAULT_SPP})",
+    )
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
     _add_bounces_arg(p)
 
 
 def _add_bounces_arg(p):
-    p.add_argument("--bounces", type=int, default=1, metavar="K",
-                   help="surface interactions per light path (default 1: direct light only; K adds K - 1 diffuse "
-                        "interreflections; Mitsuba's max_depth is K + 1)")
+    p.add_argument(
+        "--bounces",
+        type=int,
+        default=1,
+        metavar="K",
+        help="surface interactions per light path (default 1: direct light only; K adds K - 1 diffuse "
+        "interreflections; Mitsuba's max_depth is K + 1)",
+    )
 
 
 def _bounces(args):
@@ -82,8 +109,12 @@ def _bounces(args):
 def _add_quality_arg(p):
     from .render import DEFAULT_QUALITY, QUALITY, quality_help
 
-    p.add_argument("--quality", choices=list(QUALITY), default=DEFAULT_QUALITY,
-                   help=f"of the rendered image (default %(default)s): {quality_help()}")
+    p.add_argument(
+        "--quality",
+        choices=list(QUALITY),
+        default=DEFAULT_QUALITY,
+        help=f"of the rendered image (default %(default)s): {quality_help()}",
+    )
 
 
 def _parser():
@@ -92,13 +123,19 @@ def _parser():
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quiet", action="store_true", help="no progress bars or messages")
     common.add_argument("--json", action="store_true", help="print a machine-readable summary on stdout")
-    common.add_argument("--cache-dir", type=Path, help="transport cache folder (default: $SPARSELIGHT_CACHE_DIR or ~/.cache/sparselight)")
+    common.add_argument(
+        "--cache-dir",
+        type=Path,
+        help="transport cache folder (default: $SPARSELIGHT_CACHE_DIR or ~/.cache/sparselight)",
+    )
     common.add_argument("--no-cache", action="store_true", help="neither read nor write the transport cache")
 
     parser = argparse.ArgumentParser(
         prog="sparselight",
-        description="Recover the lighting of a scene from one image with cast shadows (Mei, Ling & Jacobs, TIP 2011), and relight.",
-        epilog="SCENE is a scene file (JSON) or a builtin scene: flagpole, teacup, table-chairs, chair1, chair2, couch.\n"
+        description="Recover the lighting of a scene from one image with cast shadows (Mei, Ling & Jacobs, TIP 2011), "
+        "and relight.",
+        epilog="SCENE is a scene file (JSON) or a builtin scene: flagpole, teacup, table-chairs, chair1, chair2, "
+        "couch.\n"
         "PROBE is an EXR/.hdr equirectangular map or a bundled probe name. Run 'sparselight COMMAND --help' for more.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -108,7 +145,14 @@ def _parser():
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name, help_):
-        return sub.add_parser(name, parents=[common], help=help_, description=help_, epilog=_EPILOG.get(name), formatter_class=argparse.RawDescriptionHelpFormatter)
+        return sub.add_parser(
+            name,
+            parents=[common],
+            help=help_,
+            description=help_,
+            epilog=_EPILOG.get(name),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
 
     p = add("demo", "the main job on the embedded default: truth, recovery by every method, transfer, figures, report")
     p.add_argument("--out", type=Path, required=True, help="output folder for the report")
@@ -117,17 +161,40 @@ def _parser():
     p = add("recover", "recover the lighting of IMAGE of SCENE")
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("image", metavar="IMAGE", help="linear EXR/.hdr/.npy, or sRGB PNG/JPEG; size must match the camera")
-    p.add_argument("--method", default="sparse" if "sparse" in method_names() else "paper", choices=None, metavar="M", help=f"one of {', '.join(method_names())} (default %(default)s)")
-    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="a method hyper-parameter (repeatable), e.g. --param lam=0.05")
+    p.add_argument(
+        "--method",
+        default="sparse" if "sparse" in method_names() else "paper",
+        choices=None,
+        metavar="M",
+        help=f"one of {', '.join(method_names())} (default %(default)s)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a method hyper-parameter (repeatable), e.g. --param lam=0.05",
+    )
     p.add_argument("--out", type=Path, required=True, help="the lighting file to write (JSON)")
     p.add_argument("--render", type=Path, help="also write the image re-rendered with the recovered lighting")
     p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
-    p.add_argument("--camera", type=Path, metavar="CAMERA.json", help="use this camera (e.g. from 'sparselight register') instead of the scene's")
+    p.add_argument(
+        "--camera",
+        type=Path,
+        metavar="CAMERA.json",
+        help="use this camera (e.g. from 'sparselight register') instead of the scene's",
+    )
     p.add_argument("--mask", type=Path, metavar="FILE", help="pixels to ignore (PNG or .npy, nonzero = ignore)")
     p.add_argument("--albedo", type=Path, metavar="FILE", help="an albedo image to divide out (paper footnote 1)")
     p.add_argument("--no-clip-8bit", action="store_true", help="keep saturated and near-black pixels of 8-bit photos")
-    p.add_argument("--robust", choices=["huber", "tukey", "cauchy"], help="iteratively reweighted fit with this loss (glossy surfaces, registration error)")
-    p.add_argument("--robust-iter", type=int, default=5, metavar="K", help="reweighting iterations with --robust (default 5)")
+    p.add_argument(
+        "--robust",
+        choices=["huber", "tukey", "cauchy"],
+        help="iteratively reweighted fit with this loss (glossy surfaces, registration error)",
+    )
+    p.add_argument(
+        "--robust-iter", type=int, default=5, metavar="K", help="reweighting iterations with --robust (default 5)"
+    )
     _add_transport_args(p)
     _add_quality_arg(p)
 
@@ -142,11 +209,19 @@ def _parser():
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("image", metavar="IMAGE", help="the photo the lighting was recovered from (as for 'recover')")
     p.add_argument("--lighting", type=Path, required=True, help="a lighting file written by 'recover' from IMAGE")
-    p.add_argument("--objects", type=Path, required=True, metavar="OBJECTS.json", help='{"objects": [...]}, entries as in a scene file')
+    p.add_argument(
+        "--objects",
+        type=Path,
+        required=True,
+        metavar="OBJECTS.json",
+        help='{"objects": [...]}, entries as in a scene file',
+    )
     p.add_argument("--out", type=Path, required=True, help="the composite image (.exr, .png or .npy)")
     p.add_argument("--alpha", type=Path, help="also write the objects' coverage of each pixel, linear (.exr or .npy)")
     p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
-    p.add_argument("--camera", type=Path, metavar="CAMERA.json", help="use this camera instead of the scene's (as for 'recover')")
+    p.add_argument(
+        "--camera", type=Path, metavar="CAMERA.json", help="use this camera instead of the scene's (as for 'recover')"
+    )
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
     _add_quality_arg(p)
 
@@ -156,8 +231,15 @@ def _parser():
     p.add_argument("--rotate", type=float, default=0.0, metavar="DEG", help="rotate the probe about z by DEG degrees")
     p.add_argument("--out", type=Path, required=True, help="output image (.exr, .png or .npy)")
     p.add_argument("--gray", action="store_true", help="write the luminance-free gray image (mean of RGB)")
-    p.add_argument("--renderer", choices=["transport", "mitsuba"], default="transport", help="sparselight's transport (default) or Mitsuba 3's path tracer (optional extra)")
-    p.add_argument("--mitsuba-spp", type=int, default=1024, metavar="S", help="samples per pixel for --renderer mitsuba")
+    p.add_argument(
+        "--renderer",
+        choices=["transport", "mitsuba"],
+        default="transport",
+        help="sparselight's transport (default) or Mitsuba 3's path tracer (optional extra)",
+    )
+    p.add_argument(
+        "--mitsuba-spp", type=int, default=1024, metavar="S", help="samples per pixel for --renderer mitsuba"
+    )
     _add_transport_args(p)
 
     p = add("scene", "describe a scene, or export its meshes and a resolved scene file")
@@ -169,42 +251,70 @@ def _parser():
     p.add_argument("--out", type=Path, required=True, help="output map (.exr)")
     p.add_argument("--width", type=int, default=256, help="map width W (height W/2; default 256)")
 
-    p = add("batch", "recover the lighting of many frames of SCENE on a Dask cluster: a lighting file per frame, "
-                     "a table, a plot")
+    p = add(
+        "batch",
+        "recover the lighting of many frames of SCENE on a Dask cluster: a lighting file per frame, a table, a plot",
+    )
     p.add_argument("scene", metavar="SCENE")
     p.add_argument("frames", nargs="*", metavar="FRAME", help="image files or quoted glob patterns (as for 'recover')")
-    p.add_argument("--manifest", type=Path, metavar="FILE",
-                   help="CSV or JSON list of frames, with optional per-frame camera and mask")
-    p.add_argument("--out", type=Path, required=True,
-                   help="output folder (lighting/FRAME.json, frames.csv, frames.parquet, dominant_direction.png)")
-    p.add_argument("--method", default="sparse", metavar="M",
-                   help=f"one of {', '.join(method_names())} (default %(default)s)")
-    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
-                   help="a method hyper-parameter (repeatable)")
+    p.add_argument(
+        "--manifest",
+        type=Path,
+        metavar="FILE",
+        help="CSV or JSON list of frames, with optional per-frame camera and mask",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output folder (lighting/FRAME.json, frames.csv, frames.parquet, dominant_direction.png)",
+    )
+    p.add_argument(
+        "--method", default="sparse", metavar="M", help=f"one of {', '.join(method_names())} (default %(default)s)"
+    )
+    p.add_argument(
+        "--param", action="append", default=[], metavar="KEY=VALUE", help="a method hyper-parameter (repeatable)"
+    )
     p.add_argument("--linear", action="store_true", help="PNG/JPEG values are linear, not sRGB")
     p.add_argument("--no-clip-8bit", action="store_true", help="keep saturated and near-black pixels of 8-bit photos")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="a running Dask scheduler (default: a local cluster of --workers processes)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="a running Dask scheduler (default: a local cluster of --workers processes)",
+    )
     p.add_argument("--workers", type=int, metavar="K", help="worker processes of the local cluster (default: the CPUs)")
-    p.add_argument("--memory-limit", metavar="BYTES",
-                   help="memory for the transport per process, e.g. 4GB (default: a quarter of the machine's, shared); "
-                        "a bigger transport is built out of core in blocks that fit")
-    p.add_argument("--out-of-core", action="store_true",
-                   help="build the transport out of core (Zarr, in blocks) whatever its size")
-    p.add_argument("--force", action="store_true",
-                   help="refit frames whose lighting file is already there and verifies")
+    p.add_argument(
+        "--memory-limit",
+        metavar="BYTES",
+        help="memory for the transport per process, e.g. 4GB (default: a quarter of the machine's, shared); "
+        "a bigger transport is built out of core in blocks that fit",
+    )
+    p.add_argument(
+        "--out-of-core", action="store_true", help="build the transport out of core (Zarr, in blocks) whatever its size"
+    )
+    p.add_argument(
+        "--force", action="store_true", help="refit frames whose lighting file is already there and verifies"
+    )
     _add_transport_args(p)
 
     p = add("cache", "show or clear the transport cache")
     p.add_argument("action", choices=["info", "clear"])
 
     p = add("experiment", "reproduce the paper's tables and figures")
-    p.add_argument("name", choices=["paper", "photos", "timelapse"],
-                   help="paper: synthetic Tables 1-3 and figures; photos: photo-like Tables 4-5 (Sec. 6.3); "
-                        "timelapse: a day of sun recovered frame by frame with 'batch' (needs Mitsuba)")
+    p.add_argument(
+        "name",
+        choices=["paper", "photos", "timelapse"],
+        help="paper: synthetic Tables 1-3 and figures; photos: photo-like Tables 4-5 (Sec. 6.3); "
+        "timelapse: a day of sun recovered frame by frame with 'batch' (needs Mitsuba)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder for the report")
     p.add_argument("--quick", action="store_true", help="smaller images, fewer directions, two probes (a smoke test)")
-    p.add_argument("--probes", type=Path, help="folder of full-size probes (default ../shared/probes when present, else the bundled copies); other .exr/.hdr files in it are extra columns of the full run")
+    p.add_argument(
+        "--probes",
+        type=Path,
+        help="folder of full-size probes (default ../shared/probes when present, else the bundled copies); other "
+        ".exr/.hdr files in it are extra columns of the full run",
+    )
     _add_bounces_arg(p)
 
     p = add("register", "register a camera to a photo from 2-D/3-D point pairs (paper Sec. 6.3.2)")
@@ -212,9 +322,20 @@ def _parser():
     p.add_argument("points", type=Path, metavar="POINTS.json", help='{"pairs": [[[x, y, z], [u, v]], ...]}')
     p.add_argument("--out", type=Path, required=True, help="CAMERA.json to write")
     p.add_argument("--intrinsics", action="store_true", help="also refine the focal length and principal point")
-    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="the photo's size, if not the camera's (intrinsics are scaled)")
-    p.add_argument("--click-sigma", type=float, default=1.0, metavar="PX",
-                   help="σ of the clicks' error in pixels (default 1): points off by over 3.72 σ are rejected as outliers")
+    p.add_argument(
+        "--size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        help="the photo's size, if not the camera's (intrinsics are scaled)",
+    )
+    p.add_argument(
+        "--click-sigma",
+        type=float,
+        default=1.0,
+        metavar="PX",
+        help="σ of the clicks' error in pixels (default 1): points off by over 3.72 σ are rejected as outliers",
+    )
 
     p = add("schema", "print the JSON Schema of an input file (for editors and validators; copies in docs/schemas)")
     p.add_argument("kind", choices=["scene", "objects", "lighting", "camera", "points"])
@@ -244,8 +365,10 @@ class _Outputs:
         if types is not None:
             ext = path.suffix.lower()
             if ext not in types:
-                raise InputError(message or f"{option} {path}: cannot write {ext or 'a file without an extension'}; "
-                                            f"use {', '.join(types)}")
+                raise InputError(
+                    message
+                    or f"{option} {path}: cannot write {ext or 'a file without an extension'}; use {', '.join(types)}"
+                )
             if path.is_dir():
                 raise InputError(f"{option} {path}: is a folder, expected a {'/'.join(types)} file")
         elif path.exists() and not path.is_dir():
@@ -353,12 +476,20 @@ class _Context:
         from .transport import build_transport
 
         t = time.perf_counter()
-        tr = build_transport(scene, self.args.directions, self.args.spp, cache=self.cache, progress=not self.quiet,
-                             bounces=_bounces(self.args))
+        tr = build_transport(
+            scene,
+            self.args.directions,
+            self.args.spp,
+            cache=self.cache,
+            progress=not self.quiet,
+            bounces=_bounces(self.args),
+        )
         cached = " (cached)" if tr.timings.get("cached") else ""
         bounces = f", {tr.bounces} bounces" if tr.bounces > 1 else ""
-        self.say(f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}{bounces}"
-                 f"{cached}, {time.perf_counter() - t:.1f} s")
+        self.say(
+            f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}{bounces}"
+            f"{cached}, {time.perf_counter() - t:.1f} s"
+        )
         return tr
 
 
@@ -395,8 +526,10 @@ def _radiance(ctx, values, what):
     values = np.asarray(values)
     n_neg = int(np.count_nonzero(values < 0))
     if n_neg:
-        ctx.say(f"note: {what}: {n_neg} of {values.size} values were negative (SH ringing, minimum "
-                f"{float(values.min()):.3g}); written as 0")
+        ctx.say(
+            f"note: {what}: {n_neg} of {values.size} values were negative (SH ringing, minimum "
+            f"{float(values.min()):.3g}); written as 0"
+        )
     return np.maximum(values, 0)
 
 
@@ -411,7 +544,9 @@ def _scene_and_photo(ctx):
     image = read_image(a.image, srgb=not a.linear)
     h, w = scene.camera.height, scene.camera.width
     if image.shape[:2] != (h, w):
-        raise InputError(f"{a.image}: image is {image.shape[1]}x{image.shape[0]} but the camera of {scene.name!r} is {w}x{h}")
+        raise InputError(
+            f"{a.image}: image is {image.shape[1]}x{image.shape[0]} but the camera of {scene.name!r} is {w}x{h}"
+        )
     return scene, image
 
 
@@ -448,26 +583,45 @@ def cmd_recover(ctx):
         rendered = _radiance(ctx, image, a.render)
         ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
     ctx.outputs.commit()
-    ctx.say(f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}")
+    ctx.say(
+        f"{lighting.method}: {lighting.n_sources} sources, RMS {errors['rms255']:.2f} (255 scale) on {len(prep.rows)} "
+        f"pixels, solve {lighting.timings.get('solve_s', 0):.3f} s -> {a.out}"
+    )
     chosen = {k: lighting.params[k] for k in ("lambda", "lambda_ratio", "noise_sigma") if k in lighting.params}
     if "lambda_ratio" in chosen:  # sparse: say which λ its rule chose
         sigma = f", noise level σ̂ = {chosen['noise_sigma']:.3g}" if chosen.get("noise_sigma") is not None else ""
-        ctx.say(f"λ = {chosen['lambda']:.3g} = {chosen['lambda_ratio']:.3g} λ_max ({lighting.params['lambda_rule'].split(':')[0]}{sigma})")
+        ctx.say(
+            f"λ = {chosen['lambda']:.3g} = {chosen['lambda_ratio']:.3g} λ_max "
+            f"({lighting.params['lambda_rule'].split(':')[0]}{sigma})"
+        )
         ctx.summary.update(chosen)
     if lighting.n_sources:
         strongest = lighting.strongest_source()
-        ctx.say(f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
-                f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance")
+        ctx.say(
+            f"strongest source: elevation {strongest['elevation_deg']:.1f}°, azimuth {strongest['azimuth_deg']:.1f}° "
+            f"(from +x toward +y), {strongest['share']:.0%} of the sources' irradiance"
+        )
         ctx.summary["strongest_source"] = strongest
     dominant = lighting.dominant_direction()
     if dominant is not None:
-        held = (f"; {dominant['share']:.0%} of the horizontal irradiance in the sources within 5° of it"
-                if dominant["source"] is not None else "; no source within 5° of it")
-        ctx.say(f"dominant direction of the whole lighting: elevation {dominant['elevation_deg']:.1f}°, "
-                f"azimuth {dominant['azimuth_deg']:.1f}°{held}")
+        held = (
+            f"; {dominant['share']:.0%} of the horizontal irradiance in the sources within 5° of it"
+            if dominant["source"] is not None
+            else "; no source within 5° of it"
+        )
+        ctx.say(
+            f"dominant direction of the whole lighting: elevation {dominant['elevation_deg']:.1f}°, "
+            f"azimuth {dominant['azimuth_deg']:.1f}°{held}"
+        )
     ctx.summary["dominant_direction"] = dominant
-    ctx.summary.update(method=lighting.method, lighting=str(a.out), n_sources=lighting.n_sources, timings=lighting.timings,
-                       excluded=prep.excluded, **errors)
+    ctx.summary.update(
+        method=lighting.method,
+        lighting=str(a.out),
+        n_sources=lighting.n_sources,
+        timings=lighting.timings,
+        excluded=prep.excluded,
+        **errors,
+    )
 
 
 def _camera_file(path):
@@ -500,8 +654,12 @@ def cmd_insert(ctx):
     a = ctx.args
     ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
     if a.alpha:
-        ctx.outputs.check(a.alpha, "--alpha", (".exr", ".npy"),
-                          f"--alpha {a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy")
+        ctx.outputs.check(
+            a.alpha,
+            "--alpha",
+            (".exr", ".npy"),
+            f"--alpha {a.alpha}: the alpha matte is linear coverage: write it as .exr or .npy",
+        )
     lighting = Lighting.load(a.lighting)
     objects = load_objects(a.objects)
     scene, image = _scene_and_photo(ctx)
@@ -513,7 +671,10 @@ def cmd_insert(ctx):
         ctx.outputs.add(a.alpha, lambda p: write_image(p, out.alpha.astype("float32")))
     ctx.outputs.commit()
     covered = int((out.alpha > 0).sum())
-    ctx.say(f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} ({covered} pixels covered) -> {a.out}")
+    ctx.say(
+        f"inserted {', '.join(o.name for o in objects)} into {scene.name} under {a.lighting} ({covered} pixels "
+        f"covered) -> {a.out}"
+    )
     ctx.summary.update(out=str(a.out), objects=[o.name for o in objects], covered_pixels=covered)
 
 
@@ -549,8 +710,15 @@ def cmd_scene(ctx):
     scene = ctx.scene(a.scene)
     info = {
         "name": scene.name,
-        "objects": [{"name": o.name, "triangles": len(o.mesh.faces), "albedo": o.albedo.tolist()} for o in scene.objects],
-        "camera": {"width": scene.camera.width, "height": scene.camera.height, "fov_y": round(scene.camera.fov_y, 3), "center": scene.camera.center.tolist()},
+        "objects": [
+            {"name": o.name, "triangles": len(o.mesh.faces), "albedo": o.albedo.tolist()} for o in scene.objects
+        ],
+        "camera": {
+            "width": scene.camera.width,
+            "height": scene.camera.height,
+            "fov_y": round(scene.camera.fov_y, 3),
+            "center": scene.camera.center.tolist(),
+        },
         "hash": scene.content_hash,
     }
     if a.export:
@@ -615,14 +783,31 @@ def cmd_batch(ctx):
         except ValueError:
             raise InputError(f"--memory-limit {a.memory_limit!r}: expected bytes, e.g. 4000000000 or 4GB") from None
     eight_bit = False if a.no_clip_8bit else ("linear" if a.linear else None)
-    result = run_batch(ctx.scene(a.scene), frames, a.out, method=a.method, params=_parse_params(a.param),
-                       n_directions=a.directions, spp=a.spp, cache=ctx.cache, scheduler=a.scheduler,
-                       n_workers=a.workers, memory_limit=memory_limit, out_of_core=a.out_of_core, linear=a.linear,
-                       eight_bit=eight_bit, force=a.force, progress=not ctx.quiet, log=ctx.say)
+    result = run_batch(
+        ctx.scene(a.scene),
+        frames,
+        a.out,
+        method=a.method,
+        params=_parse_params(a.param),
+        n_directions=a.directions,
+        spp=a.spp,
+        cache=ctx.cache,
+        scheduler=a.scheduler,
+        n_workers=a.workers,
+        memory_limit=memory_limit,
+        out_of_core=a.out_of_core,
+        linear=a.linear,
+        eight_bit=eight_bit,
+        force=a.force,
+        progress=not ctx.quiet,
+        log=ctx.say,
+    )
     s = result.summary
     rate = f" ({s['frames_per_second']:.2f} frames/s)" if s["frames_per_second"] else ""
-    ctx.say(f"{s['frames']} frames: {s['ok']} fitted, {s['resumed']} resumed, {s['failed']} failed{rate} -> "
-            f"{result.table_csv}, {result.plot}")
+    ctx.say(
+        f"{s['frames']} frames: {s['ok']} fitted, {s['resumed']} resumed, {s['failed']} failed{rate} -> "
+        f"{result.table_csv}, {result.plot}"
+    )
     for name, error in s["failed_frames"].items():
         ctx.say(f"  failed: {name}: {error}")
     ctx.summary.update(s)
@@ -647,8 +832,9 @@ def cmd_experiment(ctx):
         from .experiments.paper import run_paper_experiments as run
     else:
         from .experiments.photos import run_photo_experiments as run
-    report = run(a.out, quick=a.quick, probes=a.probes, cache=ctx.cache, progress=not ctx.quiet, log=ctx.say,
-                 bounces=_bounces(a))
+    report = run(
+        a.out, quick=a.quick, probes=a.probes, cache=ctx.cache, progress=not ctx.quiet, log=ctx.say, bounces=_bounces(a)
+    )
     ctx.summary.update(report)
 
 
@@ -661,14 +847,26 @@ def cmd_register(ctx):
     scene = ctx.scene(a.scene)
     points3d, pixels = load_points(a.points)
     cam = scene.camera
-    reg = register_camera(points3d, pixels, cam.K, cam.width, cam.height, refine_intrinsics=a.intrinsics,
-                          click_sigma_px=a.click_sigma, source=a.points)
+    reg = register_camera(
+        points3d,
+        pixels,
+        cam.K,
+        cam.width,
+        cam.height,
+        refine_intrinsics=a.intrinsics,
+        click_sigma_px=a.click_sigma,
+        source=a.points,
+    )
     doc = camera_to_json(reg)
     ctx.outputs.add(a.out, lambda p: atomic_write(p, lambda tmp: tmp.write_text(json.dumps(doc, indent=1))))
     ctx.outputs.commit()
     ctx.say(f"{scene.name}: {reg.summary()} -> {a.out}")
-    ctx.summary.update(out=str(a.out), reprojection_rms_px=reg.reprojection_rms_px, outliers=[int(i) for i in reg.outliers],
-                       inlier_threshold_px=reg.inlier_threshold_px)
+    ctx.summary.update(
+        out=str(a.out),
+        reprojection_rms_px=reg.reprojection_rms_px,
+        outliers=[int(i) for i in reg.outliers],
+        inlier_threshold_px=reg.inlier_threshold_px,
+    )
 
 
 def cmd_schema(ctx):
@@ -700,7 +898,9 @@ def main(argv=None):
     ctx = _Context(args)
     with warnings.catch_warnings():
         warnings.filterwarnings("always", category=RuntimeWarning, module="sparselight")
-        warnings.showwarning = lambda message, category, *rest: print(f"sparselight: warning: {message}", file=sys.stderr)
+        warnings.showwarning = lambda message, category, *rest: print(
+            f"sparselight: warning: {message}", file=sys.stderr
+        )
         try:
             if args.command in _CACHED:
                 ctx.check_cache_dir()

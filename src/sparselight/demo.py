@@ -35,14 +35,14 @@ DEMO_BALL = {"center": [-0.07, -0.05, 0.035], "radius": 0.025, "albedo": [0.9, 0
 
 
 def truth_renderer():
-    """"mitsuba" when Mitsuba 3 imports (the independent reference), else "transport"."""
+    """ "mitsuba" when Mitsuba 3 imports (the independent reference), else "transport"."""
     from importlib.util import find_spec
 
     return "mitsuba" if find_spec("mitsuba") is not None else "transport"
 
 
 def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_truth, mitsuba_spp, cache, progress):
-    """Insert `DEMO_BALL` into ``photo`` (H, W, 3) and score it against the truth renderer's image of the scene with the ball.
+    """Insert `DEMO_BALL` into ``photo`` (H, W, 3); score it against the truth renderer's image of the scene with it.
 
     Returns a dict: the truth image and the panels for `save_panels` (popped by the caller), and
     the numbers for the report (RMS on the 255 scale over the pixels the ball changes).
@@ -57,7 +57,9 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
     if renderer == "mitsuba":
         from .reference import render_mitsuba
 
-        truth = render_mitsuba(augmented, envmap=env, spp=mitsuba_spp, seed=0)  # the photo's seed: the same noise where the ball changes nothing
+        truth = render_mitsuba(
+            augmented, envmap=env, spp=mitsuba_spp, seed=0
+        )  # the photo's seed: the same noise where the ball changes nothing
     else:
         fine = build_transport(augmented, n_truth, transport.spp, cache=cache, progress=progress)
         truth = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
@@ -67,8 +69,17 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
     def rms(image):
         return rms255(truth, image, changed)
 
-    return {"truth": truth, "panels": [("image without the ball", photo, rms(photo)), (f"ball inserted ({label})", inserted.composite, rms(inserted.composite))],
-            "method": label, "changed_pixels": int(changed.sum()), "rms255_changed": rms(inserted.composite), "rms255_changed_without": rms(photo)}
+    return {
+        "truth": truth,
+        "panels": [
+            ("image without the ball", photo, rms(photo)),
+            (f"ball inserted ({label})", inserted.composite, rms(inserted.composite)),
+        ],
+        "method": label,
+        "changed_pixels": int(changed.sum()),
+        "rms255_changed": rms(inserted.composite),
+        "rms255_changed_without": rms(photo),
+    }
 
 
 def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
@@ -102,10 +113,16 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
         if renderer == "mitsuba":
             from .reference import render_mitsuba
 
-            log(f"[demo] {name}: truth by Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light), fit transport N={n_dirs}, spp {spp}, {size}x{size}")
+            log(
+                f"[demo] {name}: truth by Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light), fit transport "
+                f"N={n_dirs}, spp {spp}, {size}x{size}"
+            )
             truth[name] = fit[name].from_image(render_mitsuba(scene, envmap=env, spp=mitsuba_spp, seed=0))
         else:
-            log(f"[demo] {name}: truth from a finer transport N={n_truth} (Mitsuba not available), fit N={n_dirs}, spp {spp}, {size}x{size}")
+            log(
+                f"[demo] {name}: truth from a finer transport N={n_truth} (Mitsuba not available), fit N={n_dirs}, spp "
+                f"{spp}, {size}x{size}"
+            )
             fine = build_transport(scene, n_truth, spp, cache=cache, progress=progress)
             assert np.array_equal(fine.pixel_index, fit[name].pixel_index)  # same camera rays, same pixels
             truth[name] = fine.render_weights(envmap_to_weights(env, fine.omega))
@@ -120,62 +137,166 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
         rec, tra = src.from_image(lighting.render(src)), dst.from_image(lighting.render(dst))  # images (DESIGN.md §9)
         e_rec, e_tra = image_errors(truth[DEMO_SCENE], rec), image_errors(truth[TRANSFER_SCENE], tra)
         t_solve = lighting.timings.get("solve_s", 0.0) + lighting.timings.get("basis_s", 0.0)
-        rows.append({"method": label, "recovery_rms255": e_rec["rms255"], "recovery_rel_l2": e_rec["rel_l2"],
-                     "transfer_rms255": e_tra["rms255"], "transfer_rel_l2": e_tra["rel_l2"],
-                     "n_sources": lighting.n_sources, "fit_s": t_solve, "params": lighting.params})
+        rows.append(
+            {
+                "method": label,
+                "recovery_rms255": e_rec["rms255"],
+                "recovery_rel_l2": e_rec["rel_l2"],
+                "transfer_rms255": e_tra["rms255"],
+                "transfer_rel_l2": e_tra["rel_l2"],
+                "n_sources": lighting.n_sources,
+                "fit_s": t_solve,
+                "params": lighting.params,
+            }
+        )
         lightings.append((label, lighting))
         recovered.append((label, src.to_image(rec), e_rec["rms255"]))
         transferred.append((label, dst.to_image(tra), e_tra["rms255"]))
         log(f"[demo]   recovery RMS {e_rec['rms255']:.2f}, transfer RMS {e_tra['rms255']:.2f}, {t_solve:.2f} s")
 
     figs = {
-        "recovery": save_panels(out / "recovery.png", src.to_image(truth[DEMO_SCENE]), recovered, title=f"Recovery: {DEMO_SCENE} under {DEMO_PROBE}", mask=src.mask),
-        "transfer": save_panels(out / "transfer.png", dst.to_image(truth[TRANSFER_SCENE]), transferred, title=f"Transfer: lighting from {DEMO_SCENE} rendered on {TRANSFER_SCENE}", mask=dst.mask),
-        "lights": save_hemisphere_lights(out / "lights.png", env, [(l, g) for l, g in lightings if g.n_sources], title=f"Recovered directional sources over the probe {DEMO_PROBE} (upper hemisphere)"),
-        "coefficients": save_coefficients(out / "coefficients.png", src, [(l, g) for l, g in lightings if g.n_sources and l in ("NNL (300 DS)", "paper", "sparse")], title="Source irradiance per grid direction (paper Fig. 2)"),
+        "recovery": save_panels(
+            out / "recovery.png",
+            src.to_image(truth[DEMO_SCENE]),
+            recovered,
+            title=f"Recovery: {DEMO_SCENE} under {DEMO_PROBE}",
+            mask=src.mask,
+        ),
+        "transfer": save_panels(
+            out / "transfer.png",
+            dst.to_image(truth[TRANSFER_SCENE]),
+            transferred,
+            title=f"Transfer: lighting from {DEMO_SCENE} rendered on {TRANSFER_SCENE}",
+            mask=dst.mask,
+        ),
+        "lights": save_hemisphere_lights(
+            out / "lights.png",
+            env,
+            [(lab, g) for lab, g in lightings if g.n_sources],
+            title=f"Recovered directional sources over the probe {DEMO_PROBE} (upper hemisphere)",
+        ),
+        "coefficients": save_coefficients(
+            out / "coefficients.png",
+            src,
+            [(lab, g) for lab, g in lightings if g.n_sources and lab in ("NNL (300 DS)", "paper", "sparse")],
+            title="Source irradiance per grid direction (paper Fig. 2)",
+        ),
     }
-    sparse = next((g for l, g in lightings if l == "sparse"), None)
+    sparse = next((g for lab, g in lightings if lab == "sparse"), None)
     if sparse is not None:
         figs["observability"] = save_observability(out / "observability.png", src, sparse)
-    label, lighting = next(((l, g) for l, g in lightings if l == "sparse"), next((l, g) for l, g in lightings if l == "paper"))
+    label, lighting = next(
+        ((lab, g) for lab, g in lightings if lab == "sparse"),
+        next((lab, g) for lab, g in lightings if lab == "paper"),
+    )
     log(f"[demo] insertion: a ball on the plate under the {label} lighting")
-    insertion = _insert_ball(scenes[DEMO_SCENE], src, src.to_image(truth[DEMO_SCENE]), lighting, label, env, renderer,
-                             n_truth, mitsuba_spp, cache, progress)
-    figs["insertion"] = save_panels(out / "insertion.png", insertion.pop("truth"), insertion.pop("panels"),
-                                    title=f"Insertion, {label} lighting (RMS over the pixels the ball changes)")
+    insertion = _insert_ball(
+        scenes[DEMO_SCENE],
+        src,
+        src.to_image(truth[DEMO_SCENE]),
+        lighting,
+        label,
+        env,
+        renderer,
+        n_truth,
+        mitsuba_spp,
+        cache,
+        progress,
+    )
+    figs["insertion"] = save_panels(
+        out / "insertion.png",
+        insertion.pop("truth"),
+        insertion.pop("panels"),
+        title=f"Insertion, {label} lighting (RMS over the pixels the ball changes)",
+    )
 
     table = markdown_table(
         ["method", "recovery RMS", "recovery rel. L2", "transfer RMS", "transfer rel. L2", "sources", "fit (s)"],
-        [[r["method"], r["recovery_rms255"], r["recovery_rel_l2"], r["transfer_rms255"], r["transfer_rel_l2"], r["n_sources"], r["fit_s"]] for r in rows],
+        [
+            [
+                r["method"],
+                r["recovery_rms255"],
+                r["recovery_rel_l2"],
+                r["transfer_rms255"],
+                r["transfer_rel_l2"],
+                r["n_sources"],
+                r["fit_s"],
+            ]
+            for r in rows
+        ],
     )
-    truth_text = (f"Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light only, as the paper's model)" if renderer == "mitsuba"
-                  else f"a finer transport, N = {n_truth} (Mitsuba is not installed)")
-    setup = (f"Scene {DEMO_SCENE} ({size}x{size}, {src.n_pixels} geometry pixels) under the bundled CC0 probe {DEMO_PROBE} "
-             f"(RGB). Methods fit a transport of N = {n_dirs} directions, spp {spp}; the truth comes from {truth_text}. "
-             f"Transfer: each recovered lighting rendered on {TRANSFER_SCENE}. RMS is the paper's metric on the scale where "
-             "the truth's maximum over geometry pixels is 255; rel. L2 = ||I - I'|| / ||I||. Fit time excludes ray tracing.")
+    truth_text = (
+        f"Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light only, as the paper's model)"
+        if renderer == "mitsuba"
+        else f"a finer transport, N = {n_truth} (Mitsuba is not installed)"
+    )
+    setup = (
+        f"Scene {DEMO_SCENE} ({size}x{size}, {src.n_pixels} geometry pixels) under the bundled CC0 probe {DEMO_PROBE} "
+        f"(RGB). Methods fit a transport of N = {n_dirs} directions, spp {spp}; the truth comes from {truth_text}. "
+        f"Transfer: each recovered lighting rendered on {TRANSFER_SCENE}. RMS is the paper's metric on the scale where "
+        "the truth's maximum over geometry pixels is 255; rel. L2 = ||I - I'|| / ||I||. Fit time excludes ray tracing."
+    )
     sections = [
         ("Setup", setup, []),
         ("Results", table, []),
-        ("Recovery", "Top: truth and each method's re-rendering; bottom: absolute error (shared scale).", [figs["recovery"].name]),
-        ("Transfer", "The lighting recovered from the teacup, rendered on the table and chairs.", [figs["transfer"].name]),
-        ("Recovered lights", "Directional sources of each method over the probe they came from.", [figs["lights"].name]),
-        ("Coefficients", "Irradiance of each directional source (compare the paper's Fig. 2).", [figs["coefficients"].name]),
+        (
+            "Recovery",
+            "Top: truth and each method's re-rendering; bottom: absolute error (shared scale).",
+            [figs["recovery"].name],
+        ),
+        (
+            "Transfer",
+            "The lighting recovered from the teacup, rendered on the table and chairs.",
+            [figs["transfer"].name],
+        ),
+        (
+            "Recovered lights",
+            "Directional sources of each method over the probe they came from.",
+            [figs["lights"].name],
+        ),
+        (
+            "Coefficients",
+            "Irradiance of each directional source (compare the paper's Fig. 2).",
+            [figs["coefficients"].name],
+        ),
     ]
     if "observability" in figs:
-        sections.append(("What the image cannot tell", "How well light from each direction is observed in this image.", [figs["observability"].name]))
-    sections.append(("Insertion (augmented reality)",
-                     f"A virtual ball rendered into the teacup image under the recovered {insertion['method']} lighting, with its "
-                     "shadows, by differential rendering (`sparselight insert`), beside the truth renderer's image of the scene with "
-                     f"the ball. RMS over the {insertion['changed_pixels']} pixels the ball changes: "
-                     f"{insertion['rms255_changed']:.2f} inserted, {insertion['rms255_changed_without']:.2f} for the image without it.",
-                     [figs["insertion"].name]))
+        sections.append(
+            (
+                "What the image cannot tell",
+                "How well light from each direction is observed in this image.",
+                [figs["observability"].name],
+            )
+        )
+    sections.append(
+        (
+            "Insertion (augmented reality)",
+            f"A virtual ball rendered into the teacup image under the recovered {insertion['method']} lighting, with "
+            "its "
+            "shadows, by differential rendering (`sparselight insert`), beside the truth renderer's image of the scene "
+            "with "
+            f"the ball. RMS over the {insertion['changed_pixels']} pixels the ball changes: "
+            f"{insertion['rms255_changed']:.2f} inserted, {insertion['rms255_changed_without']:.2f} for the image "
+            "without it.",
+            [figs["insertion"].name],
+        )
+    )
     write_html(out / "report.html", f"sparselight demo: {DEMO_SCENE} under {DEMO_PROBE}", sections)
     md = "\n\n".join(f"## {h}\n\n{t}\n\n" + "\n".join(f"![{h}]({i})" for i in imgs) for h, t, imgs in sections)
     (out / "report.md").write_text(f"# sparselight demo\n\n{md}\n")
-    summary = {"report": str(out / "report.html"), "scene": DEMO_SCENE, "transfer_scene": TRANSFER_SCENE, "probe": DEMO_PROBE,
-               "size": size, "n_directions": n_dirs, "truth": renderer, "spp": spp, "methods": rows, "insertion": insertion,
-               "wall_s": time.perf_counter() - t_start}
+    summary = {
+        "report": str(out / "report.html"),
+        "scene": DEMO_SCENE,
+        "transfer_scene": TRANSFER_SCENE,
+        "probe": DEMO_PROBE,
+        "size": size,
+        "n_directions": n_dirs,
+        "truth": renderer,
+        "spp": spp,
+        "methods": rows,
+        "insertion": insertion,
+        "wall_s": time.perf_counter() - t_start,
+    }
     write_json(out / "results.json", summary)
     log(f"[demo] report: {out / 'report.html'} ({summary['wall_s']:.0f} s)")
     return summary

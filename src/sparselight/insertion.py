@@ -95,8 +95,9 @@ def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, 
     photo = np.asarray(image, dtype=np.float64)
     h, w = scene.camera.height, scene.camera.width
     if photo.ndim not in (2, 3) or photo.shape[:2] != (h, w) or (photo.ndim == 3 and photo.shape[2] not in (1, 3)):
-        raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; "
-                         f"got {photo.shape}")
+        raise InputError(
+            f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {photo.shape}"
+        )
     if not np.all(np.isfinite(photo)):
         raise InputError(f"{name} has NaN or infinite values")
     if np.any(photo < 0):
@@ -105,12 +106,15 @@ def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, 
         photo = photo[..., 0]
     channels = 1 if photo.ndim == 2 else 3
     if lighting.channels != channels:
-        raise InputError(f"the lighting has {lighting.channels} channel(s) and {name} {channels}: recover the lighting from this image's channels")
+        raise InputError(
+            f"the lighting has {lighting.channels} channel(s) and {name} {channels}: recover the lighting from this "
+            "image's channels"
+        )
     augmented = Scene(scene.objects + objects, scene.camera, name="+".join([scene.name] + [o.name for o in objects]))
     kwargs = {"quality": quality, "seed": seed, "progress": progress}
     before = render_lighting(scene, lighting, **kwargs).astype(np.float64)
     after = render_lighting(augmented, lighting, **kwargs).astype(np.float64)
-    alpha = object_coverage(augmented, QUALITY[quality]["spp"])[..., len(scene.objects):].sum(axis=2)
+    alpha = object_coverage(augmented, QUALITY[quality]["spp"])[..., len(scene.objects) :].sum(axis=2)
     a = alpha if channels == 1 else alpha[..., None]
     composite = np.maximum(after + (1.0 - a) * (photo - before), 0.0)
     return Insertion(composite.astype(np.float32), alpha, before.astype(np.float32), after.astype(np.float32))

@@ -202,9 +202,13 @@ class Lighting:
         power = self.irradiance.mean(axis=1)
         k = int(np.argmax(power))
         x, y, z = (float(v) for v in self.directions[k])
-        return {"direction": [x, y, z], "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
-                "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
-                "irradiance": [float(v) for v in self.irradiance[k]], "share": float(power[k] / power.sum())}
+        return {
+            "direction": [x, y, z],
+            "elevation_deg": float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0)))),
+            "azimuth_deg": float(np.degrees(np.arctan2(y, x)) % 360.0),
+            "irradiance": [float(v) for v in self.irradiance[k]],
+            "share": float(power[k] / power.sum()),
+        }
 
     def min_radiance(self):
         """The least radiance (C,) of the SH part on the upper hemisphere (dense map, DESIGN.md §9).
@@ -254,11 +258,18 @@ class Lighting:
         source = None
         if np.any(near):
             k = int(np.flatnonzero(near)[np.argmax(E[near])])
-            source = {"direction": [float(v) for v in self.directions[k]],
-                      "irradiance": [float(v) for v in self.irradiance[k]]}
-        return {"direction": [float(v) for v in d], "elevation_deg": float(np.degrees(np.arcsin(np.clip(d[2], -1.0, 1.0)))),
-                "azimuth_deg": float(np.degrees(np.arctan2(d[1], d[0])) % 360.0), "share": share, "source": source,
-                "irradiance": flux}
+            source = {
+                "direction": [float(v) for v in self.directions[k]],
+                "irradiance": [float(v) for v in self.irradiance[k]],
+            }
+        return {
+            "direction": [float(v) for v in d],
+            "elevation_deg": float(np.degrees(np.arcsin(np.clip(d[2], -1.0, 1.0)))),
+            "azimuth_deg": float(np.degrees(np.arctan2(d[1], d[0])) % 360.0),
+            "share": share,
+            "source": source,
+            "irradiance": flux,
+        }
 
     def to_envmap(self, width=256):
         """The lighting as an equirectangular map (W × W/2, row 0 at the zenith; DESIGN.md §1).

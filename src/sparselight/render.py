@@ -94,8 +94,11 @@ def quality_help():
     """One line per preset for ``--help``: samples, rays and what was measured."""
     parts = []
     for name, q in QUALITY.items():
-        measured = "" if q["seconds"] is None else (
-            f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
+        measured = (
+            ""
+            if q["seconds"] is None
+            else (f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
+        )
         parts.append(f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel{measured})")
     return "; ".join(parts)
 
@@ -145,8 +148,9 @@ def _tangents(normal):
     inv = np.divide(1.0, s, out=np.zeros_like(s), where=tilted)
     one, zero = np.ones_like(s), np.zeros_like(s)
     b = np.stack([np.where(tilted, -y * inv, zero), np.where(tilted, x * inv, one), zero], axis=1)
-    t = np.stack([np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)],
-                 axis=1)
+    t = np.stack(
+        [np.where(tilted, -z * x * inv, one), np.where(tilted, -z * y * inv, zero), np.where(tilted, s, zero)], axis=1
+    )
     return t, b, np.where(tilted, s, zero)
 
 
@@ -318,11 +322,16 @@ def _pixel_stats(samples, direct, spp, eye):
     near = np.where(hit, depth, np.inf).min(axis=1)
     far = np.where(hit, depth, -np.inf).max(axis=1)
     direct = direct.reshape(d, spp, -1)
-    geometric = ((hit.any(axis=1) & ~hit.all(axis=1)) | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
-                 | np.any(big - small > 1e-6, axis=1) | (far - near > _EDGE_DEPTH * near))
+    geometric = (
+        (hit.any(axis=1) & ~hit.all(axis=1))
+        | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
+        | np.any(big - small > 1e-6, axis=1)
+        | (far - near > _EDGE_DEPTH * near)
+    )
     mean_depth = np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0]
-    features = np.concatenate([hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit, mean_depth[:, None],
-                               direct.mean(axis=1)], axis=1)
+    features = np.concatenate(
+        [hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit, mean_depth[:, None], direct.mean(axis=1)], axis=1
+    )
     return geometric, np.ptp(direct, axis=1).max(axis=1), features
 
 
@@ -339,8 +348,15 @@ def _edges(pixel_index, geometric, spread, features, shape, scale):
     grid = np.zeros((shape[0] * shape[1], features.shape[1]))
     grid[pixel_index] = features
     depth_scale = max(float(np.median(features[:, 7])), 1e-30)
-    tolerance = np.concatenate([[1e-6], np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))), np.full(3, 1e-6),
-                                [_EDGE_DEPTH * depth_scale], np.full(features.shape[1] - 8, _EDGE_SHADING * scale)])
+    tolerance = np.concatenate(
+        [
+            [1e-6],
+            np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))),
+            np.full(3, 1e-6),
+            [_EDGE_DEPTH * depth_scale],
+            np.full(features.shape[1] - 8, _EDGE_SHADING * scale),
+        ]
+    )
     across = _bends(grid.reshape(shape[0], shape[1], -1), tolerance).ravel()  # background pixels included
     within = geometric | (spread > _EDGE_SHADING * scale)
     return np.union1d(pixel_index[within], np.flatnonzero(across))
@@ -372,8 +388,18 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
         keys, which = np.unique(key, return_inverse=True)
         side = np.where(keys % 2, -1.0, 1.0)[:, None] * np.asarray(scene.face_normals)[keys // 2]
         unoccluded = _unoccluded_irradiance(side, lighting.sh)[which]
-        radiance[hit] += brdf * _sky_irradiance(tracer, origin, normal, unoccluded, shift[pixel_index[hit // spp]],
-                                                hit % spp, lighting.sh, rays // spp, spp, bar)
+        radiance[hit] += brdf * _sky_irradiance(
+            tracer,
+            origin,
+            normal,
+            unoccluded,
+            shift[pixel_index[hit // spp]],
+            hit % spp,
+            lighting.sh,
+            rays // spp,
+            spp,
+            bar,
+        )
     values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
     return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
 
@@ -422,8 +448,10 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     from tqdm import tqdm
 
     with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
-        parts = [_shade(scene, tracer, lighting, spp, rays, shift, block, bar, stats=adaptive)
-                 for block in _blocks(np.arange(cam.height * cam.width), spp)]
+        parts = [
+            _shade(scene, tracer, lighting, spp, rays, shift, block, bar, stats=adaptive)
+            for block in _blocks(np.arange(cam.height * cam.width), spp)
+        ]
         pixel_index = np.concatenate([p[0] for p in parts])
         if len(pixel_index) == 0:
             raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")

@@ -55,8 +55,20 @@ from ..metrics import image_errors, rms255
 from ..scene import builtin_scene
 from ..solvers import l1ls_nonneg, nonneg_ridge
 from ..transport import build_transport
-from ._common import (ENV_FLOOR, ExperimentConfig, FitRunner, StepTimer, available_methods, cache_folder, cached_render,
-                      cpu_count, fit_seconds, floored, probe_folder, span_floor_image)
+from ._common import (
+    ENV_FLOOR,
+    ExperimentConfig,
+    FitRunner,
+    StepTimer,
+    available_methods,
+    cache_folder,
+    cached_render,
+    cpu_count,
+    fit_seconds,
+    floored,
+    probe_folder,
+    span_floor_image,
+)
 from . import peer
 from .paper_report import TRANSFER_KEYS, write_figures, write_report
 
@@ -118,7 +130,10 @@ TRANSFER_PROBE = "interior"  # Table 3: "rendered with ... kitchen"
 FIG2_PROBE = "interior"  # Fig. 2: "the light probe in Figure 3 (a)" = kitchen
 FIG13_PROBES = ("grace", "interior")  # Fig. 13 uses grace; the kitchen stand-in when grace is missing
 SCENES = ("teacup", "table-chairs")  # Table 3's two directions between them: paper_report.TRANSFER_KEYS
-_VARIANTS = ("renderer", "in_model")  # every table twice: against the renderer's truth, and in-model (the fitting transport's own image)
+_VARIANTS = (
+    "renderer",
+    "in_model",
+)  # every table twice: against the renderer's truth, and in-model (the fitting transport's own image)
 
 _BOUNCES = 1  # direct light only: the paper's model (Eq. 1) has no interreflections
 _MITSUBA_SAMPLER = "ldsampler"
@@ -146,18 +161,43 @@ class _Config(ExperimentConfig):
     @staticmethod
     def make(quick, bounces=_BOUNCES):
         if quick:
-            return _Config(bounces=bounces, quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=256,
-                           fig13_ks=(5, 10, 20, 30, 50, 100, 200, 300), mitsuba_seeds=(0, 1), fallback_factor=4,
-                           method_budget_s=45.0, ring=120, peer_budget_s=2.0, peer_max_iter=100, peer_eval_spp=256)
-        return _Config(bounces=bounces, quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=4096,
-                       fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500), mitsuba_seeds=(0, 1),
-                       fallback_factor=4, method_budget_s=400.0, ring=360, peer_budget_s=20.0, peer_max_iter=400,
-                       peer_eval_spp=1024)
+            return _Config(
+                bounces=bounces,
+                quick=True,
+                size=64,
+                n_directions=300,
+                spp=4,
+                mitsuba_spp=256,
+                fig13_ks=(5, 10, 20, 30, 50, 100, 200, 300),
+                mitsuba_seeds=(0, 1),
+                fallback_factor=4,
+                method_budget_s=45.0,
+                ring=120,
+                peer_budget_s=2.0,
+                peer_max_iter=100,
+                peer_eval_spp=256,
+            )
+        return _Config(
+            bounces=bounces,
+            quick=False,
+            size=128,
+            n_directions=977,
+            spp=4,
+            mitsuba_spp=4096,
+            fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 400, 500),
+            mitsuba_seeds=(0, 1),
+            fallback_factor=4,
+            method_budget_s=400.0,
+            ring=360,
+            peer_budget_s=20.0,
+            peer_max_iter=400,
+            peer_eval_spp=1024,
+        )
 
 
 # -- probes -------------------------------------------------------------------------------------
 def _extra_probes(folder):
-    """ProbeSpecs (extra columns) for the .exr/.hdr files in ``folder`` that are none of `PROBES`' files, one per stem."""
+    """ProbeSpecs (extra columns) for the .exr/.hdr files in ``folder`` that are none of `PROBES`' files, one a stem."""
     known = {f for spec in PROBES for f in spec.files} | {spec.key for spec in PROBES}
     extras = {}
     for path in sorted(folder.iterdir()):
@@ -180,7 +220,10 @@ def _load_probes(probes, wanted, log, extras=False):
     out, notes = [], []
     others = _extra_probes(folder) if folder is not None else []
     if others and not extras:
-        notes.append(f"{len(others)} other probe(s) in {folder} ({', '.join(s.key for s in others)}) are used by the full run only")
+        notes.append(
+            f"{len(others)} other probe(s) in {folder} ({', '.join(s.key for s in others)}) are used by the full run "
+            "only"
+        )
     for spec in [spec for spec in PROBES if spec.key in wanted] + (others if extras else []):
         path = next((folder / f for f in spec.files if folder is not None and (folder / f).is_file()), None)
         if path is not None:
@@ -196,7 +239,11 @@ def _load_probes(probes, wanted, log, extras=False):
             log(f"[paper] probe {spec.key}: MISSING ({where})")
             continue
         env = floored(env)
-        sha = file_sha256(path) if path is not None and Path(path).is_file() else hashlib.sha256(env.tobytes()).hexdigest()
+        sha = (
+            file_sha256(path)
+            if path is not None and Path(path).is_file()
+            else hashlib.sha256(env.tobytes()).hexdigest()
+        )
         out.append({"spec": spec, "env": env, "path": str(path) if path else None, "source": source, "sha256": sha})
         log(f"[paper] probe {spec.key} ({spec.paper or 'extra'}): {source}, {env.shape[1]}x{env.shape[0]}")
     return out, notes, (str(folder) if folder is not None else None), how
@@ -215,7 +262,16 @@ def _mitsuba_status():
 
 def _truth_key(scene, probe_sha, spp, seed, bounces=_BOUNCES):
     h = hashlib.sha256(_TRUTH_VERSION.encode())
-    for part in (scene.content_hash, probe_sha, str(spp), str(bounces), str(seed), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), repr(ENV_FLOOR)):
+    for part in (
+        scene.content_hash,
+        probe_sha,
+        str(spp),
+        str(bounces),
+        str(seed),
+        _MITSUBA_SAMPLER,
+        str(_MITSUBA_SUPERSAMPLE),
+        repr(ENV_FLOOR),
+    ):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:32]
@@ -227,9 +283,20 @@ def _mitsuba_render_cached(scene, env, probe_sha, spp, seed, folder, bounces=_BO
 
     path = folder / f"mitsuba-{_truth_key(scene, probe_sha, spp, seed, bounces)}.npy" if folder is not None else None
     shape = (scene.camera.height, scene.camera.width, 3)
-    return cached_render(path, shape, lambda: render_mitsuba(
-        scene, envmap=env, spp=spp, bounces=bounces, seed=seed, sampler=_MITSUBA_SAMPLER,
-        envmap_supersample=_MITSUBA_SUPERSAMPLE), "Mitsuba truth")
+    return cached_render(
+        path,
+        shape,
+        lambda: render_mitsuba(
+            scene,
+            envmap=env,
+            spp=spp,
+            bounces=bounces,
+            seed=seed,
+            sampler=_MITSUBA_SAMPLER,
+            envmap_supersample=_MITSUBA_SUPERSAMPLE,
+        ),
+        "Mitsuba truth",
+    )
 
 
 def _gray_weights(env, omega):
@@ -242,7 +309,14 @@ def _cell(truth, rec, lighting, status):
         return {"status": status}
     e = image_errors(truth, rec)
     fit_s, solve_s = fit_seconds(lighting)
-    return {"status": status, "rms255": e["rms255"], "rel_l2": e["rel_l2"], "fit_s": fit_s, "solve_s": solve_s, "n_sources": int(lighting.n_sources)}
+    return {
+        "status": status,
+        "rms255": e["rms255"],
+        "rel_l2": e["rel_l2"],
+        "fit_s": fit_s,
+        "solve_s": solve_s,
+        "n_sources": int(lighting.n_sources),
+    }
 
 
 def _recovery(lighting, transport, truth, quality):
@@ -266,7 +340,14 @@ def _ratio(cells_a, cells_b, target):
     if not both:
         return {"ratio": None, "cases": 0, "target": target, "holds": None}
     ma, mb = (float(np.mean(v)) for v in zip(*both))
-    return {"mean_a": ma, "mean_b": mb, "ratio": ma / mb, "cases": len(both), "target": target, "holds": bool(ma / mb <= target)}
+    return {
+        "mean_a": ma,
+        "mean_b": mb,
+        "ratio": ma / mb,
+        "cases": len(both),
+        "target": target,
+        "holds": bool(ma / mb <= target),
+    }
 
 
 # -- the modern peer ---------------------------------------------------------------------------------
@@ -287,11 +368,24 @@ def _run_peer(cfg, scenes, fit, truth, pkeys, variant, log):
     from ..reference import render_mitsuba
 
     reason = "Mitsuba is unavailable (the peer renders with it)" if variant is None else peer.peer_status()[1]
-    info = {"labels": list(PEER_LABELS), "status": "unavailable" if reason else "available", "reason": reason,
-            "params": {"envmap": f"{peer.ENVMAP_WIDTH}x{peer.ENVMAP_ROWS - 1} gray, Mitsuba layout {peer.ENVMAP_ROWS}x{peer.ENVMAP_WIDTH}",
-                       "parametrisation": "L = L0 exp(u)", "spp_per_iteration": peer.SPP_PER_ITERATION, "learning_rate": peer.LEARNING_RATE,
-                       "window": peer.WINDOW, "rtol": peer.RTOL, "budget_s": cfg.peer_budget_s, "max_iter": cfg.peer_max_iter,
-                       "eval_spp": cfg.peer_eval_spp, "eval_sampler": _MITSUBA_SAMPLER}}
+    info = {
+        "labels": list(PEER_LABELS),
+        "status": "unavailable" if reason else "available",
+        "reason": reason,
+        "params": {
+            "envmap": f"{peer.ENVMAP_WIDTH}x{peer.ENVMAP_ROWS - 1} gray, Mitsuba layout "
+            f"{peer.ENVMAP_ROWS}x{peer.ENVMAP_WIDTH}",
+            "parametrisation": "L = L0 exp(u)",
+            "spp_per_iteration": peer.SPP_PER_ITERATION,
+            "learning_rate": peer.LEARNING_RATE,
+            "window": peer.WINDOW,
+            "rtol": peer.RTOL,
+            "budget_s": cfg.peer_budget_s,
+            "max_iter": cfg.peer_max_iter,
+            "eval_spp": cfg.peer_eval_spp,
+            "eval_sampler": _MITSUBA_SAMPLER,
+        },
+    }
     cells, images = {}, {}
     if reason:
         log(f"[paper] Mitsuba AD peer: unavailable ({reason})")
@@ -301,23 +395,53 @@ def _run_peer(cfg, scenes, fit, truth, pkeys, variant, log):
             tag = f"Mitsuba AD {name} / {key}"
             b = truth["renderer"][name][key]
             try:
-                res = peer.fit_envmap(scenes[name], fit[name].pixel_index, b, budget_s=cfg.peer_budget_s, max_iter=cfg.peer_max_iter,
-                                      bounces=cfg.bounces, log=lambda line, tag=tag: log(f"[paper]   {tag}: {line}"))
+                res = peer.fit_envmap(
+                    scenes[name],
+                    fit[name].pixel_index,
+                    b,
+                    budget_s=cfg.peer_budget_s,
+                    max_iter=cfg.peer_max_iter,
+                    bounces=cfg.bounces,
+                    log=lambda line, tag=tag: log(f"[paper]   {tag}: {line}"),
+                )
                 states = dict(zip(PEER_LABELS, (res.budget, res.converged)))
                 for label, state in states.items():
                     for dst in SCENES:
-                        img = render_mitsuba(scenes[dst], envmap_bitmap=state.rgb, spp=cfg.peer_eval_spp, bounces=cfg.bounces,
-                                             seed=_PEER_EVAL_SEED, sampler=_MITSUBA_SAMPLER)
+                        img = render_mitsuba(
+                            scenes[dst],
+                            envmap_bitmap=state.rgb,
+                            spp=cfg.peer_eval_spp,
+                            bounces=cfg.bounces,
+                            seed=_PEER_EVAL_SEED,
+                            sampler=_MITSUBA_SAMPLER,
+                        )
                         images[(name, dst, key, label)] = fit[dst].from_image(img.mean(axis=2))
             except Exception as exc:  # the peer's failure is a result, not a crash
-                cells[(name, key)] = {label: {"status": f"failed: {type(exc).__name__}: {exc}"} for label in PEER_LABELS}
+                cells[(name, key)] = {
+                    label: {"status": f"failed: {type(exc).__name__}: {exc}"} for label in PEER_LABELS
+                }
                 log(f"[paper] {tag}: FAILED ({type(exc).__name__}: {exc})")
                 continue
-            cells[(name, key)] = {label: {"status": "ok", **image_errors(b, images[(name, name, key, label)]), "fit_s": st.wall_s,
-                                          "iterations": st.iterations, "stop": st.stop, "loss": st.loss, "initial_level": res.initial_level}
-                                  for label, st in states.items()}
-            log(f"[paper] {tag}: " + "; ".join(f"{label.split('(')[1][:-1]} {c['iterations']} it, {c['fit_s']:.1f} s ({c['stop']}), RMS {c['rms255']:.2f}"
-                                              for label, c in cells[(name, key)].items()))
+            cells[(name, key)] = {
+                label: {
+                    "status": "ok",
+                    **image_errors(b, images[(name, name, key, label)]),
+                    "fit_s": st.wall_s,
+                    "iterations": st.iterations,
+                    "stop": st.stop,
+                    "loss": st.loss,
+                    "initial_level": res.initial_level,
+                }
+                for label, st in states.items()
+            }
+            log(
+                f"[paper] {tag}: "
+                + "; ".join(
+                    f"{label.split('(')[1][:-1]} {c['iterations']} it, {c['fit_s']:.1f} s ({c['stop']}), RMS "
+                    f"{c['rms255']:.2f}"
+                    for label, c in cells[(name, key)].items()
+                )
+            )
     return info, cells, images
 
 
@@ -361,7 +485,10 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     out.mkdir(parents=True, exist_ok=True)
     step = StepTimer()
 
-    log(f"[paper] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp} -> {out}")
+    log(
+        f"[paper] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp} "
+        f"-> {out}"
+    )
 
     probe_list, probe_notes, probe_folder, probe_how = _select_probes(cfg, probes, log)
     pkeys = [p["spec"].key for p in probe_list]
@@ -385,7 +512,8 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     tables, lightings, images = {}, {}, {}
     for v in _VARIANTS:
         tables[v], lightings[v], images[v] = _recovery_tables(
-            v, truth[v], fit, pkeys, labels, methods, method_info, runner, log, cfg.render_quality)
+            v, truth[v], fit, pkeys, labels, methods, method_info, runner, log, cfg.render_quality
+        )
         step(f"tables 1-2 ({v})")
     recs = images["renderer"]
 
@@ -393,8 +521,9 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     step("Mitsuba AD peer")
 
     all_labels = labels + list(PEER_LABELS)
-    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings,
-                                                                   peer_images, log, cfg.render_quality)
+    transfer_all, transfer, transfer_imgs, tkey = _transfer_tables(
+        truth, fit, pkeys, all_labels, tables, lightings, peer_images, log, cfg.render_quality
+    )
     transfer_means, sparse_vs_paper = _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log)
     step("transfer")
 
@@ -411,30 +540,72 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
     fig1, fig1_images, spectra = _fig1_data(cfg, fit, cache, progress)
     step("fig 1")
 
-    figs = write_figures(out, cfg, fit=fit, truth=truth, floors=truth_info["floor"], recs=recs, pkeys=pkeys, variant=variant,
-                         transfer_imgs=transfer_imgs, tkey=tkey, fig1=fig1, fig1_images=fig1_images, spectra=spectra, fig2=fig2,
-                         fig12_imgs=fig12_imgs, f12key=f12key, fig13=fig13)
+    figs = write_figures(
+        out,
+        cfg,
+        fit=fit,
+        truth=truth,
+        floors=truth_info["floor"],
+        recs=recs,
+        pkeys=pkeys,
+        variant=variant,
+        transfer_imgs=transfer_imgs,
+        tkey=tkey,
+        fig1=fig1,
+        fig1_images=fig1_images,
+        spectra=spectra,
+        fig2=fig2,
+        fig12_imgs=fig12_imgs,
+        f12key=f12key,
+        fig13=fig13,
+    )
     step("figures")
 
     # --- report ---
     results = {
         "experiment": "paper",
         "quick": cfg.quick,
-        "config": {"size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
-                   "mitsuba_seeds": list(cfg.mitsuba_seeds), "bounces": cfg.bounces, "fallback_factor": cfg.fallback_factor,
-                   "method_budget_s": cfg.method_budget_s, "gray": True},
-        "probes": [{"key": p["spec"].key, "paper": p["spec"].paper, "source": p["source"], "path": p["path"], "sha256": p["sha256"],
-                    "shape": list(p["env"].shape)} for p in probe_list],
+        "config": {
+            "size": cfg.size,
+            "n_directions": cfg.n_directions,
+            "spp": cfg.spp,
+            "mitsuba_spp": cfg.mitsuba_spp,
+            "mitsuba_seeds": list(cfg.mitsuba_seeds),
+            "bounces": cfg.bounces,
+            "fallback_factor": cfg.fallback_factor,
+            "method_budget_s": cfg.method_budget_s,
+            "gray": True,
+        },
+        "probes": [
+            {
+                "key": p["spec"].key,
+                "paper": p["spec"].paper,
+                "source": p["source"],
+                "path": p["path"],
+                "sha256": p["sha256"],
+                "shape": list(p["env"].shape),
+            }
+            for p in probe_list
+        ],
         "probe_folder": probe_folder,
         "probe_folder_choice": probe_how,
         "probe_notes": probe_notes,
         "truth": truth_info,
         "methods": method_info,
-        "tables": {"table1": {v: tables[v]["teacup"] for v in _VARIANTS}, "table2": {v: tables[v]["table-chairs"] for v in _VARIANTS},
-                   "table3": transfer, "transfer_all_probes": {"renderer": transfer_all, "mean": transfer_means}},
+        "tables": {
+            "table1": {v: tables[v]["teacup"] for v in _VARIANTS},
+            "table2": {v: tables[v]["table-chairs"] for v in _VARIANTS},
+            "table3": transfer,
+            "transfer_all_probes": {"renderer": transfer_all, "mean": transfer_means},
+        },
         "sparse_vs_paper": sparse_vs_paper,
         "peer": peer_info,
-        "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2, "table3": PAPER_TABLE3, "fig12_teacup_rms": PAPER_FIG12_TEACUP_RMS},
+        "paper": {
+            "table1": PAPER_TABLE1,
+            "table2": PAPER_TABLE2,
+            "table3": PAPER_TABLE3,
+            "fig12_teacup_rms": PAPER_FIG12_TEACUP_RMS,
+        },
         "fig1": fig1,
         "fig2": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fig2.items()},
         "fig12": fig12,
@@ -447,7 +618,9 @@ def run_paper_experiments(out, *, quick=False, probes=None, cache=True, progress
         "machine": {"python": platform.python_version(), "machine": platform.machine(), "cpus": cpu_count()},
     }
     results["wall_s"] = time.perf_counter() - t_start
-    write_report(out, results, probe_list, all_labels, variant, renderer_label, cfg, scenes=SCENES, transfer_probe=TRANSFER_PROBE)
+    write_report(
+        out, results, probe_list, all_labels, variant, renderer_label, cfg, scenes=SCENES, transfer_probe=TRANSFER_PROBE
+    )
     write_json(out / "results.json", results)
     log(f"[paper] report: {out / 'report.html'} ({results['wall_s']:.0f} s)")
     return results
@@ -477,7 +650,9 @@ def _transports(cfg, cache, progress, log):
     fit = {}
     for name, scene in scenes.items():
         log(f"[paper] transport {name}: N={cfg.n_directions}, spp {cfg.spp}")
-        fit[name] = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress, bounces=cfg.bounces)
+        fit[name] = build_transport(
+            scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress, bounces=cfg.bounces
+        )
         _ = fit[name].gram  # computed once, shared by every method
     return scenes, fit
 
@@ -505,19 +680,29 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
     noise, floors, truth_cached = {}, {}, []
     if variant is not None:
         light = "direct light only: bounces=1" if cfg.bounces == 1 else f"bounces={cfg.bounces}"
-        renderer_label = (f"Mitsuba 3 ({variant}, path tracer, {light}, {_MITSUBA_SAMPLER}, "
-                          f"mean of {len(cfg.mitsuba_seeds)} renders × {cfg.mitsuba_spp} spp)")
+        renderer_label = (
+            f"Mitsuba 3 ({variant}, path tracer, {light}, {_MITSUBA_SAMPLER}, "
+            f"mean of {len(cfg.mitsuba_seeds)} renders × {cfg.mitsuba_spp} spp)"
+        )
         log(f"[paper] ground truth: {renderer_label}")
     else:
-        renderer_label = (f"FALLBACK (Mitsuba unavailable: {why_not}): our transport with {cfg.fallback_factor}× the fitting "
-                          f"directions (N={cfg.fallback_factor * cfg.n_directions}, spp {cfg.spp}) — not an independent renderer")
+        renderer_label = (
+            f"FALLBACK (Mitsuba unavailable: {why_not}): our transport with {cfg.fallback_factor}× the fitting "
+            f"directions (N={cfg.fallback_factor * cfg.n_directions}, spp {cfg.spp}) — not an independent renderer"
+        )
         log(f"[paper] ground truth: {renderer_label}")
     fine = {}
     for name, scene in scenes.items():
         tr = fit[name]
         if variant is None:
-            fine[name] = build_transport(scene, cfg.fallback_factor * cfg.n_directions, cfg.spp, cache=cache,
-                                         progress=progress, bounces=cfg.bounces)
+            fine[name] = build_transport(
+                scene,
+                cfg.fallback_factor * cfg.n_directions,
+                cfg.spp,
+                cache=cache,
+                progress=progress,
+                bounces=cfg.bounces,
+            )
             assert np.array_equal(fine[name].pixel_index, tr.pixel_index)
         for key, env in penv.items():
             truth["in_model"].setdefault(name, {})[key] = tr.render_weights(_gray_weights(env, tr.omega))
@@ -525,8 +710,9 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
                 renders = []
                 t0 = time.perf_counter()
                 for seed in cfg.mitsuba_seeds:
-                    img, was_cached = _mitsuba_render_cached(scene, env, psha[key], cfg.mitsuba_spp, seed, folder,
-                                                             cfg.bounces)
+                    img, was_cached = _mitsuba_render_cached(
+                        scene, env, psha[key], cfg.mitsuba_spp, seed, folder, cfg.bounces
+                    )
                     truth_cached.append(was_cached)
                     renders.append(img)
                 gray = [tr.from_image(r.mean(axis=2)) for r in renders]
@@ -534,8 +720,10 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
                 # noise of the mean of two independent renders: rms(a − b) / 2 (each has σ = rms(a − b)/√2)
                 n = rms255(img, img + (gray[0] - gray[1]) / 2) if len(gray) == 2 else None
                 noise.setdefault(name, {})[key] = n
-                log(f"[paper] truth {name} / {key}: Mitsuba {'(cached)' if all(truth_cached[-len(renders):]) else ''} "
-                    f"{time.perf_counter() - t0:.1f} s, noise RMS {n:.2f}")
+                log(
+                    f"[paper] truth {name} / {key}: Mitsuba {'(cached)' if all(truth_cached[-len(renders) :]) else ''} "
+                    f"{time.perf_counter() - t0:.1f} s, noise RMS {n:.2f}"
+                )
             else:
                 img = fine[name].render_weights(_gray_weights(env, fine[name].omega))
                 noise.setdefault(name, {})[key] = None
@@ -543,8 +731,14 @@ def _ground_truth(cfg, scenes, fit, probe_list, cache, progress, log):
             gap = image_errors(img, truth["in_model"][name][key])
             ls = image_errors(img, span_floor_image(tr, img))
             floors.setdefault(name, {})[key] = {**gap, "ls_rms255": ls["rms255"], "ls_rel_l2": ls["rel_l2"]}
-    info = {"renderer": renderer_label, "mitsuba_variant": variant, "mitsuba_unavailable_reason": why_not,
-            "noise_rms255": noise, "floor": floors, "all_cached": bool(truth_cached) and all(truth_cached)}
+    info = {
+        "renderer": renderer_label,
+        "mitsuba_variant": variant,
+        "mitsuba_unavailable_reason": why_not,
+        "noise_rms255": noise,
+        "floor": floors,
+        "all_cached": bool(truth_cached) and all(truth_cached),
+    }
     return truth, info
 
 
@@ -605,7 +799,9 @@ def _peer_rows(cfg, scenes, fit, truth, pkeys, variant, tables, recs, log):
                 tables["renderer"][name][key][label] = cell
                 tables["in_model"][name][key][label] = {"status": _NOT_IN_MODEL}
                 if "rms255" in cell:
-                    recs[name].setdefault(key, []).append((label, fit[name].to_image(peer_images[(name, name, key, label)]), cell["rms255"]))
+                    recs[name].setdefault(key, []).append(
+                        (label, fit[name].to_image(peer_images[(name, name, key, label)]), cell["rms255"])
+                    )
     return peer_info, peer_images
 
 
@@ -646,7 +842,10 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
                 cells[label] = {"status": "ok", **image_errors(b, tra)}
                 if key == tkey:
                     transfer_imgs.setdefault(k, []).append((label, fit[dst].to_image(tra), cells[label]["rms255"]))
-            log(f"[paper] transfer ({key}) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
+            log(
+                f"[paper] transfer ({key}) {k}: "
+                + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c)
+            )
     transfer = {"renderer": transfer_all[tkey], "in_model": {}}
     for src, dst in pairs:
         k = f"{src}->{dst}"
@@ -658,7 +857,10 @@ def _transfer_tables(truth, fit, pkeys, all_labels, tables, lightings, peer_imag
                 cells[label] = {"status": tables["in_model"][src][tkey][label]["status"]}
                 continue
             cells[label] = {"status": "ok", **image_errors(b, lighting.render_on_grid(fit[dst]))}
-        log(f"[paper] table 3 (in_model) {k}: " + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c))
+        log(
+            f"[paper] table 3 (in_model) {k}: "
+            + ", ".join(f"{lab} {c['rms255']:.2f}" for lab, c in cells.items() if "rms255" in c)
+        )
     return transfer_all, transfer, transfer_imgs, tkey
 
 
@@ -668,8 +870,12 @@ def _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log):
     Returns ({label: `_mean_rms`}, {"transfer": `_ratio`, "recovery": `_ratio`}); recovery is over
     both scenes and every probe, against the renderer's truth.
     """
-    transfer_cells = {label: [transfer_all[key][k].get(label) for key in pkeys for k in TRANSFER_KEYS] for label in all_labels}
-    recovery_cells = {label: [tables["renderer"][name][key].get(label) for name in SCENES for key in pkeys] for label in all_labels}
+    transfer_cells = {
+        label: [transfer_all[key][k].get(label) for key in pkeys for k in TRANSFER_KEYS] for label in all_labels
+    }
+    recovery_cells = {
+        label: [tables["renderer"][name][key].get(label) for name in SCENES for key in pkeys] for label in all_labels
+    }
     transfer_means = {label: _mean_rms(c) for label, c in transfer_cells.items()}
     sparse_vs_paper = {
         "transfer": _ratio(transfer_cells.get("sparse", []), transfer_cells["paper"], _ISSUE8_TRANSFER_RATIO),
@@ -677,8 +883,11 @@ def _sparse_vs_paper(transfer_all, tables, pkeys, all_labels, log):
     }
     for what, r in sparse_vs_paper.items():
         if r["ratio"] is not None:
-            log(f"[paper] sparse / paper, mean {what} RMS: {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.3f} over {r['cases']} cases "
-                f"(target <= {r['target']}: {'holds' if r['holds'] else 'FAILS'})")
+            log(
+                f"[paper] sparse / paper, mean {what} RMS: {r['mean_a']:.2f} / {r['mean_b']:.2f} = {r['ratio']:.3f} "
+                f"over {r['cases']} cases "
+                f"(target <= {r['target']}: {'holds' if r['holds'] else 'FAILS'})"
+            )
     return transfer_means, sparse_vs_paper
 
 
@@ -701,15 +910,28 @@ def _fig12_data(truth, fit, pkeys, tables, recs, runner, log, quality):
     for v in _VARIANTS:
         for key in pkeys:
             b = truth[v]["teacup"][key]
-            lighting, status = runner.fit("paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b)
+            lighting, status = runner.fit(
+                "paper (random projection)", method_class("paper")(projection="random"), fit["teacup"], b
+            )
             rec = _recovery(lighting, fit["teacup"], v, quality) if lighting is not None else None
             pca = tables[v]["teacup"][key].get("paper", {})
             fig12[v][key] = {"random": _cell(b, rec, lighting, status), "pca": pca}
             if v == "renderer" and key == f12key and lighting is not None:
                 pca_rec = next((img for lab, img, _ in recs["teacup"].get(key, []) if lab == "paper"), None)
-                fig12_imgs = (fit["teacup"].to_image(b), [("PCA (Alg. 1)", pca_rec, pca.get("rms255", float("nan")))] if pca_rec is not None else [])
-                fig12_imgs[1].append(("random projection", fit["teacup"].to_image(rec), fig12[v][key]["random"]["rms255"]))
-        log(f"[paper] fig 12 ({v}): " + ", ".join(f"{k} {c['random'].get('rms255', float('nan')):.2f} (PCA {c['pca'].get('rms255', float('nan')):.2f})" for k, c in fig12[v].items()))
+                fig12_imgs = (
+                    fit["teacup"].to_image(b),
+                    [("PCA (Alg. 1)", pca_rec, pca.get("rms255", float("nan")))] if pca_rec is not None else [],
+                )
+                fig12_imgs[1].append(
+                    ("random projection", fit["teacup"].to_image(rec), fig12[v][key]["random"]["rms255"])
+                )
+        log(
+            f"[paper] fig 12 ({v}): "
+            + ", ".join(
+                f"{k} {c['random'].get('rms255', float('nan')):.2f} (PCA {c['pca'].get('rms255', float('nan')):.2f})"
+                for k, c in fig12[v].items()
+            )
+        )
     return fig12, fig12_imgs, f12key
 
 
@@ -734,10 +956,16 @@ def _fig13_data(cfg, basis, truth, pkeys, lightings, runner, log):
     photo_info = {}
     rng = np.random.default_rng(20110801)
     photo = _photo_like(truth["renderer"]["teacup"][f13key], rng, photo_info)
-    fig13_inputs = {"in_model": truth["in_model"]["teacup"][f13key], "renderer": truth["renderer"]["teacup"][f13key], "photo_like": photo}
+    fig13_inputs = {
+        "in_model": truth["in_model"]["teacup"][f13key],
+        "renderer": truth["renderer"]["teacup"][f13key],
+        "photo_like": photo,
+    }
     all_fits = {}
     for v, b in fig13_inputs.items():
-        lighting_all, status = runner.fit("paper (all sources)", method_class("paper")(max_sources=tr.n_directions), tr, b)
+        lighting_all, status = runner.fit(
+            "paper (all sources)", method_class("paper")(max_sources=tr.n_directions), tr, b
+        )
         all_fits[v] = lighting_all
         if lighting_all is None:
             fig13[v] = {"status": status}
@@ -818,7 +1046,9 @@ def _fig1_data(cfg, fit, cache, progress):
     fig1["shadow_depth"] = shadow_depth
     fig1["contrast_relative"] = [c / max(contrast[0], 1e-30) for c in contrast]
     ring_phi = 2 * np.pi * (np.arange(cfg.ring) + 0.5) / cfg.ring
-    ring = np.stack([np.cos(el) * np.cos(ring_phi), np.cos(el) * np.sin(ring_phi), np.full(cfg.ring, np.sin(el))], axis=1)
+    ring = np.stack(
+        [np.cos(el) * np.cos(ring_phi), np.cos(el) * np.sin(ring_phi), np.full(cfg.ring, np.sin(el))], axis=1
+    )
     spectra = []
     for label, X, style in (
         (f"flagpole, {cfg.ring} sources on the 45° ring (Sec. 3)", flag_tr.source_images(ring), "C0-"),
@@ -864,8 +1094,16 @@ def _photo_like(image, rng, info):
     noisy = lin + rng.standard_normal(lin.shape) * np.sqrt(5e-4 * np.clip(lin, 0, None) + 1e-6)
     code = np.round(linear_to_srgb(np.clip(noisy, 0, 1)).astype(np.float64) * 255.0)
     back = srgb_to_linear((code / 255.0).astype(np.float32)).astype(np.float64) / exposure
-    info.update({"exposure": exposure, "shot_noise_var_per_unit": 5e-4, "read_noise_sigma": 1e-3, "bits": 8,
-                 "clipped_fraction": float(np.mean(noisy > 1)), "rms255_vs_clean": rms255(v, back)})
+    info.update(
+        {
+            "exposure": exposure,
+            "shot_noise_var_per_unit": 5e-4,
+            "read_noise_sigma": 1e-3,
+            "bits": 8,
+            "clipped_fraction": float(np.mean(noisy > 1)),
+            "rms255_vs_clean": rms255(v, back),
+        }
+    )
     return back
 
 
@@ -913,14 +1151,22 @@ def _l1_vs_l2(basis, b, log):
 
     x1 = l1(_L1_LAMBDA)
     rms1 = rms255(b, render(x1))
+
     def ridge(log_lam2):
-        return nonneg_ridge(A, y, 10.0 ** log_lam2)
+        return nonneg_ridge(A, y, 10.0**log_lam2)
 
     grid = np.arange(-6.0, 2.01, 1.0)
     grid_rms = np.array([rms255(b, render(ridge(g))) for g in grid])
     i_best = int(np.argmin(grid_rms))
-    out = {"rms_l1": rms1, "lambda_l1": _L1_LAMBDA, "x_l1": x1, "n_components": m, "scale": scale,
-           "l2_grid_log10_lambda": grid.tolist(), "l2_grid_rms255": grid_rms.tolist()}
+    out = {
+        "rms_l1": rms1,
+        "lambda_l1": _L1_LAMBDA,
+        "x_l1": x1,
+        "n_components": m,
+        "scale": scale,
+        "l2_grid_log10_lambda": grid.tolist(),
+        "l2_grid_rms255": grid_rms.tolist(),
+    }
     if grid_rms[i_best] <= rms1:
         hi = next((g for g, r in zip(grid[i_best:], grid_rms[i_best:]) if r >= rms1), grid[-1])
         log_lam2, n = _bisect(lambda g: rms255(b, render(ridge(g))), grid[i_best], hi, rms1)
@@ -930,14 +1176,40 @@ def _l1_vs_l2(basis, b, log):
         x2 = ridge(log_lam2)
         rms2 = rms255(b, render(x2))
         lam_max = 2.0 * float(np.max(A.T @ y))
-        log_lam1, n = _bisect(lambda g: rms255(b, render(l1(10.0 ** g))), np.log10(_L1_LAMBDA), np.log10(max(lam_max, 10 * _L1_LAMBDA)), rms2, rtol=0.02, max_iter=10)
-        x1m = l1(10.0 ** log_lam1)
-        out.update(matched="l1", bisection_steps=n, lambda_l1_matched=10.0 ** log_lam1, x_l1_matched=x1m, rms_l1_matched=rms255(b, render(x1m)))
+        log_lam1, n = _bisect(
+            lambda g: rms255(b, render(l1(10.0**g))),
+            np.log10(_L1_LAMBDA),
+            np.log10(max(lam_max, 10 * _L1_LAMBDA)),
+            rms2,
+            rtol=0.02,
+            max_iter=10,
+        )
+        x1m = l1(10.0**log_lam1)
+        out.update(
+            matched="l1",
+            bisection_steps=n,
+            lambda_l1_matched=10.0**log_lam1,
+            x_l1_matched=x1m,
+            rms_l1_matched=rms255(b, render(x1m)),
+        )
         out["support_l1_matched"] = _support(x1m)
     x2 = ridge(log_lam2)
-    out.update(lambda_l2=10.0 ** log_lam2, x_l2=x2, rms_l2=rms255(b, render(x2)), support_l1=_support(x1), support_l2=_support(x2))
-    log(f"[paper] fig 2: l1 (lambda 0.01) RMS {rms1:.3f}, support {out['support_l1']}; l2 (lambda2 {out['lambda_l2']:.3g}) RMS {out['rms_l2']:.3f}, "
-        f"support {out['support_l2']}" + (f"; l1 matched (lambda {out['lambda_l1_matched']:.3g}) RMS {out['rms_l1_matched']:.3f}, support {out['support_l1_matched']}"
-                                           if out["matched"] == "l1" else ""))
+    out.update(
+        lambda_l2=10.0**log_lam2,
+        x_l2=x2,
+        rms_l2=rms255(b, render(x2)),
+        support_l1=_support(x1),
+        support_l2=_support(x2),
+    )
+    log(
+        f"[paper] fig 2: l1 (lambda 0.01) RMS {rms1:.3f}, support {out['support_l1']}; l2 (lambda2 "
+        f"{out['lambda_l2']:.3g}) RMS {out['rms_l2']:.3f}, "
+        f"support {out['support_l2']}"
+        + (
+            f"; l1 matched (lambda {out['lambda_l1_matched']:.3g}) RMS {out['rms_l1_matched']:.3f}, support "
+            f"{out['support_l1_matched']}"
+            if out["matched"] == "l1"
+            else ""
+        )
+    )
     return out
-

@@ -64,8 +64,21 @@ from ..photo import prepare_photo
 from ..registration import camera_to_json, load_points, register_camera
 from ..scene import builtin_scene
 from ..transport import build_transport
-from ._common import (ENV_FLOOR, ExperimentConfig, FitRunner, StepTimer, available_methods, cache_folder, cached_render,
-                      cpu_count, fit_seconds, floored, loadavg, probe_folder, span_floor_image)
+from ._common import (
+    ENV_FLOOR,
+    ExperimentConfig,
+    FitRunner,
+    StepTimer,
+    available_methods,
+    cache_folder,
+    cached_render,
+    cpu_count,
+    fit_seconds,
+    floored,
+    loadavg,
+    probe_folder,
+    span_floor_image,
+)
 
 __all__ = [
     "run_photo_experiments",
@@ -98,7 +111,15 @@ PAPER_TABLE5 = {
 # curve's axis runs from RMS ≈ 12.5 down to ≈ 7.5.
 PAPER_FIG13_REAL_PLATEAU = 180
 # Our comparison labels → the paper's rows (None: no such row in the paper).
-PAPER_ROW = {"SH": "SH", "NNL (100 DS)": "NNL", "NNL (300 DS)": None, "SDP": "SDP", "Haar": "Haar", "paper": "Proposed", "sparse": None}
+PAPER_ROW = {
+    "SH": "SH",
+    "NNL (100 DS)": "NNL",
+    "NNL (300 DS)": None,
+    "SDP": "SDP",
+    "Haar": "Haar",
+    "paper": "Proposed",
+    "sparse": None,
+}
 
 # -- the synthetic shoot ----------------------------------------------------------------------------------
 OBJECTS = ("chair1", "chair2", "couch")
@@ -122,7 +143,9 @@ PROBE_ROTATE_DEG = -154.0
 #: left RMS 15.4 on chair1 at 128², against 7.8 for a Lambertian table with the same
 #: interreflections — a strongly non-Lambertian table, not a slightly glossy one. With this blend
 #: the same fit leaves ≈ 8–9 (w = 0.04–0.08, α = 0.1–0.2 measured: 7.9–11.7).
-TABLE_DESCRIPTION = "Mitsuba blendbsdf: 94% diffuse reflectance 0.8 + 6% GGX roughconductor lobe (α 0.15, reflectance 1), two-sided"
+TABLE_DESCRIPTION = (
+    "Mitsuba blendbsdf: 94% diffuse reflectance 0.8 + 6% GGX roughconductor lobe (α 0.15, reflectance 1), two-sided"
+)
 TABLE_BSDF = {
     "type": "blendbsdf",
     "weight": 0.06,
@@ -165,10 +188,26 @@ class _Config(ExperimentConfig):
     @classmethod
     def make(cls, quick, model_bounces=1):
         if quick:
-            return cls(model_bounces=model_bounces, quick=True, size=64, n_directions=300, spp=4, mitsuba_spp=64, robust_iter=2,
-                       fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300))
-        return cls(model_bounces=model_bounces, quick=False, size=128, n_directions=977, spp=4, mitsuba_spp=1024, robust_iter=3,
-                   fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 250, 300, 400, 500, 700, 977))
+            return cls(
+                model_bounces=model_bounces,
+                quick=True,
+                size=64,
+                n_directions=300,
+                spp=4,
+                mitsuba_spp=64,
+                robust_iter=2,
+                fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 300),
+            )
+        return cls(
+            model_bounces=model_bounces,
+            quick=False,
+            size=128,
+            n_directions=977,
+            spp=4,
+            mitsuba_spp=1024,
+            robust_iter=3,
+            fig13_ks=(5, 10, 20, 30, 50, 75, 100, 150, 200, 250, 300, 400, 500, 700, 977),
+        )
 
 
 # -- probe --------------------------------------------------------------------------------------------------
@@ -189,8 +228,15 @@ def _load_probe(probes, log):
             notes.append(f"{PROBE}: not found in {folder}; used the bundled 256×128 copy")
     env = rotate_envmap(floored(env), PROBE_ROTATE_DEG)
     log(f"[photos] probe {PROBE}: {source}, {env.shape[1]}x{env.shape[0]}, turned {PROBE_ROTATE_DEG:+.0f} deg about z")
-    return env, {"name": PROBE, "source": source, "path": str(path) if path else None, "sha256": sha,
-                 "rotate_deg": PROBE_ROTATE_DEG, "size": [int(env.shape[1]), int(env.shape[0])], "notes": notes}
+    return env, {
+        "name": PROBE,
+        "source": source,
+        "path": str(path) if path else None,
+        "sha256": sha,
+        "rotate_deg": PROBE_ROTATE_DEG,
+        "size": [int(env.shape[1]), int(env.shape[0])],
+        "notes": notes,
+    }
 
 
 # -- Mitsuba renders (cached) ---------------------------------------------------------------------------------
@@ -198,8 +244,19 @@ def _load_probe(probes, log):
 
 def _render_key(scene, probe_sha, bsdf, bounces, spp, variant):
     h = hashlib.sha256(_RENDER_VERSION.encode())
-    parts = (scene.content_hash, probe_sha, repr(PROBE_ROTATE_DEG), repr(ENV_FLOOR), json.dumps(bsdf, sort_keys=True),
-             str(bounces), str(spp), str(_MITSUBA_SEED), _MITSUBA_SAMPLER, str(_MITSUBA_SUPERSAMPLE), variant)
+    parts = (
+        scene.content_hash,
+        probe_sha,
+        repr(PROBE_ROTATE_DEG),
+        repr(ENV_FLOOR),
+        json.dumps(bsdf, sort_keys=True),
+        str(bounces),
+        str(spp),
+        str(_MITSUBA_SEED),
+        _MITSUBA_SAMPLER,
+        str(_MITSUBA_SUPERSAMPLE),
+        variant,
+    )
     for part in parts:
         h.update(part.encode())
         h.update(b"\0")
@@ -211,14 +268,17 @@ def _render(scene, env, *, glossy, bounces, spp):
     from ..reference import _mi, _render_dict, mitsuba_scene_dict
 
     mi = _mi()
-    doc = mitsuba_scene_dict(scene, envmap=env, bounces=bounces, spp=spp, sampler=_MITSUBA_SAMPLER,
-                             envmap_supersample=_MITSUBA_SUPERSAMPLE)
+    doc = mitsuba_scene_dict(
+        scene, envmap=env, bounces=bounces, spp=spp, sampler=_MITSUBA_SAMPLER, envmap_supersample=_MITSUBA_SUPERSAMPLE
+    )
     if glossy:
         names = [o.name for o in scene.objects]
         if "ground" not in names:
             raise InputError(f"scene {scene.name!r} has no object named 'ground' to make glossy")
         # mitsuba_scene_dict names object i "object_{i:03d}"; swap that mesh's BSDF for the table's
-        doc[f"object_{names.index('ground'):03d}"].set_bsdf(mi.load_dict({"type": "twosided", "bsdf": dict(TABLE_BSDF)}))
+        doc[f"object_{names.index('ground'):03d}"].set_bsdf(
+            mi.load_dict({"type": "twosided", "bsdf": dict(TABLE_BSDF)})
+        )
     return _render_dict(doc, spp, _MITSUBA_SEED)[..., :3]
 
 
@@ -231,8 +291,9 @@ def _render_cached(scene, env, probe_sha, folder, *, glossy, bounces, spp):
     if folder is not None:
         path = folder / f"photo-{_render_key(scene, probe_sha, bsdf, bounces, spp, mitsuba_variant())}.npy"
     shape = (scene.camera.height, scene.camera.width, 3)
-    return cached_render(path, shape, lambda: _render(scene, env, glossy=glossy, bounces=bounces, spp=spp),
-                         "Mitsuba render")
+    return cached_render(
+        path, shape, lambda: _render(scene, env, glossy=glossy, bounces=bounces, spp=spp), "Mitsuba render"
+    )
 
 
 # -- the camera: exposure, noise, 8 bits, JPEG -----------------------------------------------------------------
@@ -283,8 +344,13 @@ def _camera_errors(scene, camera):
     uv_reg, d_reg = camera.project(pts)
     front = (d_true > 0) & (d_reg > 0)
     disp = np.linalg.norm(uv_reg[front] - uv_true[front], axis=1)
-    return {"centre_error": centre, "centre_error_rel": centre / max(distance, 1e-300), "rotation_error_deg": rot,
-            "displacement_rms_px": float(np.sqrt(np.mean(disp**2))), "displacement_max_px": float(disp.max())}
+    return {
+        "centre_error": centre,
+        "centre_error_rel": centre / max(distance, 1e-300),
+        "rotation_error_deg": rot,
+        "displacement_rms_px": float(np.sqrt(np.mean(disp**2))),
+        "displacement_max_px": float(disp.max()),
+    }
 
 
 def _object_points(scene):
@@ -301,11 +367,17 @@ def _shoot(cfg, env, probe_info, folder, log):
     scenes = {name: builtin_scene(name, cfg.size, cfg.size) for name in OBJECTS}
     glossy, lambert, cached = {}, {}, []
     for name, scene in scenes.items():
-        glossy[name], c1 = _render_cached(scene, env, probe_info["sha256"], folder, glossy=True, bounces=BOUNCES, spp=cfg.mitsuba_spp)
-        lambert[name], c2 = _render_cached(scene, env, probe_info["sha256"], folder, glossy=False, bounces=1, spp=cfg.mitsuba_spp)
+        glossy[name], c1 = _render_cached(
+            scene, env, probe_info["sha256"], folder, glossy=True, bounces=BOUNCES, spp=cfg.mitsuba_spp
+        )
+        lambert[name], c2 = _render_cached(
+            scene, env, probe_info["sha256"], folder, glossy=False, bounces=1, spp=cfg.mitsuba_spp
+        )
         cached += [c1, c2]
-        log(f"[photos] {name}: Mitsuba photo render (glossy table, {BOUNCES} bounces){' (cached)' if c1 else ''}, "
-            f"reference (Lambertian table, direct light){' (cached)' if c2 else ''}")
+        log(
+            f"[photos] {name}: Mitsuba photo render (glossy table, {BOUNCES} bounces){' (cached)' if c1 else ''}, "
+            f"reference (Lambertian table, direct light){' (cached)' if c2 else ''}"
+        )
     return scenes, glossy, lambert, cached
 
 
@@ -333,19 +405,29 @@ def _photographs(cfg, scenes, glossy, lambert, out, cache, progress, log):
         X, x = load_points(points_path)
         cam = scene.camera
         reg = register_camera(X, x, cam.K, cam.width, cam.height)
-        atomic_write(folder_i / "CAMERA.json", lambda tmp, reg=reg: tmp.write_text(json.dumps(camera_to_json(reg), indent=1)))
+        atomic_write(
+            folder_i / "CAMERA.json", lambda tmp, reg=reg: tmp.write_text(json.dumps(camera_to_json(reg), indent=1))
+        )
         errs = _camera_errors(scene, reg.camera)
-        registration[name] = {"n_points": int(len(X)), "click_sigma_px": CLICK_SIGMA_PX, "reprojection_rms_px": float(reg.reprojection_rms_px),
-                              "n_outliers_rejected": int(len(reg.outliers)), **errs}
-        log(f"[photos] {name}: {reg.summary()}; camera centre off by {1000 * errs['centre_error']:.1f} mm "
+        registration[name] = {
+            "n_points": int(len(X)),
+            "click_sigma_px": CLICK_SIGMA_PX,
+            "reprojection_rms_px": float(reg.reprojection_rms_px),
+            "n_outliers_rejected": int(len(reg.outliers)),
+            **errs,
+        }
+        log(
+            f"[photos] {name}: {reg.summary()}; camera centre off by {1000 * errs['centre_error']:.1f} mm "
             f"({100 * errs['centre_error_rel']:.2f}% of the distance), rotation {errs['rotation_error_deg']:.3f} deg, "
-            f"object points move {errs['displacement_rms_px']:.2f} px RMS")
+            f"object points move {errs['displacement_rms_px']:.2f} px RMS"
+        )
 
         # read the photo back as any user would, build the registered transport, select pixels
         photo = read_image(jpg)  # linear RGB, sRGB-decoded 8-bit
         reg_scene = scene.with_camera(reg.camera)
-        tr = build_transport(reg_scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress,
-                             bounces=cfg.model_bounces)
+        tr = build_transport(
+            reg_scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress, bounces=cfg.model_bounces
+        )
         prep = prepare_photo(tr, photo)
         b = prep.pixels.mean(axis=1)  # gray: mean of linear RGB
         rows = prep.rows
@@ -357,9 +439,14 @@ def _photographs(cfg, scenes, glossy, lambert, out, cache, progress, log):
         # diagnostics of the photo
         codes_read = np.rint(linear_to_srgb(photo).astype(np.float64) * 255.0)
         photos[name] = {
-            "jpeg": str(jpg.relative_to(out)), "points": str(points_path.relative_to(out)), "camera": str((folder_i / "CAMERA.json").relative_to(out)),
-            "exposure": exposure, "sensor_clipped_fraction": clipped_sensor,
-            "n_pixels": int(tr.n_pixels), "n_kept": int(len(rows)), "excluded": dict(prep.excluded),
+            "jpeg": str(jpg.relative_to(out)),
+            "points": str(points_path.relative_to(out)),
+            "camera": str((folder_i / "CAMERA.json").relative_to(out)),
+            "exposure": exposure,
+            "sensor_clipped_fraction": clipped_sensor,
+            "n_pixels": int(tr.n_pixels),
+            "n_kept": int(len(rows)),
+            "excluded": dict(prep.excluded),
             "saturated_fraction": prep.excluded["saturated"] / tr.n_pixels,
             "rms255_photo_vs_clean_render": rms255(photo_gray[rows], clean[rows]),
             "rms255_photo_vs_lambertian_reference": rms255(photo_gray[rows], ref[rows]),
@@ -373,10 +460,22 @@ def _photographs(cfg, scenes, glossy, lambert, out, cache, progress, log):
         all_dark = np.all(codes_read.reshape(h * w, -1) <= 2, axis=1)
         sat[tr.pixel_index] = any_sat[tr.pixel_index]
         dark[tr.pixel_index] = all_dark[tr.pixel_index] & ~any_sat[tr.pixel_index]
-        shots.append({"name": name, "jpeg": np.asarray(codes_read, dtype=np.uint8), "clicks": clicks, "projected": reg.camera.project(markers)[0],
-                      "reprojection_px": reg.reprojection_rms_px, "saturated": sat.reshape(h, w), "dark": dark.reshape(h, w), "n_pixels": tr.n_pixels})
-        log(f"[photos] {name}: photo vs its clean render RMS {photos[name]['rms255_photo_vs_clean_render']:.2f}; "
-            f"vs the Lambertian direct-light reference {photos[name]['rms255_photo_vs_lambertian_reference']:.2f}")
+        shots.append(
+            {
+                "name": name,
+                "jpeg": np.asarray(codes_read, dtype=np.uint8),
+                "clicks": clicks,
+                "projected": reg.camera.project(markers)[0],
+                "reprojection_px": reg.reprojection_rms_px,
+                "saturated": sat.reshape(h, w),
+                "dark": dark.reshape(h, w),
+                "n_pixels": tr.n_pixels,
+            }
+        )
+        log(
+            f"[photos] {name}: photo vs its clean render RMS {photos[name]['rms255_photo_vs_clean_render']:.2f}; "
+            f"vs the Lambertian direct-light reference {photos[name]['rms255_photo_vs_lambertian_reference']:.2f}"
+        )
         _ = prep.transport.gram  # computed once, shared by every method fitted on this photo
     return photos, registration, shots, fitdata
 
@@ -398,8 +497,13 @@ def _table4(cfg, methods, fitdata, runner, log):
         for obj in OBJECTS:
             fd = fitdata[obj]
             tr, prep, b, rows, ref = fd["transport"], fd["prep"], fd["b"], fd["rows"], fd["ref"]
-            for variant_key, make in (("plain", lambda: method_class(name)(**params)),
-                                      ("robust", lambda: RobustMethod(method_class(name)(**params), n_iter=cfg.robust_iter, loss=ROBUST_LOSS))):
+            for variant_key, make in (
+                ("plain", lambda: method_class(name)(**params)),
+                (
+                    "robust",
+                    lambda: RobustMethod(method_class(name)(**params), n_iter=cfg.robust_iter, loss=ROBUST_LOSS),
+                ),
+            ):
                 run_label = f"{label} ({variant_key}) on {obj}"
                 method = make()
                 lighting, status = runner.fit(run_label, method, prep.transport, b)
@@ -409,13 +513,23 @@ def _table4(cfg, methods, fitdata, runner, log):
                     target[obj] = {"status": status, "wall_s": wall}
                     continue
                 rec = tr.from_image(lighting.render(tr, quality=cfg.render_quality))  # an image of it (DESIGN.md §9)
-                cell = {"status": "ok", "rms255": rms255(b, rec[rows]), "rel_l2": image_errors(b, rec[rows])["rel_l2"],
-                        "rms255_vs_lambertian_reference": rms255(ref[rows], rec[rows]),
-                        "fit_s": fit_seconds(lighting)[0], "wall_s": wall, "n_sources": int(lighting.n_sources)}
+                cell = {
+                    "status": "ok",
+                    "rms255": rms255(b, rec[rows]),
+                    "rel_l2": image_errors(b, rec[rows])["rel_l2"],
+                    "rms255_vs_lambertian_reference": rms255(ref[rows], rec[rows]),
+                    "fit_s": fit_seconds(lighting)[0],
+                    "wall_s": wall,
+                    "n_sources": int(lighting.n_sources),
+                }
                 if variant_key == "robust":
-                    cell.update({"n_reweighted": int(lighting.params.get("n_reweighted", 0)),
-                                 "n_downweighted": int(lighting.params.get("n_downweighted", 0)),
-                                 "n_rejected": int(lighting.params.get("n_rejected", 0))})
+                    cell.update(
+                        {
+                            "n_reweighted": int(lighting.params.get("n_reweighted", 0)),
+                            "n_downweighted": int(lighting.params.get("n_downweighted", 0)),
+                            "n_rejected": int(lighting.params.get("n_rejected", 0)),
+                        }
+                    )
                     full_w = np.zeros(tr.n_pixels)
                     full_w[rows] = method.weights_
                     weights.setdefault(label, {})[obj] = tr.to_image(full_w)
@@ -430,8 +544,11 @@ def _table4(cfg, methods, fitdata, runner, log):
                 target[obj] = cell
                 lightings[variant_key].setdefault(label, {})[obj] = lighting
                 recs[variant_key].setdefault(obj, []).append((label, tr.to_image(rec), cell["rms255"]))
-                log(f"[photos]   {label} ({variant_key}) on {obj}: RMS {cell['rms255']:.2f} vs photo, "
-                    f"{cell['rms255_vs_lambertian_reference']:.2f} vs Lambertian reference, {cell['fit_s']:.2f} s, {cell['n_sources']} sources")
+                log(
+                    f"[photos]   {label} ({variant_key}) on {obj}: RMS {cell['rms255']:.2f} vs photo, "
+                    f"{cell['rms255_vs_lambertian_reference']:.2f} vs Lambertian reference, {cell['fit_s']:.2f} s, "
+                    f"{cell['n_sources']} sources"
+                )
         table4.append(row)
         table4_robust.append(row_r)
     return table4, table4_robust, lightings, recs, weights
@@ -453,12 +570,20 @@ def _table5(methods, fitdata, lightings, log, quality):
                     cell[variant_key] = {"status": "no lighting (the fit failed)"}
                     continue
                 rec = fd["transport"].from_image(lighting.render(fd["transport"], quality=quality))
-                cell[variant_key] = {"status": "ok", "rms255": rms255(fd["b"], rec[fd["rows"]]),
-                                     "rms255_vs_lambertian_reference": rms255(fd["ref"][fd["rows"]], rec[fd["rows"]])}
+                cell[variant_key] = {
+                    "status": "ok",
+                    "rms255": rms255(fd["b"], rec[fd["rows"]]),
+                    "rms255_vs_lambertian_reference": rms255(fd["ref"][fd["rows"]], rec[fd["rows"]]),
+                }
                 if variant_key == "plain":
-                    transfer_imgs.setdefault(key, []).append((label, fd["transport"].to_image(rec), cell[variant_key]["rms255"]))
+                    transfer_imgs.setdefault(key, []).append(
+                        (label, fd["transport"].to_image(rec), cell[variant_key]["rms255"])
+                    )
             row[key] = cell
-            log(f"[photos]   transfer {key}, {label}: RMS {cell['plain'].get('rms255', float('nan')):.2f} (robust {cell['robust'].get('rms255', float('nan')):.2f})")
+            log(
+                f"[photos]   transfer {key}, {label}: RMS {cell['plain'].get('rms255', float('nan')):.2f} (robust "
+                f"{cell['robust'].get('rms255', float('nan')):.2f})"
+            )
         table5.append(row)
     return table5, transfer_imgs
 
@@ -471,27 +596,38 @@ def _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, ca
     for obj in OBJECTS:
         fd = fitdata[obj]
         scene = scenes[obj]
-        tr_true = build_transport(scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress,
-                                  bounces=cfg.model_bounces)
+        tr_true = build_transport(
+            scene, cfg.n_directions, cfg.spp, cache=cache, progress=progress, bounces=cfg.model_bounces
+        )
         prep_true = prepare_photo(tr_true, read_image(out / photos[obj]["jpeg"]))
         b_true = prep_true.pixels.mean(axis=1)
-        entry = {"floor_registered": rms255(fd["b"], span_floor_image(fd["prep"].transport, fd["b"])),
-                 "floor_true_camera": rms255(b_true, span_floor_image(prep_true.transport, b_true))}
+        entry = {
+            "floor_registered": rms255(fd["b"], span_floor_image(fd["prep"].transport, fd["b"])),
+            "floor_true_camera": rms255(b_true, span_floor_image(prep_true.transport, b_true)),
+        }
         for label, name, params in methods:
             if label not in ORACLE_METHODS:
                 continue
-            lighting, status = runner.fit(f"{label} (true camera) on {obj}", method_class(name)(**params), prep_true.transport, b_true)
+            lighting, status = runner.fit(
+                f"{label} (true camera) on {obj}", method_class(name)(**params), prep_true.transport, b_true
+            )
             registered = next((r[obj] for r in table4 if r["method"] == label), {})
             true_rms = None
             if lighting is not None:
                 image = lighting.render(scene, quality=cfg.render_quality)
                 true_rms = rms255(b_true, prep_true.transport.from_image(image))
-            entry[label] = {"true_camera": true_rms,
-                            "registered": registered.get("rms255"), "status": status}
+            entry[label] = {"true_camera": true_rms, "registered": registered.get("rms255"), "status": status}
         budget[obj] = entry
-        log(f"[photos] {obj}: best image in span(T) vs photo: {entry['floor_registered']:.2f} (registered camera), "
-            f"{entry['floor_true_camera']:.2f} (true camera); " + ", ".join(
-                f"{lab} {entry[lab]['registered'] or float('nan'):.2f} -> {entry[lab]['true_camera'] or float('nan'):.2f}" for lab in ORACLE_METHODS if lab in entry))
+        log(
+            f"[photos] {obj}: best image in span(T) vs photo: {entry['floor_registered']:.2f} (registered camera), "
+            f"{entry['floor_true_camera']:.2f} (true camera); "
+            + ", ".join(
+                f"{lab} {entry[lab]['registered'] or float('nan'):.2f} -> "
+                f"{entry[lab]['true_camera'] or float('nan'):.2f}"
+                for lab in ORACLE_METHODS
+                if lab in entry
+            )
+        )
     return budget
 
 
@@ -503,7 +639,9 @@ def _fig13_data(cfg, fitdata, lightings, runner, log):
     sub = fd["prep"].transport
     ks = [k for k in cfg.fig13_ks if k <= sub.n_directions]
     fig13 = {"object": FIG13_OBJECT, "ks": ks}
-    lighting_all, status = runner.fit("paper (all sources)", method_class("paper")(max_sources=sub.n_directions), sub, fd["b"])
+    lighting_all, status = runner.fit(
+        "paper (all sources)", method_class("paper")(max_sources=sub.n_directions), sub, fd["b"]
+    )
     if lighting_all is None:
         fig13["status"] = status
     else:
@@ -513,8 +651,15 @@ def _fig13_data(cfg, fitdata, lightings, runner, log):
             rec = basis.truncate(fd["b"], lighting_all, k).render_on_grid(fd["transport"])[fd["rows"]]
             rms_photo.append(rms255(fd["b"], rec))
             rms_ref.append(rms255(fd["ref"][fd["rows"]], rec))
-        fig13.update({"status": "ok", "rms255": rms_photo, "rms255_vs_lambertian_reference": rms_ref,
-                      "n_nonzero": int(lighting_all.n_sources), "fit_s": fit_seconds(lighting_all)[0]})
+        fig13.update(
+            {
+                "status": "ok",
+                "rms255": rms_photo,
+                "rms255_vs_lambertian_reference": rms_ref,
+                "n_nonzero": int(lighting_all.n_sources),
+                "fit_s": fit_seconds(lighting_all)[0],
+            }
+        )
         paper_100 = lightings["plain"].get("paper", {}).get(FIG13_OBJECT)
         if paper_100 is not None and 100 in ks:
             # consistency: keeping 100 must reproduce the Table-4 fit of the paper method (same solver, same image)
@@ -581,8 +726,10 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
         variant = mitsuba_variant()  # ImportError without Mitsuba: no photos can be made
     for w in caught:
         log(f"[photos] warning: {w.message}")
-    log(f"[photos] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp}, "
-        f"Mitsuba {variant} {cfg.mitsuba_spp} spp, {BOUNCES} bounces, model {cfg.model_bounces} -> {out}")
+    log(
+        f"[photos] {'quick' if cfg.quick else 'full'} run: {cfg.size}x{cfg.size}, N={cfg.n_directions}, spp {cfg.spp}, "
+        f"Mitsuba {variant} {cfg.mitsuba_spp} spp, {BOUNCES} bounces, model {cfg.model_bounces} -> {out}"
+    )
     env, probe_info = _load_probe(probes, log)
     folder = cache_folder(cache, "mitsuba")
     step("setup")
@@ -613,11 +760,28 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
     step("figures")
 
     results = {
-        "config": {"quick": cfg.quick, "size": cfg.size, "n_directions": cfg.n_directions, "spp": cfg.spp, "mitsuba_spp": cfg.mitsuba_spp,
-                   "mitsuba_variant": variant, "bounces": BOUNCES, "model_bounces": cfg.model_bounces, "table_bsdf": TABLE_BSDF, "exposure_percentile": EXPOSURE_PERCENTILE,
-                   "exposure_target": EXPOSURE_TARGET, "shot_noise_var_per_unit": SHOT_NOISE, "read_noise_sigma": READ_NOISE,
-                   "jpeg_quality": JPEG_QUALITY, "click_sigma_px": CLICK_SIGMA_PX, "seed": SEED, "robust_loss": ROBUST_LOSS,
-                   "robust_iter": cfg.robust_iter, "gray": "mean of linear RGB", "all_renders_cached": bool(cached) and all(cached)},
+        "config": {
+            "quick": cfg.quick,
+            "size": cfg.size,
+            "n_directions": cfg.n_directions,
+            "spp": cfg.spp,
+            "mitsuba_spp": cfg.mitsuba_spp,
+            "mitsuba_variant": variant,
+            "bounces": BOUNCES,
+            "model_bounces": cfg.model_bounces,
+            "table_bsdf": TABLE_BSDF,
+            "exposure_percentile": EXPOSURE_PERCENTILE,
+            "exposure_target": EXPOSURE_TARGET,
+            "shot_noise_var_per_unit": SHOT_NOISE,
+            "read_noise_sigma": READ_NOISE,
+            "jpeg_quality": JPEG_QUALITY,
+            "click_sigma_px": CLICK_SIGMA_PX,
+            "seed": SEED,
+            "robust_loss": ROBUST_LOSS,
+            "robust_iter": cfg.robust_iter,
+            "gray": "mean of linear RGB",
+            "all_renders_cached": bool(cached) and all(cached),
+        },
         "probe": probe_info,
         "methods": method_info,
         "photos": photos,
@@ -628,9 +792,12 @@ def run_photo_experiments(out, *, quick=False, probes=None, cache=True, progress
         "table5": table5,
         "fig13": fig13,
         "error_budget": budget,
-        "paper": {"table4": {k: {o: {"rms255": v[0], "run_s": v[1]} for o, v in d.items()} for k, d in PAPER_TABLE4.items()},
-                  "table5": {k: {"chair1->chair2": v[0], "chair2->chair1": v[1]} for k, v in PAPER_TABLE5.items()},
-                  "fig13_plateau": PAPER_FIG13_REAL_PLATEAU, "row_of_our_label": PAPER_ROW},
+        "paper": {
+            "table4": {k: {o: {"rms255": v[0], "run_s": v[1]} for o, v in d.items()} for k, d in PAPER_TABLE4.items()},
+            "table5": {k: {"chair1->chair2": v[0], "chair2->chair1": v[1]} for k, v in PAPER_TABLE5.items()},
+            "fig13_plateau": PAPER_FIG13_REAL_PLATEAU,
+            "row_of_our_label": PAPER_ROW,
+        },
         "figures": [p.name for p in figs],
     }
     step("results")

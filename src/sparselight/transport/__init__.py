@@ -37,8 +37,19 @@ from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, 
 from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
-__all__ = ["Transport", "build_transport", "object_coverage", "default_cache_dir", "DEFAULT_DIRECTIONS", "DEFAULT_SPP",
-           "DEFAULT_BOUNCES", "MAX_DIRECTIONS", "MAX_SPP", "MAX_BOUNCES", "BounceSettings"]
+__all__ = [
+    "Transport",
+    "build_transport",
+    "object_coverage",
+    "default_cache_dir",
+    "DEFAULT_DIRECTIONS",
+    "DEFAULT_SPP",
+    "DEFAULT_BOUNCES",
+    "MAX_DIRECTIONS",
+    "MAX_SPP",
+    "MAX_BOUNCES",
+    "BounceSettings",
+]
 
 DEFAULT_DIRECTIONS = 977  # the paper's grid (Sec. 6.1.2: "about one thousand")
 DEFAULT_SPP = 4  # 2 × 2 stratified sub-pixel samples
@@ -192,8 +203,17 @@ class Transport:
         sample_rows = (rows[:, None] * self.spp + np.arange(self.spp)).ravel()
         samples = {k: v[sample_rows] for k, v in self._samples.items()}
         bounce = None if self._bounce is None else self._bounce.subset(rows, scale)
-        sub = Transport(self.scene, self.omega, self.solid_angle, T, self.pixel_index[rows], self.chroma[rows], samples,
-                        self.spp, bounce=bounce)
+        sub = Transport(
+            self.scene,
+            self.omega,
+            self.solid_angle,
+            T,
+            self.pixel_index[rows],
+            self.chroma[rows],
+            samples,
+            self.spp,
+            bounce=bounce,
+        )
         if weights is not None:
             sub._samples["weight"] = (samples["weight"] * np.repeat(np.sqrt(w), self.spp)).astype(np.float32)
         sub.__dict__["_tracer"] = self._tracer
@@ -212,7 +232,9 @@ class Transport:
         img = np.asarray(image)
         h, w = self.image_shape
         if img.ndim not in (2, 3) or img.shape[:2] != (h, w) or (img.ndim == 3 and img.shape[2] not in (1, 3)):
-            raise InputError(f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {img.shape}")
+            raise InputError(
+                f"{name} must have shape ({h}, {w}) or ({h}, {w}, 3) to match the scene's camera; got {img.shape}"
+            )
         if not np.all(np.isfinite(img)):
             raise InputError(f"{name} has NaN or infinite values")
         flat = img.reshape(h * w, -1)[self.pixel_index].astype(np.float64)
@@ -346,7 +368,6 @@ def object_coverage(scene, spp=4):
     return (counts / spp).reshape(cam.height, cam.width, len(scene.objects))
 
 
-
 def _describe(scene, n_directions, spp, bounces=1):
     cam = scene.camera
     k = f", bounces={bounces}" if bounces > 1 else ""
@@ -376,13 +397,24 @@ def _check_memory_before_tracing(scene, n_directions, spp):
         prim, _ = EmbreeTracer(scene.triangles).intersect(np.broadcast_to(eye, dirs.shape), dirs)
         coverage = float(np.mean(prim >= 0))
         d, share = int(round(coverage * n_all)), f"{coverage:.0%} of the image"
-    shadow = (_memory.transport_bytes(d, n_directions, spp, THREADS),
-              f"T: about {d:,} geometry pixels ({share}) x {n_directions} directions x 4 bytes")
+    shadow = (
+        _memory.transport_bytes(d, n_directions, spp, THREADS),
+        f"T: about {d:,} geometry pixels ({share}) x {n_directions} directions x 4 bytes",
+    )
     _memory.check_memory(*max(primary, shadow), _describe(scene, n_directions, spp))
 
 
-def build_transport(scene, n_directions=DEFAULT_DIRECTIONS, spp=DEFAULT_SPP, *, omega=None, cache=True, progress=False,
-                    bounces=DEFAULT_BOUNCES, bounce_settings=None):
+def build_transport(
+    scene,
+    n_directions=DEFAULT_DIRECTIONS,
+    spp=DEFAULT_SPP,
+    *,
+    omega=None,
+    cache=True,
+    progress=False,
+    bounces=DEFAULT_BOUNCES,
+    bounce_settings=None,
+):
     """Ray trace (or load from the cache) the light transport of a scene.
 
     Parameters
@@ -456,10 +488,23 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
             arrays, samples, meta = loaded
             bounce = None
             if bounces > 1:
-                bounce = BounceOperator.from_arrays({k[len("bounce_"):]: v for k, v in arrays.items()
-                                                     if k.startswith("bounce_")}, bounces, settings, scene.diagonal)
-            transport = Transport(scene, arrays["omega"], arrays["solid_angle"], arrays["T"], arrays["pixel_index"],
-                                  arrays["chroma"], samples, int(meta["spp"]), bounce=bounce)
+                bounce = BounceOperator.from_arrays(
+                    {k[len("bounce_") :]: v for k, v in arrays.items() if k.startswith("bounce_")},
+                    bounces,
+                    settings,
+                    scene.diagonal,
+                )
+            transport = Transport(
+                scene,
+                arrays["omega"],
+                arrays["solid_angle"],
+                arrays["T"],
+                arrays["pixel_index"],
+                arrays["chroma"],
+                samples,
+                int(meta["spp"]),
+                bounce=bounce,
+            )
             transport.timings = {**meta.get("timings", {}), "cached": True}
             transport._cache_entry = CacheEntry(entry.npz, entry.meta, meta["sha256"])
             return transport
@@ -470,8 +515,14 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
         transport = _build_direct(scene, omega, solid_angle, spp, progress)
     if entry is not None:
         arrays = {k: getattr(transport, k) for k in ("omega", "solid_angle", "T", "pixel_index", "chroma")}
-        meta = {"scene": scene.name, "scene_hash": scene.content_hash, "n_directions": transport.n_directions,
-                "spp": transport.spp, "shape": list(transport.image_shape), "timings": transport.timings}
+        meta = {
+            "scene": scene.name,
+            "scene_hash": scene.content_hash,
+            "n_directions": transport.n_directions,
+            "spp": transport.spp,
+            "shape": list(transport.image_shape),
+            "timings": transport.timings,
+        }
         if bounces > 1:
             arrays.update({f"bounce_{k}": v for k, v in transport._bounce.arrays().items()})
             meta.update(bounces=bounces, bounce_settings=asdict(settings))
@@ -496,11 +547,17 @@ def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, set
     del E0
     np.add(T, direct.T, out=T)
     t3 = time.perf_counter()
-    transport = Transport(scene, omega, solid_angle, T, direct.pixel_index, direct.chroma, direct._samples, spp,
-                          bounce=operator)
+    transport = Transport(
+        scene, omega, solid_angle, T, direct.pixel_index, direct.chroma, direct._samples, spp, bounce=operator
+    )
     transport.__dict__["_tracer"] = tracer
-    transport.timings = {"direct": direct.timings, **timings, "bounce_operator_s": t1 - t0,
-                         "bounce_cache_shadow_s": t2 - t1, "bounce_sum_s": t3 - t2}
+    transport.timings = {
+        "direct": direct.timings,
+        **timings,
+        "bounce_operator_s": t1 - t0,
+        "bounce_cache_shadow_s": t2 - t1,
+        "bounce_sum_s": t3 - t2,
+    }
     return transport
 
 
@@ -510,9 +567,11 @@ def _build_direct(scene, omega, solid_angle, spp, progress):
     _check_memory_before_tracing(scene, n, spp)
     t0 = time.perf_counter()
     tracer, pixel_index, chroma, samples = primary_samples(scene, spp)
-    _memory.check_memory(_memory.transport_bytes(len(pixel_index), n, spp, THREADS),
-                         f"T: {len(pixel_index):,} geometry pixels x {n} directions x 4 bytes",
-                         _describe(scene, n, spp))
+    _memory.check_memory(
+        _memory.transport_bytes(len(pixel_index), n, spp, THREADS),
+        f"T: {len(pixel_index):,} geometry pixels x {n} directions x 4 bytes",
+        _describe(scene, n, spp),
+    )
     t1 = time.perf_counter()
     T = trace_sources(tracer, samples, omega, len(pixel_index), spp, progress, scene.name)
     t2 = time.perf_counter()

@@ -155,8 +155,11 @@ class BounceSettings:
 
     def key(self, bounces):
         """What the transport cache key adds for K > 1 bounces (the estimator's version and these settings)."""
-        doc = {"format": _CACHE_FORMAT, "bounces": int(bounces), **{k: (None if v is None else int(v))
-                                                                   for k, v in asdict(self).items()}}
+        doc = {
+            "format": _CACHE_FORMAT,
+            "bounces": int(bounces),
+            **{k: (None if v is None else int(v)) for k, v in asdict(self).items()},
+        }
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -198,8 +201,11 @@ def cosine_directions(normals, n_rays, rng):
     phi = 2.0 * np.pi * uv[..., 1]
     cos_t = np.sqrt(np.maximum(0.0, 1.0 - uv[..., 0]))
     t, u = _frames(normals)
-    return (sin_t * np.cos(phi))[..., None] * t[:, None] + (sin_t * np.sin(phi))[..., None] * u[:, None] \
+    return (
+        (sin_t * np.cos(phi))[..., None] * t[:, None]
+        + (sin_t * np.sin(phi))[..., None] * u[:, None]
         + cos_t[..., None] * normals[:, None]
+    )
 
 
 def _trace(tracer, scene, origins, directions):
@@ -303,16 +309,23 @@ class BounceOperator:
         if self.n_points == 0:
             return np.zeros((0, len(omega)), dtype=np.float32)
         origin = self.points.astype(np.float64) + (_RAY_OFFSET * self._diagonal) * self.normals
-        samples = {"origin": origin.astype(_EMBREE_DTYPE), "normal": self.normals,
-                   "weight": np.ones(self.n_points, dtype=np.float32)}
-        return trace_sources(tracer, samples, np.asarray(omega, dtype=np.float64), self.n_points, 1, progress,
-                             f"{name} cache")
+        samples = {
+            "origin": origin.astype(_EMBREE_DTYPE),
+            "normal": self.normals,
+            "weight": np.ones(self.n_points, dtype=np.float32),
+        }
+        return trace_sources(
+            tracer, samples, np.asarray(omega, dtype=np.float64), self.n_points, 1, progress, f"{name} cache"
+        )
 
     def check_memory(self, n_directions, what):
         c, m, d = self.channels, self.n_points, self.pixels.shape[0]
         need = 4 * (2 * c + 1) * m * n_directions + 4 * d * n_directions
-        _memory.check_memory(need, f"interreflections: {m:,} cache points x {n_directions} directions x "
-                                   f"{2 * c + 1} and the indirect image", what)
+        _memory.check_memory(
+            need,
+            f"interreflections: {m:,} cache points x {n_directions} directions x {2 * c + 1} and the indirect image",
+            what,
+        )
 
     def indirect(self, E0):
         """T_K − T₁ (d, N) float32 from the cache's direct irradiance E₀ (M, N)."""
@@ -333,27 +346,43 @@ class BounceOperator:
         P = self.pixels[rows]
         if scale is not None:
             P = sparse.diags(np.asarray(scale, dtype=np.float32)) @ P
-        return BounceOperator(self.bounces, self.points, self.normals, self.gather, P, self.channels, self.settings,
-                              self._diagonal)
+        return BounceOperator(
+            self.bounces, self.points, self.normals, self.gather, P, self.channels, self.settings, self._diagonal
+        )
 
     # -- the disk cache -------------------------------------------------------------------------------
     def arrays(self):
         """The operator as plain arrays (for `sparselight.transport.cache`)."""
         out = {"points": self.points, "normals": self.normals, "channels": np.asarray(self.channels)}
         for name, m in (("gather", self.gather), ("pixels", self.pixels)):
-            out.update({f"{name}_data": m.data, f"{name}_indices": m.indices, f"{name}_indptr": m.indptr,
-                        f"{name}_shape": np.asarray(m.shape, dtype=np.int64)})
+            out.update(
+                {
+                    f"{name}_data": m.data,
+                    f"{name}_indices": m.indices,
+                    f"{name}_indptr": m.indptr,
+                    f"{name}_shape": np.asarray(m.shape, dtype=np.int64),
+                }
+            )
         return out
 
     @classmethod
     def from_arrays(cls, arrays, bounces, settings, scene_diagonal):
         def csr(name):
             shape = tuple(int(v) for v in arrays[f"{name}_shape"])
-            return sparse.csr_matrix((arrays[f"{name}_data"], arrays[f"{name}_indices"], arrays[f"{name}_indptr"]),
-                                     shape=shape)
+            return sparse.csr_matrix(
+                (arrays[f"{name}_data"], arrays[f"{name}_indices"], arrays[f"{name}_indptr"]), shape=shape
+            )
 
-        return cls(bounces, arrays["points"], arrays["normals"], csr("gather"), csr("pixels"), int(arrays["channels"]),
-                   settings, scene_diagonal)
+        return cls(
+            bounces,
+            arrays["points"],
+            arrays["normals"],
+            csr("gather"),
+            csr("pixels"),
+            int(arrays["channels"]),
+            settings,
+            scene_diagonal,
+        )
 
 
 def _sample_faces(scene, spp, pixel_index):
@@ -398,8 +427,9 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     settings = settings or BounceSettings()
     # one stream per step, so that two scenes that differ somewhere (an inserted object) draw the same
     # final-gather rays from the same pixels and the same pilot paths until the paths meet the change
-    pilot_rng, subset_rng, cache_rng, pixel_rng = (np.random.default_rng(s)
-                                                   for s in np.random.SeedSequence(settings.seed).spawn(4))
+    pilot_rng, subset_rng, cache_rng, pixel_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(settings.seed).spawn(4)
+    )
     t0 = time.perf_counter()
     d = len(pixel_index)
     origin = samples["origin"].astype(np.float64)
@@ -413,8 +443,11 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     r_s = -(-settings.pixel_rays // spp)
     m_rule = settings.cache_points or int(np.clip(d, _MIN_CACHE_POINTS, _MAX_CACHE_POINTS))
     n_rays = len(live) * r_s + m_rule * settings.cache_rays
-    _memory.check_memory(_BYTES_PER_GATHER_RAY * channels * n_rays + _BYTES_PER_TRACED_RAY * _RAYS_PER_CHUNK,
-                         f"interreflections: {n_rays:,} gather rays", what)
+    _memory.check_memory(
+        _BYTES_PER_GATHER_RAY * channels * n_rays + _BYTES_PER_TRACED_RAY * _RAYS_PER_CHUNK,
+        f"interreflections: {n_rays:,} gather rays",
+        what,
+    )
 
     # pilot paths: where the gather rays land, min(K − 1, 2) levels
     pool_points, pool_normals = [], []
@@ -434,9 +467,16 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     m = min(m_rule, len(pool_points))
     t1 = time.perf_counter()
     if m == 0:  # no gather ray meets the scene: no interreflection at all
-        return BounceOperator(bounces, np.zeros((0, 3)), np.zeros((0, 3)), sparse.csr_matrix((0, 0)),
-                              sparse.csr_matrix((d, 0)), channels, settings, scene.diagonal), \
-            {"bounce_pilot_s": t1 - t0, "bounce_points": 0, "bounce_lost": 0.0}
+        return BounceOperator(
+            bounces,
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            sparse.csr_matrix((0, 0)),
+            sparse.csr_matrix((d, 0)),
+            channels,
+            settings,
+            scene.diagonal,
+        ), {"bounce_pilot_s": t1 - t0, "bounce_points": 0, "bounce_lost": 0.0}
     chosen = np.sort(subset_rng.choice(len(pool_points), size=m, replace=False))  # sorted: pixel order, for locality
     points, normals = pool_points[chosen], pool_normals[chosen]
     index = _CacheIndex(points, normals)
@@ -461,18 +501,30 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
             ray, ids = hit[ok], ids[ok]
             rho = face_albedo[face[ray]] if channels > 1 else face_albedo[face[ray]].mean(axis=1, keepdims=True)
             vals = row_weight[src[ray]] * rho  # (n_ok, C)
-            chunk = sparse.csr_matrix((vals.T.ravel(), (np.tile(row_of[src[ray]], channels),
-                                                        (ids[None] + m * np.arange(channels)[:, None]).ravel())),
-                                      shape=(n_rows, channels * m), dtype=np.float32).tocoo()
+            chunk = sparse.csr_matrix(
+                (
+                    vals.T.ravel(),
+                    (np.tile(row_of[src[ray]], channels), (ids[None] + m * np.arange(channels)[:, None]).ravel()),
+                ),
+                shape=(n_rows, channels * m),
+                dtype=np.float32,
+            ).tocoo()
             triples.append((chunk.row, chunk.col, chunk.data))
         rows, cols, vals = (np.concatenate([t[i] for t in triples]) for i in range(3))
         return sparse.csr_matrix((vals, (rows, cols)), shape=(n_rows, channels * m), dtype=np.float32), hits, lost
 
     # cache gather G, block-diagonal over the channels
-    G, hits_c, lost_c = gather(points + offset * normals, normals, settings.cache_rays, np.arange(m),
-                               np.full((m, channels), 1.0 / settings.cache_rays), m, cache_rng)
+    G, hits_c, lost_c = gather(
+        points + offset * normals,
+        normals,
+        settings.cache_rays,
+        np.arange(m),
+        np.full((m, channels), 1.0 / settings.cache_rays),
+        m,
+        cache_rng,
+    )
     if channels > 1:  # channel c's rows gather channel c: G was built as (M, C·M)
-        G = sparse.block_diag([G[:, c * m:(c + 1) * m] for c in range(channels)], format="csr", dtype=np.float32)
+        G = sparse.block_diag([G[:, c * m : (c + 1) * m] for c in range(channels)], format="csr", dtype=np.float32)
     t2 = time.perf_counter()
 
     # final gather P at the pixels' sub-pixel samples, channels side by side and averaged
@@ -481,9 +533,15 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     else:  # each sample's own RGB albedo
         sface = _sample_faces(scene, spp, pixel_index)[live]
         albedo_s = face_albedo[np.where(sface >= 0, sface, 0)] * (sface >= 0)[:, None]
-    P, hits_p, lost_p = gather(origin[live], normal[live], r_s, live // spp,
-                               albedo_s / (np.pi * spp * r_s * channels), d, pixel_rng)
+    P, hits_p, lost_p = gather(
+        origin[live], normal[live], r_s, live // spp, albedo_s / (np.pi * spp * r_s * channels), d, pixel_rng
+    )
     t3 = time.perf_counter()
-    timings = {"bounce_pilot_s": t1 - t0, "bounce_cache_gather_s": t2 - t1, "bounce_pixel_gather_s": t3 - t2,
-               "bounce_points": m, "bounce_lost": (lost_c + lost_p) / max(1, hits_c + hits_p)}
+    timings = {
+        "bounce_pilot_s": t1 - t0,
+        "bounce_cache_gather_s": t2 - t1,
+        "bounce_pixel_gather_s": t3 - t2,
+        "bounce_points": m,
+        "bounce_lost": (lost_c + lost_p) / max(1, hits_c + hits_p),
+    }
     return BounceOperator(bounces, points, normals, G, P, channels, settings, scene.diagonal), timings

@@ -122,7 +122,9 @@ def primary_samples(scene, spp, *, shading=False, pixels=None, tracer=None):
     albedo = albedo_rgb.mean(axis=1)
     per_pixel_gray = albedo.reshape(-1, spp).sum(axis=1)
     per_pixel_rgb = albedo_rgb.reshape(-1, spp, 3).sum(axis=1)
-    chroma = np.divide(per_pixel_rgb, per_pixel_gray[:, None], out=np.ones_like(per_pixel_rgb), where=per_pixel_gray[:, None] > 0)
+    chroma = np.divide(
+        per_pixel_rgb, per_pixel_gray[:, None], out=np.ones_like(per_pixel_rgb), where=per_pixel_gray[:, None] > 0
+    )
     samples = {
         "origin": origin.astype(_EMBREE_DTYPE),
         "normal": normal.astype(np.float32),
@@ -132,7 +134,6 @@ def primary_samples(scene, spp, *, shading=False, pixels=None, tracer=None):
         samples["albedo"] = albedo_rgb.astype(np.float32)
         samples["face"] = np.where(hit, prim, -1)
     return tracer, pixel_index, chroma, samples
-
 
 
 def _zeros(shape, dtype=np.float32):
@@ -236,4 +237,3 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
             for done in jobs:
                 bar.update(done)
     return out.result()
-

@@ -150,7 +150,9 @@ def _block_samples(scene, spp, first_row, row_start, a, b, band_pixels):
     parts = []
     tracer = _tracer_for(scene)
     for r0 in range(first_row, min(last_row, height), step):
-        _, pix, chroma, samples = primary_samples(scene, spp, pixels=_band(scene, r0, min(r0 + step, last_row)), tracer=tracer)
+        _, pix, chroma, samples = primary_samples(
+            scene, spp, pixels=_band(scene, r0, min(r0 + step, last_row)), tracer=tracer
+        )
         parts.append((pix, chroma, samples))
     offset = a - int(row_start[first_row])
     n = b - a

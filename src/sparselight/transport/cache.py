@@ -50,7 +50,10 @@ _warned_unwritable = set()  # cache folders this process has warned about (`warn
 
 
 def default_cache_dir():
-    """Where transports are cached: ``$SPARSELIGHT_CACHE_DIR``, else ``$XDG_CACHE_HOME/sparselight``, else ``~/.cache/sparselight``."""
+    """Where transports are cached.
+
+    ``$SPARSELIGHT_CACHE_DIR``, else ``$XDG_CACHE_HOME/sparselight``, else ``~/.cache/sparselight``.
+    """
     env = os.environ.get("SPARSELIGHT_CACHE_DIR")
     if env:
         return Path(env)
@@ -64,8 +67,11 @@ def warn_unwritable(folder, exc):
     if folder not in _warned_unwritable:
         _warned_unwritable.add(folder)
         why = getattr(exc, "strerror", None) or exc
-        warnings.warn(f"the transport cache folder {folder} cannot be written ({why}); continuing without caching",
-                      RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"the transport cache folder {folder} cannot be written ({why}); continuing without caching",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _key(scene, omega, spp, extra=None):
@@ -173,8 +179,9 @@ class CacheEntry:
     @staticmethod
     def _unusable(name, exc, action, stacklevel):
         """Warn that a file of the entry is unusable; ``stacklevel`` counts from the caller of this."""
-        warnings.warn(f"transport cache entry {name} is unusable ({exc}); {action}", RuntimeWarning,
-                      stacklevel=stacklevel + 1)
+        warnings.warn(
+            f"transport cache entry {name} is unusable ({exc}); {action}", RuntimeWarning, stacklevel=stacklevel + 1
+        )
 
     def load(self, scene):
         """(arrays, samples, meta) of a verified entry for ``scene``, or None when absent.
