@@ -98,6 +98,18 @@ def test_coloured_albedo_bounces_each_channel_and_averages_them():
     np.testing.assert_allclose(ind.mean(axis=0), want, rtol=0.02)
 
 
+def test_a_coloured_lighting_image_bounces_each_channel_through_its_own_albedo():
+    rho = np.array([0.9, 0.5, 0.2])
+    scene = open_sphere(albedo=rho)
+    tr = build_transport(scene, omega=OMEGA, spp=4, cache=False, bounces=8)
+    E0 = tr._bounce.cache_irradiance(tr._tracer, OMEGA[:1])  # a unit sun at the zenith, (M, 1)
+    rgb = tr._bounce.indirect_channels(np.repeat(E0, 3, axis=1) * [1.0, 2.0, 0.5])  # a coloured sun
+    want = np.array([closed_form(scene, r, 8)[0] for r in rho]) * [1.0, 2.0, 0.5]
+    np.testing.assert_allclose(rgb.mean(axis=0), want, rtol=0.02)
+    # one channel: the channel mean, as in T
+    np.testing.assert_allclose(tr._bounce.indirect_channels(E0)[:, 0], tr._bounce.indirect(E0)[:, 0], rtol=1e-5)
+
+
 def test_energy_is_bounded_monotone_in_k_and_converges_geometrically(cavity):
     q = 0.8 * cavity.objects[0].mesh.area / (4 * np.pi * R**2)
     kw = dict(omega=OMEGA, spp=4, cache=False)

@@ -324,6 +324,34 @@ class BounceOperator:
             S += X
         return np.asarray(self.pixels @ S, dtype=np.float32)
 
+    def indirect_channels(self, E0):
+        """The interreflected image of one lighting, per channel, with each channel's own albedos.
+
+        For rendering a lighting (not fitting one): its direct irradiance at the cache points,
+        E₀ (M, L) for L = 1 or 3 channels (sources and sky, with visibility), gives
+        P_c Σ_j G_cʲ E₀[:, c] per channel c, where a coloured scene's channel c bounces through ρ_c
+        everywhere (exact RGB interreflection, unlike the channel mean of a fitting transport's T).
+        A one-channel E₀ on a coloured scene gives the channel mean (the gray image).
+
+        Returns
+        -------
+        (d, L) float64
+            Radiance added to the direct image, in E₀'s units times 1/sr.
+        """
+        E0 = np.asarray(E0, dtype=np.float64).reshape(self.n_points, -1)
+        if self.channels == 1 or E0.shape[1] == 1:
+            return np.asarray(self.indirect(E0.astype(np.float32)), dtype=np.float64)
+        m, out = self.n_points, []
+        for c in range(E0.shape[1]):
+            block = slice(c * m, (c + 1) * m)
+            G, P = self.gather[block, block], self.pixels[:, block] * self.channels  # undo the channel mean
+            X = S = E0[:, c]
+            for _ in range(self.bounces - 2):
+                X = G @ X
+                S = S + X
+            out.append(P @ S)
+        return np.stack(out, axis=1)
+
     def images(self, tracer, omega, progress=False, name="scene"):
         """T_K − T₁ for the directions ``omega`` (n, 3): traces E₀ there, then `indirect`."""
         return self.indirect(self.cache_irradiance(tracer, omega, progress, name))
