@@ -87,16 +87,20 @@ def test_results_json_is_complete_and_finite(quick_run):
     assert doc["paper"]["table5"]["Proposed"]["chair2->chair1"] == 8.58
 
 
-def test_the_paper_method_is_below_sh_on_every_photo(quick_run):
-    """Table 4 on the quick photos (8-bit, registered cameras, Mitsuba truth): paper below SH per object.
+def test_sparse_is_below_paper_and_sh_on_every_photo(quick_run):
+    """Table 4 on the quick photos (8-bit, registered cameras, Mitsuba truth), the recovered lightings
+    rendered by `sparselight.render` (DESIGN.md §9): sparse below both SH and paper per object.
 
-    Measured paper/SH: 0.76 (chair1), 0.81 (chair2), 0.85 (couch), plain and robust; bound 0.95.
+    Measured sparse/min(SH, paper): 0.72 (chair1), 0.85 (chair2), 0.90 (couch), plain and robust;
+    bound 0.95. (paper/SH was 0.76–0.85 while the images were rendered on the fitting grid; through
+    the renderer the paper method's negative harmonic lobes cost it: 1.04–1.43.)
     """
     _, _, results, _, _ = quick_run
     for table in ("table4", "table4_robust"):
         rows = {r["method"]: r for r in results[table]}
         for obj in OBJECTS:
-            assert rows["paper"][obj]["rms255"] < 0.95 * rows["SH"][obj]["rms255"], (table, obj)
+            best_other = min(rows["paper"][obj]["rms255"], rows["SH"][obj]["rms255"])
+            assert rows["sparse"][obj]["rms255"] < 0.95 * best_other, (table, obj)
 
 
 def test_photos_are_8bit_jpegs_and_saturated_pixels_were_excluded(quick_run):
