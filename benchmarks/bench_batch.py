@@ -81,22 +81,12 @@ def bench_frames(args, cache):
         f"{args.frames} frames, method sparse"
     )
 
-    import logging
+    from distributed import Client
 
-    from distributed import Client, LocalCluster
+    from sparselight.batch import local_cluster
 
     loop, batch_fit, batch_all, shell = [], [], [], []
-    with (
-        LocalCluster(
-            n_workers=args.workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            silence_logs=logging.ERROR,
-        ) as cluster,
-        Client(cluster) as client,
-    ):
+    with local_cluster(args.workers) as cluster, Client(cluster) as client:
         for r in range(args.repeat):
             out = work / f"loop{r}"
             (out / "lighting").mkdir(parents=True)

@@ -263,6 +263,12 @@ def fit_frame(transport, frame, spec, out_path, key):
     return row
 
 
+def _failed_row(frame, exc):
+    """The table row of a frame that could not be fitted: its error, one line."""
+    error = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+    return {"frame": frame.name, "image": str(frame.image), "status": "failed", "error": error, "seconds": 0.0}
+
+
 def _resumed_row(frame, out_path, key):
     """The row of a frame whose lighting file is there, validates and holds ``key``; else None."""
     from .lighting import Lighting
@@ -292,9 +298,29 @@ def _resumed_row(frame, out_path, key):
 
 
 @contextmanager
+def local_cluster(n_workers=None):
+    """A `distributed.LocalCluster` on 127.0.0.1 of ``n_workers`` one-thread processes (default: the CPU count)."""
+    from distributed import LocalCluster
+
+    from .experiments._common import cpu_count
+
+    n = int(n_workers) if n_workers else cpu_count()
+    # Local only; the scheduler's HTTP server on a free port (its default, 8787, may be taken by another cluster).
+    with LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        yield cluster
+
+
+@contextmanager
 def _client(scheduler, n_workers):
-    """A distributed Client: of the scheduler at ``scheduler``, else of a LocalCluster of ``n_workers`` processes."""
-    from distributed import Client, LocalCluster
+    """A distributed Client: of the scheduler at ``scheduler``, else of a `local_cluster` of ``n_workers`` processes."""
+    from distributed import Client
 
     if scheduler:
         try:
@@ -304,21 +330,7 @@ def _client(scheduler, n_workers):
         with client:
             yield client
         return
-    from .experiments._common import cpu_count
-
-    n = int(n_workers) if n_workers else cpu_count()
-    # Local only; the scheduler's HTTP server on a free port (its default, 8787, may be taken by another cluster).
-    with (
-        LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            silence_logs=logging.ERROR,
-        ) as cluster,
-        Client(cluster) as client,
-    ):
+    with local_cluster(n_workers) as cluster, Client(cluster) as client:
         yield client
 
 
@@ -453,13 +465,7 @@ def run_batch(
                 raise InputError(f"{frame.mask}: mask file not found")
             key = _job_key(cam_scene.content_hash, frame, spec)
         except (InputError, OSError) as exc:
-            rows[frame.name] = {
-                "frame": frame.name,
-                "image": str(frame.image),
-                "status": "failed",
-                "error": f"{type(exc).__name__}: {exc}",
-                "seconds": 0.0,
-            }
+            rows[frame.name] = _failed_row(frame, exc)
             continue
         resumed = None if force else _resumed_row(frame, out_path, key)
         if resumed is not None:
@@ -508,13 +514,7 @@ def _fit_all(client, pending, shipped, fit_spec, progress):
             try:
                 rows[frame.name] = fut.result()
             except Exception as exc:  # noqa: BLE001 - the worker died or the task could not run
-                rows[frame.name] = {
-                    "frame": frame.name,
-                    "image": str(frame.image),
-                    "status": "failed",
-                    "error": f"{type(exc).__name__}: {exc}",
-                    "seconds": 0.0,
-                }
+                rows[frame.name] = _failed_row(frame, exc)
             fut.release()
             bar.update(1)
     return rows
