@@ -213,8 +213,9 @@ def main():
                     row, case_angles, panels = {}, {}, []
                     for m, (name, params) in METHODS.items():
                         lighting = get_method(name, **params).fit(ta, ta.from_image(truths[a]))
-                        on_b = tb.from_image(lighting.render(tb))  # images of the lighting (DESIGN.md §9)
-                        on_a = ta.from_image(lighting.render(ta))
+                        # images of the lighting (DESIGN.md §9), with the model's K bounces
+                        on_b = tb.from_image(lighting.render(tb, bounces=k))
+                        on_a = ta.from_image(lighting.render(ta, bounces=k))
                         row[m] = (rms255(ta.from_image(truths[a]), on_a), rms255(tb.from_image(truths[b]), on_b))
                         panels.append((m, tb.to_image(on_b), row[m][1]))
                         if sun is not None and m != "sh" and lighting.n_sources:

@@ -204,6 +204,7 @@ def _parser():
     p.add_argument("--out", type=Path, required=True, help="output image (.exr, .png or .npy)")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
     _add_quality_arg(p)
+    _add_bounces_arg(p)
 
     p = add("insert", "insert virtual objects into IMAGE of SCENE, lit and shadowed by a recovered lighting (AR)")
     p.add_argument("scene", metavar="SCENE")
@@ -224,6 +225,7 @@ def _parser():
     )
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
     _add_quality_arg(p)
+    _add_bounces_arg(p)
 
     p = add("synth", "render an image of SCENE under an environment map")
     p.add_argument("scene", metavar="SCENE")
@@ -579,7 +581,8 @@ def cmd_recover(ctx):
     fitted = lighting.render_on_grid(tr)  # the fit's own model: its RMS is the fit's
     errors = image_errors(prep.pixels, fitted.reshape(tr.n_pixels, -1)[prep.rows].reshape(prep.pixels.shape))
     if a.render:
-        image = lighting.render(scene, quality=a.quality, progress=not ctx.quiet)  # an image of it, off the grid
+        # an image of it, off the grid, with the transport's bounces
+        image = lighting.render(scene, quality=a.quality, bounces=tr.bounces, progress=not ctx.quiet)
         rendered = _radiance(ctx, image, a.render)
         ctx.outputs.add(a.render, lambda p: write_image(p, rendered))
     ctx.outputs.commit()
@@ -636,9 +639,10 @@ def cmd_render(ctx):
 
     a = ctx.args
     ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
+    bounces = _bounces(a)
     lighting = Lighting.load(a.lighting)
     scene = ctx.scene(a.scene)
-    image = _radiance(ctx, lighting.render(scene, quality=a.quality, progress=not ctx.quiet), a.out)
+    image = _radiance(ctx, lighting.render(scene, quality=a.quality, bounces=bounces, progress=not ctx.quiet), a.out)
     ctx.outputs.add(a.out, lambda p: write_image(p, image))
     ctx.outputs.commit()
     ctx.say(f"rendered {scene.name} under {a.lighting} -> {a.out}")
@@ -653,6 +657,7 @@ def cmd_insert(ctx):
 
     a = ctx.args
     ctx.outputs.check(a.out, "--out", _IMAGE_TYPES)
+    bounces = _bounces(a)
     if a.alpha:
         ctx.outputs.check(
             a.alpha,
@@ -665,7 +670,16 @@ def cmd_insert(ctx):
     scene, image = _scene_and_photo(ctx)
     if image.ndim == 3 and image.shape[2] == 3 and lighting.channels == 1:
         image = image.mean(axis=2)  # a gray lighting (recovered from the gray image) composites in gray
-    out = insert_objects(image, scene, lighting, objects, quality=a.quality, progress=not ctx.quiet, name=str(a.image))
+    out = insert_objects(
+        image,
+        scene,
+        lighting,
+        objects,
+        quality=a.quality,
+        bounces=bounces,
+        progress=not ctx.quiet,
+        name=str(a.image),
+    )
     ctx.outputs.add(a.out, lambda p: write_image(p, out.composite))
     if a.alpha:
         ctx.outputs.add(a.alpha, lambda p: write_image(p, out.alpha.astype("float32")))

@@ -18,8 +18,12 @@ and the photo's residual I − R₀, what the model does not explain, is kept fo
 fraction (Debevec's α R₁ + (1 − α)(I + R₁ − R₀) is the same expression). R₀ and R₁ are images
 of the lighting (`sparselight.render.render_lighting`, DESIGN.md §9), with the same sub-pixel
 samples and sky rays, so that they agree exactly wherever the objects change nothing. Renderings
-follow the transport's model: Lambertian, direct light only, so the objects neither reflect light
-onto the scene nor receive light from it.
+are Lambertian. With ``bounces=1`` (direct light only, the paper's model) the objects neither
+reflect light onto the scene nor receive light from it: they only shadow it. With K > 1 both
+renderings carry up to K − 1 diffuse interreflections, so an object also brightens the surfaces
+next to it and is lit by them; R₀ and R₁ then trace their interreflections on different surface
+caches, so R₁ − R₀ also holds the difference of two frozen noise patterns of the indirect light
+(module docstring of `sparselight.transport._bounce`), small against the light the objects add.
 """
 
 from dataclasses import dataclass
@@ -59,7 +63,9 @@ def changed_pixels(photo, truth, rel=0.01):
     return (diff.max(axis=2) if diff.ndim == 3 else diff) > rel * float(np.max(truth))
 
 
-def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, seed=0, progress=False, name="image"):
+def insert_objects(
+    image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, seed=0, bounces=1, progress=False, name="image"
+):
     """Render virtual objects into a photo of a known scene under recovered lighting.
 
     Parameters
@@ -73,8 +79,9 @@ def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, 
         The recovered lighting, with as many channels as ``image`` (1 for (H, W), 3 for RGB).
     objects : sequence of SceneObject
         The virtual objects, in the scene's world coordinates.
-    quality, seed, progress
-        Of the two renderings, as for `sparselight.render.render_lighting`.
+    quality, seed, bounces, progress
+        Of the two renderings, as for `sparselight.render.render_lighting`; ``bounces`` K > 1 lets the
+        objects reflect light onto the scene and receive it.
     name : str, default="image"
         What error messages call the image (e.g. its file name).
 
@@ -111,7 +118,7 @@ def insert_objects(image, scene, lighting, objects, *, quality=DEFAULT_QUALITY, 
             "image's channels"
         )
     augmented = Scene(scene.objects + objects, scene.camera, name="+".join([scene.name] + [o.name for o in objects]))
-    kwargs = {"quality": quality, "seed": seed, "progress": progress}
+    kwargs = {"quality": quality, "seed": seed, "bounces": bounces, "progress": progress}
     before = render_lighting(scene, lighting, **kwargs).astype(np.float64)
     after = render_lighting(augmented, lighting, **kwargs).astype(np.float64)
     alpha = object_coverage(augmented, QUALITY[quality]["spp"])[..., len(scene.objects) :].sum(axis=2)

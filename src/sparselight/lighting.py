@@ -137,7 +137,7 @@ class Lighting:
         np.add.at(weights, nearest[on_grid], self.irradiance[on_grid])
         return weights, np.flatnonzero(~on_grid)
 
-    def render(self, scene, *, quality="default", seed=0, progress=False):
+    def render(self, scene, *, quality="default", seed=0, bounces=1, progress=False):
         """The image of ``scene`` under this lighting (DESIGN.md §9): what every command writes.
 
         Sources are traced at their own directions and the SH part integrated over the upper
@@ -147,11 +147,14 @@ class Lighting:
         Parameters
         ----------
         scene : Scene or Transport
-            A transport stands for its scene (its grid is not used).
+            A transport stands for its scene (neither its grid nor its ``bounces`` is used).
         quality : {'draft', 'default', 'final'}, default='default'
             `sparselight.render.QUALITY`.
         seed : int, default=0
-            Seed of the sky rays (independent noise per seed).
+            Seed of the sky rays and the interreflections' rays (independent noise per seed).
+        bounces : int, default=1
+            K, surface interactions per light path (DESIGN.md §9): 1 is direct light only, K > 1
+            adds up to K − 1 diffuse interreflections.
         progress : bool, default=False
 
         Returns
@@ -161,7 +164,9 @@ class Lighting:
         """
         from .render import render_lighting
 
-        return render_lighting(getattr(scene, "scene", scene), self, quality=quality, seed=seed, progress=progress)
+        return render_lighting(
+            getattr(scene, "scene", scene), self, quality=quality, seed=seed, bounces=bounces, progress=progress
+        )
 
     def render_on_grid(self, transport):
         """The transport's own model of this lighting on its geometry pixels: what the methods fit.

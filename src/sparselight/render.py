@@ -54,6 +54,8 @@ Embree calls are batched (`_RAYS_PER_BATCH` sky rays, or one block of sources ov
 over `transport._embree.THREADS` threads with one BLAS thread; rays are float32, as Embree's.
 """
 
+import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -61,6 +63,7 @@ from threadpoolctl import threadpool_limits
 
 from .errors import InputError
 from .sphere import _legendre_norm, sh_count
+from .transport._bounce import BounceSettings, build_bounce, check_bounces
 from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
@@ -68,11 +71,30 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # Presets (spp sub-pixel samples, R sky rays per sample): chosen by `benchmarks/bench_render.py`
 # (its docstring has the table). ``error`` is the mean RMS (255 scale) against Mitsuba at 4096 spp
 # on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
-# time at 128² on this project's two shared cores.
+# time at 128² on this project's two shared cores. ``bounce_rays``: final-gather rays per pixel of
+# the interreflections (``BounceSettings.pixel_rays``; draft's is the fitting transport's): on
+# table-chairs at 64², K = 3, a sun and sky, their noise was 3.6, 1.5 and 0.9 RMS for 64, 256
+# and 1024, at 2.1, 2.3 and 6.0 s per image (`benchmarks/bench_reference_agreement.py`).
 QUALITY = {
-    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "error": None, "noise": None, "seconds": None},
-    "default": {"spp": 16, "edge_spp": 256, "rays": 512, "error": None, "noise": None, "seconds": None},
-    "final": {"spp": 64, "edge_spp": 1024, "rays": 2048, "error": None, "noise": None, "seconds": None},
+    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "bounce_rays": 64, "error": None, "noise": None, "seconds": None},
+    "default": {
+        "spp": 16,
+        "edge_spp": 256,
+        "rays": 512,
+        "bounce_rays": 256,
+        "error": None,
+        "noise": None,
+        "seconds": None,
+    },
+    "final": {
+        "spp": 64,
+        "edge_spp": 1024,
+        "rays": 2048,
+        "bounce_rays": 1024,
+        "error": None,
+        "noise": None,
+        "seconds": None,
+    },
 }
 DEFAULT_QUALITY = "default"
 
@@ -88,6 +110,11 @@ _SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of t
 _EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
 _EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
 _EDGE_SHADING = 1.0 / 255  # direct light of the samples spans more than this × the image's maximum
+# Interreflections (bounces > 1): the operators of the last few scenes, kept in this process (not on
+# disk), keyed by (scene content hash, spp, K, BounceSettings): a few MB each, several seconds to trace.
+_OPERATORS = OrderedDict()
+_OPERATORS_KEPT = 4
+_OPERATORS_LOCK = threading.Lock()
 
 
 def quality_help():
@@ -99,7 +126,10 @@ def quality_help():
             if q["seconds"] is None
             else (f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
         )
-        parts.append(f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel{measured})")
+        parts.append(
+            f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel, {q['bounce_rays']} "
+            f"gather rays with bounces{measured})"
+        )
     return "; ".join(parts)
 
 
@@ -404,6 +434,53 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
     return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
 
 
+def _bounce_operator(scene, tracer, spp, bounces, settings):
+    """(pixel_index (d,), `BounceOperator`) of the scene's interreflections, its final gather at the
+    scene's ``spp``-sample camera rays: `build_bounce` as for a fitting transport of that spp, so
+    that it is the same operator (and T_K's). The last `_OPERATORS_KEPT` are kept in this process."""
+    key = (scene.content_hash, spp, bounces, settings)
+    with _OPERATORS_LOCK:
+        if key in _OPERATORS:
+            _OPERATORS.move_to_end(key)
+            return _OPERATORS[key]
+    _, pixel_index, _, samples = primary_samples(scene, spp, tracer=tracer)
+    what = f"the interreflections of scene {scene.name!r} (bounces={bounces})"
+    operator, _ = build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings, what)
+    with _OPERATORS_LOCK:
+        _OPERATORS[key] = (pixel_index, operator)
+        while len(_OPERATORS) > _OPERATORS_KEPT:
+            _OPERATORS.popitem(last=False)
+    return pixel_index, operator
+
+
+def _interreflections(scene, tracer, lighting, spp, rays, bounces, settings, bar):
+    """The light that reaches the surface seen after 1 to K − 1 diffuse reflections: (pixel_index (d,), (d, C)).
+
+    The lighting's direct irradiance at the M cache points, E₀ (M, C) = sources traced
+    (`_source_irradiance`) + the sky integrated with visibility by ``rays`` lattice rays per point
+    (`_sky_irradiance`, rotated by a second stream of ``settings.seed``), is bounced by the operator
+    (`BounceOperator.indirect_channels`): radiance, in the units of the direct image.
+    """
+    pixel_index, operator = _bounce_operator(scene, tracer, spp, bounces, settings)
+    m, channels = operator.n_points, lighting.channels
+    if m == 0:  # no gather ray meets the scene
+        return pixel_index, np.zeros((len(pixel_index), channels))
+    origin, normal = operator.origins, operator.normals
+    E0 = np.zeros((m, channels))
+    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
+    if np.any(up):
+        E0 += _source_irradiance(
+            tracer, origin, normal, lighting.directions[up], lighting.irradiance[up], scene.name, bar
+        )
+    if lighting.sh.shape[1] and np.any(lighting.sh != 0):
+        sides, which = np.unique(normal, axis=0, return_inverse=True)  # E₀ of the sky once per normal
+        unoccluded = _unoccluded_irradiance(sides.astype(np.float64), lighting.sh)[which.reshape(-1)]
+        shift = np.random.default_rng((settings.seed, 1)).random((m, 2))
+        slot = np.zeros(m, dtype=np.int64)  # one sample per cache point: the whole lattice
+        E0 += _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, lighting.sh, rays, 1, bar)
+    return pixel_index, operator.indirect_channels(E0)
+
+
 def _blocks(pixels, spp):
     """Consecutive runs of ``pixels`` of at most `_SAMPLES_PER_BLOCK` samples each."""
     per = max(1, _SAMPLES_PER_BLOCK // spp)
@@ -412,7 +489,7 @@ def _blocks(pixels, spp):
 
 
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progress=False):
+def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces=1, progress=False):
     """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
 
     Parameters
@@ -423,7 +500,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     quality : {'draft', 'default', 'final'}, default='default'
         Sub-pixel samples and sky rays per pixel (`QUALITY`).
     seed : int, default=0
-        Seed of the sky rays' per-pixel rotations; different seeds give independent noise.
+        Seed of the sky rays' per-pixel rotations and of the interreflections' rays
+        (``BounceSettings.seed``); different seeds give independent noise.
+    bounces : int, default=1
+        K, surface interactions per light path (DESIGN.md §9; Mitsuba's ``max_depth`` is K + 1):
+        1 is direct light only; K > 1 adds up to K − 1 diffuse interreflections (module docstring).
     progress : bool, default=False
         Show a progress bar over the rays.
 
@@ -435,9 +516,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     Raises
     ------
     InputError
-        When ``quality`` is not a preset, or the camera sees no geometry.
+        When ``quality`` is not a preset, ``bounces`` not an integer in [1, 64], or the camera sees
+        no geometry.
     """
     spp, edge_spp, rays = _preset(quality)
+    check_bounces(bounces)
     cam = scene.camera
     shape = (cam.height, cam.width)
     tracer = EmbreeTracer(scene.triangles)
@@ -465,5 +548,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
             for block in _blocks(edges, edge_spp):
                 fine_index, fine, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, block, bar)
                 image[fine_index] = fine
+        if bounces > 1:  # smooth light: the base samples suffice, a cache point gets one sample's sky rays
+            settings = BounceSettings(pixel_rays=QUALITY[quality]["bounce_rays"], seed=seed)
+            bounce_index, indirect = _interreflections(
+                scene, tracer, lighting, spp, rays // spp, bounces, settings, bar
+            )
+            image[bounce_index] += indirect.astype(np.float32)
     image = image.reshape(cam.height, cam.width, lighting.channels)
     return image[..., 0] if lighting.channels == 1 else image

@@ -321,10 +321,10 @@ def _cell(truth, rec, lighting, status):
 
 def _recovery(lighting, transport, truth, quality):
     """A lighting's image on the transport's geometry pixels, (d,): against the renderer's truth an image of
-    the lighting (DESIGN.md §9, `Lighting.render` at ``quality``), against the in-model truth the transport's
-    own model."""
+    the lighting (DESIGN.md §9, `Lighting.render` at ``quality`` with the transport's bounces, those of the
+    truth), against the in-model truth the transport's own model."""
     if truth == "renderer":
-        return transport.from_image(lighting.render(transport, quality=quality))
+        return transport.from_image(lighting.render(transport, quality=quality, bounces=transport.bounces))
     return lighting.render_on_grid(transport)
 
 

@@ -512,7 +512,8 @@ def _table4(cfg, methods, fitdata, runner, log):
                 if lighting is None:
                     target[obj] = {"status": status, "wall_s": wall}
                     continue
-                rec = tr.from_image(lighting.render(tr, quality=cfg.render_quality))  # an image of it (DESIGN.md §9)
+                # an image of it (DESIGN.md §9), with the bounces of the transport it was fitted on
+                rec = tr.from_image(lighting.render(tr, quality=cfg.render_quality, bounces=tr.bounces))
                 cell = {
                     "status": "ok",
                     "rms255": rms255(b, rec[rows]),
@@ -539,7 +540,7 @@ def _table4(cfg, methods, fitdata, runner, log):
                     cell["n_trusted"] = int(trusted.sum())
                     plain = lightings["plain"].get(label, {}).get(obj)
                     if plain is not None:
-                        plain_rec = tr.from_image(plain.render(tr, quality=cfg.render_quality))
+                        plain_rec = tr.from_image(plain.render(tr, quality=cfg.render_quality, bounces=tr.bounces))
                         row[obj]["rms255_trusted_pixels"] = rms255(b[trusted], plain_rec[rows][trusted])
                 target[obj] = cell
                 lightings[variant_key].setdefault(label, {})[obj] = lighting
@@ -569,7 +570,8 @@ def _table5(methods, fitdata, lightings, log, quality):
                 if lighting is None:
                     cell[variant_key] = {"status": "no lighting (the fit failed)"}
                     continue
-                rec = fd["transport"].from_image(lighting.render(fd["transport"], quality=quality))
+                tr = fd["transport"]
+                rec = tr.from_image(lighting.render(tr, quality=quality, bounces=tr.bounces))
                 cell[variant_key] = {
                     "status": "ok",
                     "rms255": rms255(fd["b"], rec[fd["rows"]]),
@@ -614,7 +616,7 @@ def _error_budget(cfg, methods, scenes, fitdata, photos, table4, runner, out, ca
             registered = next((r[obj] for r in table4 if r["method"] == label), {})
             true_rms = None
             if lighting is not None:
-                image = lighting.render(scene, quality=cfg.render_quality)
+                image = lighting.render(scene, quality=cfg.render_quality, bounces=cfg.model_bounces)
                 true_rms = rms255(b_true, prep_true.transport.from_image(image))
             entry[label] = {"true_camera": true_rms, "registered": registered.get("rms255"), "status": status}
         budget[obj] = entry

@@ -304,13 +304,17 @@ class BounceOperator:
     def n_points(self):
         return len(self.points)
 
+    @property
+    def origins(self):
+        """(M, 3) float32: the cache points stepped off their surface along their normals (shadow-ray origins)."""
+        return (self.points.astype(np.float64) + (_RAY_OFFSET * self._diagonal) * self.normals).astype(_EMBREE_DTYPE)
+
     def cache_irradiance(self, tracer, omega, progress=False, name="scene"):
         """E₀ (M, N) float32: direct irradiance max(0, n_c·ω_k) V(x_c, ω_k) at the cache points, Embree."""
         if self.n_points == 0:
             return np.zeros((0, len(omega)), dtype=np.float32)
-        origin = self.points.astype(np.float64) + (_RAY_OFFSET * self._diagonal) * self.normals
         samples = {
-            "origin": origin.astype(_EMBREE_DTYPE),
+            "origin": self.origins,
             "normal": self.normals,
             "weight": np.ones(self.n_points, dtype=np.float32),
         }
