@@ -254,8 +254,73 @@ def test_cli_bounces_flow_through_synth_and_recover(tmp_path, capsys, monkeypatc
         capsys, "recover", "table-chairs", img[3], "--method", "paper", "--out", light, "--bounces", 3, "--json", *SMALL
     )
     assert code == 0 and json.loads(out)["rms255"] < 5
-    # render and insert draw images of the lighting with `sparselight.render` (direct light only:
-    # the renderer has no interreflections yet), so they take no --bounces.
+    # images of the lighting (`sparselight.render`) with the same K: recover --render, render, insert
+    rendered = {k: tmp_path / f"render{k}.npy" for k in (1, 3)}
+    for k, path in rendered.items():
+        code = _run(
+            capsys,
+            "render",
+            "table-chairs",
+            "--lighting",
+            light,
+            "--out",
+            path,
+            "--bounces",
+            k,
+            "--quiet",
+            "--size",
+            24,
+            24,
+            "--quality",
+            "draft",
+        )[0]
+        assert code == 0
+    assert read_image(rendered[3]).sum() > 1.02 * read_image(rendered[1]).sum()
+    again = tmp_path / "again.npy"
+    code = _run(
+        capsys,
+        "recover",
+        "table-chairs",
+        img[3],
+        "--method",
+        "paper",
+        "--out",
+        tmp_path / "l2.json",
+        "--bounces",
+        3,
+        "--render",
+        again,
+        "--quality",
+        "draft",
+        "--quiet",
+        *SMALL,
+    )[0]
+    assert code == 0
+    np.testing.assert_allclose(read_image(again), read_image(rendered[3]), rtol=1e-5, atol=1e-7)
+    objects = tmp_path / "ball.json"
+    objects.write_text(json.dumps({"objects": [{"builtin": "sphere", "translate": [0, 0, 0.8], "scale": 0.3}]}))
+    for k in (3, 0):
+        code, _, err = _run(
+            capsys,
+            "insert",
+            "table-chairs",
+            img[3],
+            "--lighting",
+            light,
+            "--objects",
+            objects,
+            "--out",
+            tmp_path / "ins.npy",
+            "--bounces",
+            k,
+            "--quality",
+            "draft",
+            "--quiet",
+            "--size",
+            24,
+            24,
+        )
+        assert code == (0 if k else 2) and (k or "--bounces 0" in err)
 
 
 def test_cli_experiment_takes_bounces():
