@@ -45,6 +45,19 @@ Sub-pixel samples cut the aliasing along edges and shadow boundaries (soft probe
 snapping small bright sources to the nearest of N cells (the sun of pedestrian_overpass: 19 → 8.7
 → 3.9 on the pole for N = 250 → 1000 → 4000, nearly independent of spp). Neither alone reaches
 the noise floor; N = 4000 with 4 × 4 strata comes within 1-3 RMS of it.
+
+``--render-quality Q`` also renders the probe's grid lighting (a source of irradiance x_k at each
+ω_k, `Lighting.from_weights`) with `sparselight.render` at preset Q and each K, against the same
+Mitsuba references: what an image of a lighting (DESIGN.md §9) costs and misses, interreflections
+included. Measured with ``--size 64 --scenes teacup --directions 1000 --spp 4 --mitsuba-spp 1024
+--probes grace.exr pedestrian_overpass.hdr --bounces 3 --render-quality draft`` (load average ~7
+on two cores: other agents' jobs), mean RMS over the two probes:
+
+    scene      N   renderer K=1  renderer K=3  its K=1 image vs K=3 truth  T_3 (spp 4)  Mitsuba noise K=3
+    teacup  1000           4.01          4.72                       14.83         5.19               1.27
+
+(grace 1.59 → 2.98 from K = 1 to 3, pedestrian_overpass 6.43 → 6.47); 15.8 and 16.6 s per image (2 threads,
+one run each), nearly all of it the 1000 sources' shadow rays.
 """
 
 import argparse
@@ -65,6 +78,8 @@ from sparselight.camera import Camera  # noqa: E402
 from sparselight.envmap import envmap_to_weights, read_envmap  # noqa: E402
 from sparselight.errors import InputError  # noqa: E402
 from sparselight.experiments._common import cached_render  # noqa: E402
+from sparselight.lighting import Lighting  # noqa: E402
+from sparselight.render import QUALITY, render_lighting  # noqa: E402
 from sparselight.scene import Scene, SceneObject  # noqa: E402
 from sparselight.transport import build_transport  # noqa: E402
 
@@ -193,6 +208,13 @@ def main(argv=None):
         help="also compare the K-bounce transport with Mitsuba at K bounces (default 1: direct light only)",
     )
     parser.add_argument(
+        "--render-quality",
+        choices=list(QUALITY),
+        default=None,
+        help="also render the probe's grid lighting (a source per cell of N, Lighting.from_weights) with "
+        "sparselight.render at this preset and each K, once per N, against the same Mitsuba references",
+    )
+    parser.add_argument(
         "--time-repeats",
         type=int,
         default=0,
@@ -239,6 +261,7 @@ def main(argv=None):
                         + (" (cached)" if transports[k].timings.get("cached") else "")
                     )
                 direct = transports[1]
+                rendered = {}  # (K, probe): the renderer's image of the grid lighting, (d, 3), and its seconds
                 for k, transport in transports.items():
                     for name, env in probes.items():
                         weights = envmap_to_weights(env, transport.omega)
@@ -248,6 +271,22 @@ def main(argv=None):
                         one_noise = rms255(
                             a.reshape(-1, 3)[transport.pixel_index], b, transport.pixel_index, ref
                         ) / np.sqrt(2.0)
+                        extra = {}
+                        if args.render_quality and spp == args.spp[0]:  # the lighting does not depend on spp
+                            t0 = time.perf_counter()
+                            light = Lighting.from_weights(transport, weights)
+                            image = render_lighting(scene, light, quality=args.render_quality, bounces=k)
+                            rendered[k, name] = (transport.from_image(image), time.perf_counter() - t0)
+                            extra = {
+                                "rms_renderer": rms255(rendered[k, name][0], ref, transport.pixel_index),
+                                # the direct image of the same lighting against this truth (K = 1 came first)
+                                "rms_renderer_direct": rms255(rendered[1, name][0], ref, transport.pixel_index),
+                                "render_s": rendered[k, name][1],
+                            }
+                            log(
+                                f"  render {name} N={n} bounces={k} ({args.render_quality}): "
+                                f"{rendered[k, name][1]:.1f} s, RMS {extra['rms_renderer']:.2f}"
+                            )
                         results.append(
                             {
                                 "scene": scene.name,
@@ -260,6 +299,7 @@ def main(argv=None):
                                 # what leaving the interreflections out costs: the direct transport against this truth
                                 "rms_direct": rms255(direct.render_weights(weights), ref, transport.pixel_index),
                                 "mitsuba_noise": one_noise,
+                                **extra,
                             }
                         )
                 if args.bounces > 1 and args.time_repeats > 0:
@@ -337,6 +377,37 @@ def main(argv=None):
             "T1 vs K: the direct transport against the K-bounce truth (the model error that the interreflections "
             "remove)."
         )
+        if args.render_quality:
+            print(
+                f"\nThe renderer (sparselight.render, {args.render_quality}) on the probe's grid lighting vs Mitsuba; "
+                f"mean RMS over probes; 'direct' is its K = 1 image against the K = {k} truth"
+            )
+            head = (
+                f"{'scene':<14} {'N':>5} {'K=1':>7} {'K=' + str(k):>7} {'direct':>7} {'T_K':>7} {'noise K':>8} "
+                f"{'s K=1':>6} {'s K=' + str(k):>7}"
+            )
+            print(head)
+            print("-" * len(head))
+            for scene_name in dict.fromkeys(r["scene"] for r in results):
+                for n in args.directions:
+                    sel = {
+                        kk: [
+                            r
+                            for r in results
+                            if (r["scene"], r["N"], r["spp"], r["bounces"]) == (scene_name, n, spps[0], kk)
+                        ]
+                        for kk in (1, k)
+                    }
+
+                    def mean(field, kk, sel=sel):
+                        return np.mean([r[field] for r in sel[kk]])
+
+                    print(
+                        f"{scene_name:<14} {n:>5} {mean('rms_renderer', 1):7.2f} {mean('rms_renderer', k):7.2f} "
+                        f"{mean('rms_renderer_direct', k):7.2f} {mean('rms', k):7.2f} {mean('mitsuba_noise', k):8.2f} "
+                        f"{mean('render_s', 1):6.1f} {mean('render_s', k):7.1f}"
+                    )
+            print(f"T_K: the {k}-bounce transport (spp {spps[0]}) on the same grid, for comparison.")
         if timing:
             print(
                 f"\nBuild time, uncached, best of {args.time_repeats} (interleaved); load average (1 min) before -> "

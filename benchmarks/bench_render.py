@@ -14,6 +14,10 @@ lighting is rendered
   emitters, the SH part as an envmap; direct light, ``ldsampler``), two seeds of ``--mitsuba-spp``
   each, whose mean is the reference; its noise (of the mean) is RMS(seed 0 − seed 1)/2.
 
+With ``--bounces K`` both renderers carry up to K − 1 diffuse interreflections (Mitsuba's
+``max_depth`` K + 1; ours `render_lighting(..., bounces=K)` with each configuration's final-gather
+rays, the fourth field of ``--configs SPP:EDGE:RAYS:GATHER``, 64 if left out).
+
 RMS is DESIGN.md §1's, on the scale where the reference's maximum over the geometry pixels (those
 some camera ray of 64 per pixel hits) is 255, over all three channels. ``--time-size 512`` also
 times each preset at 512² (best of ``--repeat``). Mitsuba renders, fitting images and recovered
@@ -22,6 +26,8 @@ timings on a shared machine are best-of, and comparable only within one run. Run
 
     python benchmarks/bench_render.py --cache /tmp/bench_render [--json out.json]
     python benchmarks/bench_render.py --quick            # one scene, 64², 1024 Mitsuba spp
+    python benchmarks/bench_render.py --size 64 --scenes table-chairs --probes --time-size 0 \
+        --mitsuba-spp 1024 --seeds 3 --bounces 3 --configs 16:256:512:64 16:256:512:1024
 
 Measured: see `sparselight.render.QUALITY` and the README (the table there is this script's output).
 """
@@ -93,10 +99,13 @@ def _cached(path, make):
     return value
 
 
-def mitsuba_lighting(scene, lighting, spp, seed, cache):
-    key = _key("lighting", scene.content_hash, lighting.to_dict(), spp, seed, reference.mitsuba_variant())
+def mitsuba_lighting(scene, lighting, spp, seed, cache, bounces=1):
+    parts = ("lighting", scene.content_hash, lighting.to_dict(), spp, seed, reference.mitsuba_variant())
+    key = _key(*parts, *([bounces] if bounces > 1 else []))
     path = Path(cache) / "mitsuba" / f"{key}.npy" if cache else None
-    return _cached(path, lambda: reference.render_mitsuba_lighting(scene, lighting, spp=spp, seed=seed))
+    return _cached(
+        path, lambda: reference.render_mitsuba_lighting(scene, lighting, spp=spp, seed=seed, bounces=bounces)
+    )
 
 
 def recovered(scene, probe, cache):
@@ -120,21 +129,21 @@ def recovered(scene, probe, cache):
 
 
 def configs(names):
-    """{label: (spp, edge_spp, rays)}: the presets, then any SPP:EDGE:RAYS."""
-    out = {name: (q["spp"], q["edge_spp"], q["rays"]) for name, q in QUALITY.items()}
+    """{label: (spp, edge_spp, rays, bounce_rays)}: the presets, then any SPP:EDGE:RAYS[:GATHER] (GATHER 64)."""
+    out = {name: (q["spp"], q["edge_spp"], q["rays"], q["bounce_rays"]) for name, q in QUALITY.items()}
     for c in names or ():
-        out[c] = tuple(int(v) for v in c.split(":"))
+        out[c] = (tuple(int(v) for v in c.split(":")) + (64,))[:4]
     return out
 
 
-def ours(scene, lighting, cfg, seeds):
+def ours(scene, lighting, cfg, seeds, bounces=1):
     """Renders for each seed, and the best wall and CPU seconds, the preset table temporarily holding ``cfg``."""
-    QUALITY["_bench"] = dict(zip(("spp", "edge_spp", "rays"), cfg))
+    QUALITY["_bench"] = dict(zip(("spp", "edge_spp", "rays", "bounce_rays"), cfg))
     try:
         images, times = [], []
         for seed in range(seeds):
             t0, c0 = time.perf_counter(), time.process_time()
-            images.append(render_lighting(scene, lighting, quality="_bench", seed=seed))
+            images.append(render_lighting(scene, lighting, quality="_bench", seed=seed, bounces=bounces))
             times.append((time.perf_counter() - t0, time.process_time() - c0))
     finally:
         del QUALITY["_bench"]
@@ -144,7 +153,10 @@ def ours(scene, lighting, cfg, seeds):
 def tables(rows, cfgs, timing, args):
     """Print the agreement table, one row per case, and the summary per configuration."""
     labels = list(cfgs)
-    print(f"\nRMS (255 scale) against Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}², seed 0 of ours")
+    print(
+        f"\nRMS (255 scale) against Mitsuba ({args.mitsuba_spp} spp × 2 seeds), {args.size}², seed 0 of ours, "
+        f"bounces {args.bounces}"
+    )
     head = f"{'scene':<13} {'lighting':<28} {'grid':>6} " + " ".join(f"{lab:>9}" for lab in labels)
     head += f" {'mi noise':>9}"
     print(head + "\n" + "-" * len(head))
@@ -166,7 +178,7 @@ def tables(rows, cfgs, timing, args):
     )
     print("net = sqrt(RMS² − reference noise²), the error against a converged reference; times best of the seeds")
     for lab in labels:
-        spp, edge, rays = cfgs[lab]
+        spp, edge, rays, gather = cfgs[lab]
 
         def stat(key, rows=rows, lab=lab):
             values = [r[lab][key] for r in rows if r[lab][key] is not None]
@@ -174,7 +186,9 @@ def tables(rows, cfgs, timing, args):
 
         t_big = "".join(f", {k}: {w:.1f} s wall / {c:.1f} s CPU" for k, (w, c) in timing.get(lab, {}).items())
         print(
-            f"  {lab:<9} {spp}/{edge} spp, {rays} rays/px: RMS {stat('rms')}, net {stat('rms_net')}, "
+            f"  {lab:<9} {spp}/{edge} spp, {rays} rays/px"
+            + (f", {gather} gather rays/px" if args.bounces > 1 else "")
+            + f": RMS {stat('rms')}, net {stat('rms_net')}, "
             f"noise {stat('noise')}, {stat('seconds')} s wall, {stat('cpu_seconds')} s CPU at {args.size}²{t_big}"
         )
 
@@ -195,6 +209,9 @@ def main(argv=None):
     )
     parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
     parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
+    parser.add_argument(
+        "--bounces", type=int, default=1, metavar="K", help="surface interactions per path, both renderers (default 1)"
+    )
     parser.add_argument("--cache", default=None)
     parser.add_argument("--json", default=None)
     parser.add_argument(
@@ -215,11 +232,13 @@ def main(argv=None):
         lightings = {"sun+sky": sun_and_sky()}
         for probe in args.probes:
             lightings[f"sparse({probe})"] = recovered(scene, probe, args.cache)
-        grid_tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False)
+        grid_tr = build_transport(
+            scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces
+        )
         for lname, lighting in lightings.items():
             t0 = time.perf_counter()
-            a = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 0, args.cache)
-            b = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 1, args.cache)
+            a = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 0, args.cache, args.bounces)
+            b = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 1, args.cache, args.bounces)
             t_mitsuba = time.perf_counter() - t0
             ref = 0.5 * (a + b)
             if lighting.channels == 1:
@@ -234,7 +253,7 @@ def main(argv=None):
             row["grid"] = rms255(ref[mask], grid[mask])
             scale = 255.0 / ref[mask].max()
             for label, cfg in cfgs.items():
-                imgs, best, cpu = ours(scene, lighting, cfg, args.seeds)
+                imgs, best, cpu = ours(scene, lighting, cfg, args.seeds, args.bounces)
                 rms = rms255(ref[mask], imgs[0][mask])
                 noise = float(np.sqrt(np.mean(imgs.var(axis=0, ddof=1)[mask])) * scale) if args.seeds > 1 else None
                 # the reference's noise adds in quadrature: sqrt(RMS² − its noise²) estimates the error
@@ -264,7 +283,7 @@ def main(argv=None):
         for label, cfg in cfgs.items():
             for lname, lighting in cases.items():
                 key = f"{args.time_size}² table-chairs {lname}"
-                timing.setdefault(label, {})[key] = ours(scene, lighting, cfg, args.repeat)[1:]
+                timing.setdefault(label, {})[key] = ours(scene, lighting, cfg, args.repeat, args.bounces)[1:]
                 log(
                     f"{key} {label}: {timing[label][key][0]:.1f} s wall, {timing[label][key][1]:.1f} s CPU "
                     f"(best of {args.repeat}; {load()})"

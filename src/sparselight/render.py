@@ -50,6 +50,53 @@ falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32, 0.20 RMS on 
 M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the standard deviation over
 seeds), time and error against Mitsuba are in `QUALITY`, measured by ``benchmarks/bench_render.py``.
 
+**Interreflections** (``bounces`` K > 1; DESIGN.md §9). All of the above is the direct light,
+K = 1, and K = 1 is exactly that image. For K > 1 the light reflected up to K − 1 times off the
+scene's Lambertian surfaces is added by the surface cache of the K-bounce fitting transport
+(`sparselight.transport._bounce`: estimator, bias and noise there). Its operator is built by
+`build_bounce` on the scene's camera rays at the preset's base ``spp`` (indirect light is smooth:
+the edge samples would add nothing but cost), with ``BounceSettings(pixel_rays=bounce_rays,
+seed=seed)`` (`QUALITY`); it is applied to this lighting's own direct irradiance at its M cache
+points c,
+
+    E₀(c) = Σ_k E_k max(0, n_c·ω_k) V(x_c, ω_k) + ∫_{H⁺} L_sh(ω) (n_c·ω)⁺ V(x_c, ω) dω,
+
+the sources traced and the sky integrated as for a sub-pixel sample above (R/S lattice rays per
+point, one sample's share, and its own Cranley–Patterson rotations), and
+`BounceOperator.indirect_channels` adds P Σ_{j=0}^{K−2} Gʲ E₀ to each pixel. E₀ is an irradiance
+(W m⁻² for a lighting in W m⁻² sr⁻¹), and the final gather P carries the pixel's ρ_s/π and the
+albedo of the surface each gather ray hits, so the sum is a radiance in the direct image's units:
+a unit source at a grid direction ω_k renders column k of ``build_transport(scene, spp=spp,
+bounces=K)`` — its interreflected part exactly at the draft preset, whose spp and gather rays
+are the fitting transport's defaults (``tests/test_render_bounces.py``, which also checks the open
+sphere's bounce series under a source and a sky). An RGB lighting bounces each channel through
+that channel's albedos (exact colour bleeding); a one-channel lighting on a coloured scene gets
+the channel mean, as T_K does.
+
+- *Bias*: the cache's (its interpolation, E read at the nearest cache point, and gather hits that
+  find no cache point: `sparselight.transport._bounce`); the cache points' sky is unbiased.
+- *Noise*: frozen per seed (one pattern for the whole image, not per-pixel flicker), mostly the
+  final gather's ``bounce_rays`` per pixel (`QUALITY`). Two scenes (`sparselight.insertion`'s R₀
+  and R₁) get different caches, hence different patterns.
+- *Cost*: the operator's rays, S·d·min(K − 1, 2) pilot, S·d·⌈``bounce_rays``/S⌉ final-gather and
+  64·M cache-gather intersections (M = clip(d, 4096, 131072)); then M shadow rays per source and
+  M·R/S sky rays for E₀; and per channel K − 2 sparse products with G and one with P. The
+  operator is kept in this process, for the last `_OPERATORS_KEPT` (scene, spp, K, settings), so
+  that another lighting on the same scene reuses it; it is not written to the transport's disk
+  cache.
+
+Measured (``benchmarks/bench_render.py --size 64 --scenes table-chairs --probes --time-size 0
+--mitsuba-spp 1024 --seeds 3 --bounces K``; sun and sky; load average ~7 on two cores, other
+agents' jobs; best of 3 seeds, 2 threads): RMS against Mitsuba at the same K, noise, seconds
+
+    preset    K = 1                  K = 3
+    draft     3.99, 2.27, 0.34 s     5.63, 3.52, 1.85 s
+    default   1.17, 0.64, 2.37 s     2.70, 1.52, 4.08 s
+    final     0.96, 0.28, 6.77 s     2.24, 0.86, 12.8 s
+
+(the K = 3 fitting transport, N = 977, spp 4, seen through its cells: 7.03).
+``benchmarks/bench_reference_agreement.py --render-quality`` compares it on probes as well.
+
 Embree calls are batched (`_RAYS_PER_BATCH` sky rays, or one block of sources over all samples)
 over `transport._embree.THREADS` threads with one BLAS thread; rays are float32, as Embree's.
 """
@@ -73,8 +120,9 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
 # time at 128² on this project's two shared cores. ``bounce_rays``: final-gather rays per pixel of
 # the interreflections (``BounceSettings.pixel_rays``; draft's is the fitting transport's): on
-# table-chairs at 64², K = 3, a sun and sky, their noise was 3.6, 1.5 and 0.9 RMS for 64, 256
-# and 1024, at 2.1, 2.3 and 6.0 s per image (`benchmarks/bench_reference_agreement.py`).
+# table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was 3.6, 1.5 and 0.9 RMS
+# for 64, 256 and 1024 at 3.0, 4.1 and 7.9 s (``benchmarks/bench_render.py --bounces 3``, module
+# docstring).
 QUALITY = {
     "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "bounce_rays": 64, "error": None, "noise": None, "seconds": None},
     "default": {
