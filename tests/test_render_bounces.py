@@ -89,6 +89,17 @@ def test_open_sphere_under_a_source_and_a_sky_matches_its_bounce_series(bounces)
         assert added[inside].mean() == pytest.approx(scale * want, rel=0.02)
 
 
+def test_an_rgb_lighting_bounces_each_channel_through_its_own_albedo():
+    rho, colour = np.array([0.9, 0.5, 0.2]), np.array([1.0, 2.0, 0.5])
+    scene = open_sphere(albedo=rho, size=24)
+    light = Lighting(np.zeros((3, 0)), OMEGA[:1], colour[None])
+    direct = render_lighting(scene, light, quality="draft")
+    added = render_lighting(scene, light, quality="draft", bounces=8) - direct
+    inside = direct.max(axis=2) > 0
+    want = np.array([closed_form(scene, r, 8)[0] for r in rho]) * colour  # ρ_c^j in channel c, not the mean's
+    np.testing.assert_allclose(added[inside].mean(axis=0), want, rtol=0.02)
+
+
 def test_energy_is_non_negative_monotone_in_k_and_bounded_by_the_albedo_series(table):
     # Each bounce carries at most ρ_max of the light before it (the operators' rows sum to at most
     # ρ_max, the final gather's to ρ_p/π · ρ_max), and the direct irradiance of the cache points is
