@@ -50,10 +50,59 @@ falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32, 0.20 RMS on 
 M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the standard deviation over
 seeds), time and error against Mitsuba are in `QUALITY`, measured by ``benchmarks/bench_render.py``.
 
+**Interreflections** (``bounces`` K > 1; DESIGN.md §9). All of the above is the direct light,
+K = 1, and K = 1 is exactly that image. For K > 1 the light reflected up to K − 1 times off the
+scene's Lambertian surfaces is added by the surface cache of the K-bounce fitting transport
+(`sparselight.transport._bounce`: estimator, bias and noise there). Its operator is built by
+`build_bounce` on the scene's camera rays at the preset's base ``spp`` (indirect light is smooth:
+the edge samples would add nothing but cost), with ``BounceSettings(pixel_rays=bounce_rays,
+seed=seed)`` (`QUALITY`); it is applied to this lighting's own direct irradiance at its M cache
+points c,
+
+    E₀(c) = Σ_k E_k max(0, n_c·ω_k) V(x_c, ω_k) + ∫_{H⁺} L_sh(ω) (n_c·ω)⁺ V(x_c, ω) dω,
+
+the sources traced and the sky integrated as for a sub-pixel sample above (R/S lattice rays per
+point, one sample's share, and its own Cranley–Patterson rotations), and
+`BounceOperator.indirect_channels` adds P Σ_{j=0}^{K−2} Gʲ E₀ to each pixel. E₀ is an irradiance
+(W m⁻² for a lighting in W m⁻² sr⁻¹), and the final gather P carries the pixel's ρ_s/π and the
+albedo of the surface each gather ray hits, so the sum is a radiance in the direct image's units:
+a unit source at a grid direction ω_k renders column k of ``build_transport(scene, spp=spp,
+bounces=K)`` — its interreflected part exactly at the draft preset, whose spp and gather rays
+are the fitting transport's defaults (``tests/test_render_bounces.py``, which also checks the open
+sphere's bounce series under a source and a sky). An RGB lighting bounces each channel through
+that channel's albedos (exact colour bleeding); a one-channel lighting on a coloured scene gets
+the channel mean, as T_K does.
+
+- *Bias*: the cache's (its interpolation, E read at the nearest cache point, and gather hits that
+  find no cache point: `sparselight.transport._bounce`); the cache points' sky is unbiased.
+- *Noise*: frozen per seed (one pattern for the whole image, not per-pixel flicker), mostly the
+  final gather's ``bounce_rays`` per pixel (`QUALITY`). Two scenes (`sparselight.insertion`'s R₀
+  and R₁) get different caches, hence different patterns.
+- *Cost*: the operator's rays, S·d·min(K − 1, 2) pilot, S·d·⌈``bounce_rays``/S⌉ final-gather and
+  64·M cache-gather intersections (M = clip(d, 4096, 131072)); then M shadow rays per source and
+  M·R/S sky rays for E₀; and per channel K − 2 sparse products with G and one with P. The
+  operator is kept in this process, for the last `_OPERATORS_KEPT` (scene, spp, K, settings), so
+  that another lighting on the same scene reuses it; it is not written to the transport's disk
+  cache.
+
+Measured (``benchmarks/bench_render.py --size 64 --scenes table-chairs --probes --time-size 0
+--mitsuba-spp 1024 --seeds 3 --bounces K``; sun and sky; load average ~7 on two cores, other
+agents' jobs; best of 3 seeds, 2 threads): RMS against Mitsuba at the same K, noise, seconds
+
+    preset    K = 1                  K = 3
+    draft     3.99, 2.27, 0.34 s     5.63, 3.52, 1.85 s
+    default   1.17, 0.64, 2.37 s     2.70, 1.52, 4.08 s
+    final     0.96, 0.28, 6.77 s     2.24, 0.86, 12.8 s
+
+(the K = 3 fitting transport, N = 977, spp 4, seen through its cells: 7.03).
+``benchmarks/bench_reference_agreement.py --render-quality`` compares it on probes as well.
+
 Embree calls are batched (`_RAYS_PER_BATCH` sky rays, or one block of sources over all samples)
 over `transport._embree.THREADS` threads with one BLAS thread; rays are float32, as Embree's.
 """
 
+import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -61,6 +110,7 @@ from threadpoolctl import threadpool_limits
 
 from .errors import InputError
 from .sphere import _legendre_norm, sh_count
+from .transport._bounce import BounceSettings, build_bounce, check_bounces
 from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
@@ -68,11 +118,31 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # Presets (spp sub-pixel samples, R sky rays per sample): chosen by `benchmarks/bench_render.py`
 # (its docstring has the table). ``error`` is the mean RMS (255 scale) against Mitsuba at 4096 spp
 # on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
-# time at 128² on this project's two shared cores.
+# time at 128² on this project's two shared cores. ``bounce_rays``: final-gather rays per pixel of
+# the interreflections (``BounceSettings.pixel_rays``; draft's is the fitting transport's): on
+# table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was 3.6, 1.5 and 0.9 RMS
+# for 64, 256 and 1024 at 3.0, 4.1 and 7.9 s (``benchmarks/bench_render.py --bounces 3``, module
+# docstring).
 QUALITY = {
-    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "error": None, "noise": None, "seconds": None},
-    "default": {"spp": 16, "edge_spp": 256, "rays": 512, "error": None, "noise": None, "seconds": None},
-    "final": {"spp": 64, "edge_spp": 1024, "rays": 2048, "error": None, "noise": None, "seconds": None},
+    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "bounce_rays": 64, "error": None, "noise": None, "seconds": None},
+    "default": {
+        "spp": 16,
+        "edge_spp": 256,
+        "rays": 512,
+        "bounce_rays": 256,
+        "error": None,
+        "noise": None,
+        "seconds": None,
+    },
+    "final": {
+        "spp": 64,
+        "edge_spp": 1024,
+        "rays": 2048,
+        "bounce_rays": 1024,
+        "error": None,
+        "noise": None,
+        "seconds": None,
+    },
 }
 DEFAULT_QUALITY = "default"
 
@@ -88,6 +158,11 @@ _SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of t
 _EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
 _EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
 _EDGE_SHADING = 1.0 / 255  # direct light of the samples spans more than this × the image's maximum
+# Interreflections (bounces > 1): the operators of the last few scenes, kept in this process (not on
+# disk), keyed by (scene content hash, spp, K, BounceSettings): a few MB each, several seconds to trace.
+_OPERATORS = OrderedDict()
+_OPERATORS_KEPT = 4
+_OPERATORS_LOCK = threading.Lock()
 
 
 def quality_help():
@@ -99,7 +174,10 @@ def quality_help():
             if q["seconds"] is None
             else (f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
         )
-        parts.append(f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel{measured})")
+        parts.append(
+            f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel, {q['bounce_rays']} "
+            f"gather rays with bounces{measured})"
+        )
     return "; ".join(parts)
 
 
@@ -404,6 +482,53 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
     return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
 
 
+def _bounce_operator(scene, tracer, spp, bounces, settings):
+    """(pixel_index (d,), `BounceOperator`) of the scene's interreflections, its final gather at the
+    scene's ``spp``-sample camera rays: `build_bounce` as for a fitting transport of that spp, so
+    that it is the same operator (and T_K's). The last `_OPERATORS_KEPT` are kept in this process."""
+    key = (scene.content_hash, spp, bounces, settings)
+    with _OPERATORS_LOCK:
+        if key in _OPERATORS:
+            _OPERATORS.move_to_end(key)
+            return _OPERATORS[key]
+    _, pixel_index, _, samples = primary_samples(scene, spp, tracer=tracer)
+    what = f"the interreflections of scene {scene.name!r} (bounces={bounces})"
+    operator, _ = build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings, what)
+    with _OPERATORS_LOCK:
+        _OPERATORS[key] = (pixel_index, operator)
+        while len(_OPERATORS) > _OPERATORS_KEPT:
+            _OPERATORS.popitem(last=False)
+    return pixel_index, operator
+
+
+def _interreflections(scene, tracer, lighting, spp, rays, bounces, settings, bar):
+    """The light that reaches the surface seen after 1 to K − 1 diffuse reflections: (pixel_index (d,), (d, C)).
+
+    The lighting's direct irradiance at the M cache points, E₀ (M, C) = sources traced
+    (`_source_irradiance`) + the sky integrated with visibility by ``rays`` lattice rays per point
+    (`_sky_irradiance`, rotated by a second stream of ``settings.seed``), is bounced by the operator
+    (`BounceOperator.indirect_channels`): radiance, in the units of the direct image.
+    """
+    pixel_index, operator = _bounce_operator(scene, tracer, spp, bounces, settings)
+    m, channels = operator.n_points, lighting.channels
+    if m == 0:  # no gather ray meets the scene
+        return pixel_index, np.zeros((len(pixel_index), channels))
+    origin, normal = operator.origins, operator.normals
+    E0 = np.zeros((m, channels))
+    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
+    if np.any(up):
+        E0 += _source_irradiance(
+            tracer, origin, normal, lighting.directions[up], lighting.irradiance[up], scene.name, bar
+        )
+    if lighting.sh.shape[1] and np.any(lighting.sh != 0):
+        sides, which = np.unique(normal, axis=0, return_inverse=True)  # E₀ of the sky once per normal
+        unoccluded = _unoccluded_irradiance(sides.astype(np.float64), lighting.sh)[which.reshape(-1)]
+        shift = np.random.default_rng((settings.seed, 1)).random((m, 2))
+        slot = np.zeros(m, dtype=np.int64)  # one sample per cache point: the whole lattice
+        E0 += _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, lighting.sh, rays, 1, bar)
+    return pixel_index, operator.indirect_channels(E0)
+
+
 def _blocks(pixels, spp):
     """Consecutive runs of ``pixels`` of at most `_SAMPLES_PER_BLOCK` samples each."""
     per = max(1, _SAMPLES_PER_BLOCK // spp)
@@ -412,7 +537,7 @@ def _blocks(pixels, spp):
 
 
 @threadpool_limits.wrap(limits=1, user_api="blas")
-def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progress=False):
+def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces=1, progress=False):
     """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
 
     Parameters
@@ -423,7 +548,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     quality : {'draft', 'default', 'final'}, default='default'
         Sub-pixel samples and sky rays per pixel (`QUALITY`).
     seed : int, default=0
-        Seed of the sky rays' per-pixel rotations; different seeds give independent noise.
+        Seed of the sky rays' per-pixel rotations and of the interreflections' rays
+        (``BounceSettings.seed``); different seeds give independent noise.
+    bounces : int, default=1
+        K, surface interactions per light path (DESIGN.md §9; Mitsuba's ``max_depth`` is K + 1):
+        1 is direct light only; K > 1 adds up to K − 1 diffuse interreflections (module docstring).
     progress : bool, default=False
         Show a progress bar over the rays.
 
@@ -435,9 +564,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
     Raises
     ------
     InputError
-        When ``quality`` is not a preset, or the camera sees no geometry.
+        When ``quality`` is not a preset, ``bounces`` not an integer in [1, 64], or the camera sees
+        no geometry.
     """
     spp, edge_spp, rays = _preset(quality)
+    check_bounces(bounces)
     cam = scene.camera
     shape = (cam.height, cam.width)
     tracer = EmbreeTracer(scene.triangles)
@@ -465,5 +596,11 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, progres
             for block in _blocks(edges, edge_spp):
                 fine_index, fine, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, block, bar)
                 image[fine_index] = fine
+        if bounces > 1:  # smooth light: the base samples suffice, a cache point gets one sample's sky rays
+            settings = BounceSettings(pixel_rays=QUALITY[quality]["bounce_rays"], seed=seed)
+            bounce_index, indirect = _interreflections(
+                scene, tracer, lighting, spp, rays // spp, bounces, settings, bar
+            )
+            image[bounce_index] += indirect.astype(np.float32)
     image = image.reshape(cam.height, cam.width, lighting.channels)
     return image[..., 0] if lighting.channels == 1 else image
