@@ -115,33 +115,51 @@ from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sou
 
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 
-# Presets (spp sub-pixel samples, R sky rays per sample): chosen by `benchmarks/bench_render.py`
-# (its docstring has the table). ``error`` is the mean RMS (255 scale) against Mitsuba at 4096 spp
-# on the builtin scenes at 128², ``noise`` the RMS of the std over seeds, ``seconds`` the render
-# time at 128² on this project's two shared cores. ``bounce_rays``: final-gather rays per pixel of
-# the interreflections (``BounceSettings.pixel_rays``; draft's is the fitting transport's): on
-# table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was 3.6, 1.5 and 0.9 RMS
-# for 64, 256 and 1024 at 3.0, 4.1 and 7.9 s (``benchmarks/bench_render.py --bounces 3``, module
-# docstring).
+# Presets (spp sub-pixel samples, R sky rays per pixel, edge_spp where a pixel's samples disagree).
+# Measured by ``benchmarks/bench_render.py --cache DIR`` (2026-12-21, llvm_ad_rgb; load average 4-7
+# on two cores shared with other jobs, so the times are upper bounds): the 15 cases are the five
+# builtin scenes at 128², each under a sun and sky and the two lightings `sparse` recovers from the
+# bundled probes. ``error`` is the mean RMS (255 scale) against Mitsuba (2 × 4096 spp; its own noise
+# 0.08-0.74, which the RMS includes) and ``worst`` the largest, ``noise`` the mean RMS of the
+# std over 4 seeds, ``seconds`` the mean wall time at 128² (best of 4 seeds); ``seconds_512`` the
+# time at 512² on table-chairs, sun and sky / sparse's lighting of pedestrian_overpass (best of 2).
+# The grid (`Lighting.render_on_grid`, N = 977, spp 4) measured 2.95 mean, 5.64 worst. ``bounce_rays``:
+# final-gather rays per pixel of the interreflections (``BounceSettings.pixel_rays``; draft's is the
+# fitting transport's): on table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was
+# 3.6, 1.5 and 0.9 RMS for 64, 256 and 1024 at 3.0, 4.1 and 7.9 s (``bench_render.py --bounces 3``).
 QUALITY = {
-    "draft": {"spp": 4, "edge_spp": 16, "rays": 64, "bounce_rays": 64, "error": None, "noise": None, "seconds": None},
+    "draft": {
+        "spp": 4,
+        "edge_spp": 16,
+        "rays": 64,
+        "bounce_rays": 64,
+        "error": 1.63,
+        "worst": 3.10,
+        "noise": 1.06,
+        "seconds": 0.71,
+        "seconds_512": (4.8, 7.2),
+    },
     "default": {
         "spp": 16,
         "edge_spp": 256,
         "rays": 512,
         "bounce_rays": 256,
-        "error": None,
-        "noise": None,
-        "seconds": None,
+        "error": 0.49,
+        "worst": 0.84,
+        "noise": 0.26,
+        "seconds": 5.97,
+        "seconds_512": (36.2, 61.5),
     },
     "final": {
         "spp": 64,
         "edge_spp": 1024,
         "rays": 2048,
         "bounce_rays": 1024,
-        "error": None,
-        "noise": None,
-        "seconds": None,
+        "error": 0.39,
+        "worst": 0.75,
+        "noise": 0.10,
+        "seconds": 21.5,
+        "seconds_512": (177.1, 368.5),
     },
 }
 DEFAULT_QUALITY = "default"
@@ -170,9 +188,8 @@ def quality_help():
     parts = []
     for name, q in QUALITY.items():
         measured = (
-            ""
-            if q["seconds"] is None
-            else (f": {q['seconds']:.1f} s at 128², {q['error']:.2f} RMS from Mitsuba, noise {q['noise']:.2f}")
+            f": {q['error']:.2f} RMS from Mitsuba (worst {q['worst']:.2f}), noise {q['noise']:.2f}, "
+            f"{q['seconds']:.1f} s at 128² on 2 loaded cores"
         )
         parts.append(
             f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel, {q['bounce_rays']} "
