@@ -9,9 +9,14 @@ hemisphere: 20 on a Fibonacci spiral between 10° and 80° elevation, 2 next to 
 scale and written as a 16-bit linear PNG, then read back through ``sparselight recover SCENE
 IMAGE.png --linear --json`` as a user would (in-process `sparselight.cli.main`). Printed per
 method: the median and worst angle between the light and the dominant direction of the whole
-recovered lighting (`Lighting.dominant_direction`), and the median share of the horizontal
-irradiance in the sources within 5° of it. The reference is Lambertian least squares on the lit
-pixels with the true normals (I_p = b·n_p, direction b/‖b‖).
+recovered lighting (`Lighting.dominant_direction`), the median share of the horizontal
+irradiance in the sources within 5° of it, and the median and worst angle between the light and
+the strongest recovered source. The row "truth" scores the rendered lighting itself (sun and
+sky): its dominant direction leans from the sun toward the zenith by the sky's moment, up to
+2.8° near the horizon, and its share is the sun's part of the horizontal irradiance, 0.64 for
+the grazing lights. The reference is Lambertian least squares on the lit pixels with the true
+normals (I_p = b·n_p, direction b/‖b‖). For `sparse`, a last line counts the clusters its
+step 5 tried to merge and the growth of the residual (in σ̂²) that kept them or merged them.
 
 The cast-shadow half (``--cast``) runs the same lights (every third) on the builtin teacup and
 table-chairs with their own (Lambertian) materials, where shadows carry the direction.
@@ -37,6 +42,7 @@ from sparselight.camera import Camera
 from sparselight.cli import main as cli_main
 from sparselight.experiments._common import cache_folder, cached_render
 from sparselight.io import write_image
+from sparselight.lighting import Lighting
 from sparselight.scene import Scene, SceneObject, builtin_scene
 from sparselight.scenes.primitives import sphere
 from sparselight.sphere import fibonacci_hemisphere
@@ -151,7 +157,7 @@ def lambertian_reference(scene, image):
 
 
 def recover(scene_file, png, method, directions):
-    """``sparselight recover SCENE PNG --linear --method M --json``: the summary it prints."""
+    """``sparselight recover SCENE PNG --linear --method M --json``: the summary it prints; the lighting's params."""
     out = io.StringIO()
     with (
         tempfile.TemporaryDirectory() as tmp,
@@ -173,14 +179,29 @@ def recover(scene_file, png, method, directions):
                 str(Path(tmp) / "light.json"),
             ]
         )
-    if rc not in (0, None):
-        raise RuntimeError(f"recover exited {rc}")
-    return json.loads(out.getvalue())
+        if rc not in (0, None):
+            raise RuntimeError(f"recover exited {rc}")
+        params = json.loads((Path(tmp) / "light.json").read_text())["params"]
+    return json.loads(out.getvalue()), params
+
+
+def true_lighting(omega):
+    """The rendered lighting as a `Lighting`: the sun, and the sky as constant SH radiance (its upper half counts)."""
+    sh = np.zeros((3, 9))
+    sh[:, 0] = SKY_RADIANCE * np.sqrt(4.0 * np.pi)  # Y_00 = 1/√(4π)
+    return Lighting(sh, omega[None], np.full((1, 3), SUN_IRRADIANCE))
+
+
+def _score(row, dom, source, omega):
+    """Append the dominant direction's angle to ω and share, and the strongest source's angle (180° when none)."""
+    row["angle"].append(angle_deg(dom["direction"], omega) if dom else 180.0)
+    row["share"].append(dom["share"] if dom else 0.0)
+    row["source"].append(angle_deg(source, omega) if source is not None else 180.0)
 
 
 def run(scenes, lights, args, folder, glossy, label):
-    rows = {m: {"angle": [], "share": []} for m in args.methods}
-    ref_angles = []
+    rows = {m: {"angle": [], "share": [], "source": [], "merged": []} for m in args.methods}
+    ref_angles, truth = [], {"angle": [], "share": [], "source": []}
     rng = np.random.default_rng(20)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -192,18 +213,34 @@ def run(scenes, lights, args, folder, glossy, label):
                 write_image(png, img, bits=16, srgb=False)
                 if glossy:
                     ref_angles.append(angle_deg(lambertian_reference(scene, img), omega))
+                dom = true_lighting(omega).dominant_direction()
+                _score(truth, dom, omega, omega)
                 for m in args.methods:
-                    dom = recover(scene_file, png, m, args.directions)["dominant_direction"]
-                    rows[m]["angle"].append(angle_deg(dom["direction"], omega) if dom else 180.0)
-                    rows[m]["share"].append(dom["share"] if dom else 0.0)
+                    summary, params = recover(scene_file, png, m, args.directions)
+                    strongest = summary.get("strongest_source")
+                    _score(rows[m], summary["dominant_direction"], strongest and strongest["direction"], omega)
+                    rows[m]["merged"] += params.get("merged", [])
     n = len(lights) * len(scenes)
     print(f"\n## {label}: {n} images ({', '.join(scenes)}), {time.perf_counter() - t0:.0f} s")
-    print(f"{'method':<10} {'median °':>9} {'worst °':>8} {'share (median)':>15} {'share ≥ 0.8':>12}")
+    print(
+        f"{'method':<10} {'median °':>9} {'worst °':>8} {'share (median)':>15} {'share ≥ 0.8':>12}"
+        f" {'source median °':>16} {'source worst °':>15}"
+    )
     if ref_angles:
         print(f"{'LS ref':<10} {np.median(ref_angles):9.2f} {np.max(ref_angles):8.2f} {'—':>15} {'—':>12}")
+    for m, row in [("truth", truth)] + [(m, rows[m]) for m in args.methods]:
+        a, s, src = (np.array(row[k]) for k in ("angle", "share", "source"))
+        print(
+            f"{m:<10} {np.median(a):9.2f} {a.max():8.2f} {np.median(s):15.2f} {int(np.sum(s >= 0.8)):>7} of {n}"
+            f" {np.median(src):16.2f} {src.max():15.2f}"
+        )
     for m in args.methods:
-        a, s = np.array(rows[m]["angle"]), np.array(rows[m]["share"])
-        print(f"{m:<10} {np.median(a):9.2f} {a.max():8.2f} {np.median(s):15.2f} {int(np.sum(s >= 0.8)):>7} of {n}")
+        if rows[m]["merged"]:  # sparse's step 5: growth of the residual by each merge tried, in σ̂²
+            inc = np.array([r["rss_increase_sigma2"] for r in rows[m]["merged"]])
+            ok = np.array([r["accepted"] for r in rows[m]["merged"]])
+            kept = f"{ok.sum()} merged (growth ≤ {inc[ok].max():.1f} σ̂²)" if ok.any() else "none merged"
+            apart = f", {(~ok).sum()} kept apart (growth ≥ {inc[~ok].min():.1f} σ̂²)" if (~ok).any() else ""
+            print(f"{m}: clusters tried {len(ok)}: {kept}{apart}")
     return rows
 
 

@@ -200,6 +200,55 @@ def test_off_grid_source_is_refined_to_a_fraction_of_a_cell(pole_transport_fine)
     assert nearest < 1.0
 
 
+def _toward(elev_deg, az_deg):
+    e, a = np.radians(elev_deg), np.radians(az_deg)
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+@pytest.fixture(scope="module")
+def ball_transport():
+    """A sphere alone, seen from 37° up: no cast shadows, only its terminator."""
+    from sparselight.scenes.primitives import sphere
+
+    cam = Camera.look_at([0.0, -5.2, 4.0], [0.0, 0.0, 1.0], fov_y=26.0, width=40, height=40)
+    ball = SceneObject("ball", sphere([0.0, 0.0, 1.0], 1.0, subdivisions=4), np.full(3, RHO))
+    return build_transport(Scene([ball], cam, "ball"), 300, 1, cache=False)
+
+
+def test_a_cluster_the_image_cannot_resolve_becomes_one_source(ball_transport):
+    """Three lights 2.5° apart on an object without cast shadows, 1% noise: one source at their moment."""
+    tr = ball_transport
+    spacing = np.degrees(np.sqrt(np.mean(tr.solid_angle)))  # ≈ 8.3° at N = 300
+    dirs = np.array(
+        [_toward(40, 30), _toward(40 + 0.3 * spacing, 30), _toward(40, 30 + 0.3 * spacing / np.cos(np.radians(40)))]
+    )
+    E = np.array([2.0, 0.6, 0.6])
+    image = tr.source_images(dirs).astype(np.float64) @ E + 0.03 * tr.harmonic_images(2)[:, 0]  # and a dim sky
+    image += 0.01 * image.max() * np.random.default_rng(0).standard_normal(image.shape)
+    lighting = SparseMethod().fit(tr, image)
+    moment = E @ dirs  # Σ_k E_k ω_k
+    near = lighting.directions @ moment / np.linalg.norm(moment) > np.cos(np.radians(1.5 * spacing))
+    assert near.sum() == 1
+    assert lighting.params["merged"][0]["accepted"]
+    assert _angle(lighting.directions[near][0], moment / np.linalg.norm(moment)) < 0.2 * spacing
+    assert abs(lighting.irradiance[near, 0][0] / np.linalg.norm(moment) - 1.0) < 0.1
+    assert lighting.dominant_direction()["share"] > 0.9
+
+
+def test_lights_whose_shadows_differ_are_not_merged(pole_transport_fine):
+    """Two lights one grid spacing apart cast two distinct pole shadows: the merge is refused."""
+    tr = pole_transport_fine
+    spacing = np.degrees(np.sqrt(np.mean(tr.solid_angle)))
+    dirs = np.array([_toward(40, 33), _toward(40, 33 + 1.2 * spacing / np.cos(np.radians(40)))])
+    image = tr.source_images(dirs).astype(np.float64) @ np.array([3.0, 1.5])
+    lighting = SparseMethod().fit(tr, image)
+    tried = lighting.params["merged"][0]
+    assert not tried["accepted"] and tried["merged_sources"] >= 2
+    assert tried["rss_increase_sigma2"] > 2 * (2 + 1) * (tried["merged_sources"] - 1)  # the C_p bound, C = 1
+    for w in dirs:  # each light keeps a source of its own
+        assert np.max(lighting.directions @ w) > np.cos(np.radians(0.75 * spacing))
+
+
 def test_observability_is_zero_where_shadows_fall_out_of_view():
     """A pole at the origin and a camera that sees only the ground at x ∈ [2, 4]: light from +x
     casts the pole's shadow toward −x, out of view, so the image cannot see it."""

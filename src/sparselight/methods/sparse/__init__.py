@@ -21,13 +21,18 @@ Beyond the paper's Algorithm 1 (`sparselight.methods.paper`), which it keeps as 
 - **No ℓ1 bias.** The selected sources and the smooth part are refit by non-negative least squares.
 - **Off the grid.** The strongest lights are moved to continuous directions by a pattern search
   on the residual, re-tracing their shadows (`Transport.source_images`), within a fixed ray budget.
+- **No light split the image cannot resolve.** A cluster of sources around a strong light becomes
+  one source when the image cannot tell it from one (Mallows' C_p): on an object without cast
+  shadows a cluster and one source at its mean direction differ only along the terminator, so
+  a fit left with light its model cannot explain (gloss, noise) spreads a light over a cluster
+  that no data supports.
 - **What the image cannot tell.** `observability` measures, per direction, how much of a source's
   image the harmonic subspace cannot explain — zero where its shadow is out of view.
 
 Every quadratic problem (the lasso path of each fold, the refits, the refinement's local fits) is
 solved exactly by one warm-started active-set solver, `sparselight.solvers.active_set.ActiveSet`,
 and checked against its KKT conditions. Layout: this module holds the estimator; `_lambda` the λ
-rules; `_offgrid` the refinement; the Gram data come from `Transport.projection`.
+rules; `_offgrid` the refinement and the merge; the Gram data come from `Transport.projection`.
 """
 
 from numbers import Integral, Real
@@ -75,17 +80,18 @@ class SparseMethod(Method):
         λ with the least cross-validated error, or the largest λ within one standard error of it
         (``lambda_rule="cv"``).
     refine : bool, default=True
-        Move the strongest sources off the grid (ray traces shadows; needs the transport's scene).
+        Move the strongest sources off the grid and merge the clusters the image cannot resolve
+        (Notes, steps 4–5; ray traces shadows; needs the transport's scene).
     refine_sources : int, default=3
-        How many of the strongest lights are refined.
+        How many of the strongest lights are refined, and around how many clusters are tried.
     max_traces : int, default=150
-        Cap on the directional source images ray traced by the refinement (about 4 ms each at
-        128², 2×2 sub-pixels, on 2 cores).
+        Cap on the directional source images ray traced by the refinement and the merges (about
+        4 ms each at 128², 2×2 sub-pixels, on 2 cores); one per light is kept for its merge.
     merge_radius : float, default=1.5
         Grid sources within this many grid spacings (√(mean Ω_k)) of a refined light are taken as
         fragments of it: the search for its direction starts from their irradiance-weighted
         centroid with them removed, and the joint refit afterwards keeps them only if they still
-        help the fit.
+        help the fit. It is also the radius of the clusters that step 5 (Notes) may merge.
     random_state : int, default=0
         Seed of the assignment of pixel blocks to folds (``lambda_rule="cv"``).
     lambda_ratio : float in (0, 1] or None, default=None
@@ -171,6 +177,21 @@ class SparseMethod(Method):
        and the move is kept only if it lowers the residual of the whole image — so a light that
        really sits on the grid stays there. After the last move kept, one global NNLS refit of
        all sources (warm-started) lets the far ones adapt to the new shadows.
+    5. **Merging what the image cannot resolve** (with step 4), around the ``refine_sources``
+       strongest lights in turn: the m ≥ 2 sources within ``merge_radius`` spacings of the light
+       are replaced by one source of irradiance ‖Σ_k E_k ω_k‖ at the direction of Σ_k E_k ω_k
+       (per channel: the sources' first moment is kept), traced, and all sources and the smooth
+       part are refit by NNLS. Wherever every member lights a surface the two images are equal
+       (Σ_k E_k max(0, n·ω_k) = n·Σ_k E_k ω_k); they differ only in a band along the terminator
+       and the shadow edges as wide as the cluster. The merge is kept when the residual sum of
+       squares grows by at most 2 σ̂² per parameter removed, (m − 1)(2 + C) of them (Mallows'
+       C_p, Technometrics 15(4), 1973), with σ̂² = RSS / (d C) of the fit before it. The ℓ1
+       penalty of step 3 cannot make this choice: a cluster and its merged source carry almost
+       the same Σ_k E_k. Where cast shadows or a sharp terminator under low noise show the
+       members apart the residual grows by hundreds of σ̂² and they stay; on a glossy object
+       without cast shadows, whose gloss the Lambertian model leaves in the residual, a light
+       comes out of steps 3–4 as a source plus fragments 5–8° around it that cost ≤ 6 σ̂² to
+       merge (benchmarks/bench_convex.py).
 
     Cost: the image-independent Gram data (Q on all pixels, and for "cv" on each fold's training
     pixels: 1 or K + 1 matrices N × N in float64, 8 MB each at N = 1000) is computed once per
@@ -291,11 +312,11 @@ class SparseMethod(Method):
         self.observability_ = obs
         directions = transport.omega[S]
         source_obs = obs[S]
-        refined = []
+        refined, merged = [], []
         self.n_traces_ = 0
         if self.refine and len(S) and self.refine_sources and self.max_traces:
             with self._timed("refine_s"):
-                directions, s, lobes, source_obs, refined, kkt_r, self.n_traces_ = refine(
+                directions, s, lobes, source_obs, refined, merged, kkt_r, self.n_traces_ = refine(
                     transport,
                     b,
                     Utb,
@@ -334,6 +355,7 @@ class SparseMethod(Method):
             "kkt_violation": float(kkt),
             "lambda_rule_kkt_violation": float(self.lambda_rule_kkt_),
             "refined": refined,
+            "merged": merged,
             "n_traces": int(self.n_traces_),
             "source_observability": [float(v) for v in source_obs],
             "observability": _summarise_observability(obs, transport.solid_angle),

@@ -1,11 +1,13 @@
-"""Off-grid refinement of `SparseMethod`'s strongest lights (its Notes, step 4).
+"""Off-grid refinement of `SparseMethod`'s strongest lights and the merge of their clusters (its Notes, steps 4–5).
 
 A light that falls between grid directions comes out of the grid fit as a few neighbouring
 sources; its shadow edges sit where none of them cast theirs. `refine` takes such a cluster out,
 searches the light's direction in the continuum by a pattern search on the image residual
 (`pattern_search`), re-tracing its shadow image at every trial direction
 (`Transport.source_images`), refits the sources near it and keeps the move only if the whole
-image is fitted better. Every product is exact Gram form over grid columns and traced images.
+image is fitted better. Then the sources left around each strong light are merged into one
+where the image cannot tell them from it (`_merge_cluster`, step 5). Every product is exact
+Gram form over grid columns and traced images.
 """
 
 import numpy as np
@@ -21,7 +23,7 @@ _SEARCH_SHRINK = 0.5
 
 
 def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_radius):
-    """Move the strongest lights off the grid (`SparseMethod` Notes, step 4).
+    """Move the strongest lights off the grid and merge the clusters around them (`SparseMethod` Notes, steps 4–5).
 
     Parameters
     ----------
@@ -50,6 +52,8 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         ‖(I − P) B_k‖ of each source's image over the grid's largest.
     refined : list of dict
         One record per light moved (or tried).
+    merged : list of dict
+        One record per cluster of two or more sources whose merge was tried (`_merge_cluster`).
     kkt : float
         Largest scaled KKT violation of the refits.
     n_traces : int
@@ -59,7 +63,9 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
     spacing = float(np.sqrt(np.mean(transport.solid_angle)))  # rad, grid spacing
     cols = _Columns(transport, b, Utb, S)
     E, A = s.copy(), np.array(lobes, dtype=np.float64)
-    budget, n_traces_total = int(max_traces), 0
+    # One trace per light is kept back for the merge of its cluster (below), the rest pays the searches.
+    reserve = min(int(refine_sources), int(max_traces))
+    budget, n_traces_total = int(max_traces) - reserve, 0
     done = np.zeros(len(cols), dtype=bool)
     refined, kkt = [], 0.0
     for _ in range(int(refine_sources)):
@@ -148,12 +154,97 @@ def refine(transport, b, Utb, S, s, lobes, *, refine_sources, max_traces, merge_
         kkt = max(kkt, kkt_g)
         E[:] = 0.0
         E[active], A = X[: len(active)], X[len(active) :]
-        active = np.flatnonzero(E.mean(axis=1) > 0)
+    # The clusters around the strongest lights, in turn, merged where the image cannot resolve
+    # them (`_merge_cluster`); one trace each, from the budget kept back for them.
+    budget += reserve
+    merged, seeds = [], []
+    cos_radius = np.cos(merge_radius * spacing)
+    for _ in range(int(refine_sources)):
+        lum = E.mean(axis=1)
+        free = lum > 0
+        for w in seeds:
+            free &= cols.directions @ w < cos_radius
+        if budget < 1 or not np.any(free):
+            break
+        seed = int(np.argmax(np.where(free, lum, -np.inf)))
+        seeds.append(cols.directions[seed].copy())
+        cluster = np.flatnonzero((cols.directions @ cols.directions[seed] >= cos_radius) & (lum > 0))
+        if len(cluster) < 2:
+            continue
+        E, A, record, kkt_m = _merge_cluster(cols, E, A, cluster)
+        budget -= 1
+        n_traces_total += 1
+        kkt = max(kkt, kkt_m)
+        merged.append(record)
+    active = np.flatnonzero(E.mean(axis=1) > 0)
     BtB, HtB, _, _ = cols.gram(active)
     # ‖(I − P) B_k‖² per source, over the largest on the grid (`observability`).
     res2 = np.maximum(np.diag(BtB) - np.einsum("jk,jk->k", HtB, np.linalg.solve(cols.projection.HtH, HtB)), 0.0)
     obs = np.sqrt(res2) / max(float(np.sqrt(cols.projection.residual_sq).max()), 1e-300)
-    return cols.directions[active], E[active], A, obs, refined, kkt, n_traces_total
+    return cols.directions[active], E[active], A, obs, refined, merged, kkt, n_traces_total
+
+
+def _merge_cluster(cols, E, A, cluster):
+    """Replace the sources ``cluster`` by one if the image cannot tell them apart (`SparseMethod` Notes, step 5).
+
+    The members ω_k (irradiance E_k per channel) become one source of irradiance ‖Σ_k E_k ω_k‖
+    at the direction of Σ_k E_k ω_k (per channel; the direction of the luminance's): wherever
+    every member lights a surface, Σ_k E_k max(0, n·ω_k) = n·Σ_k E_k ω_k, so the two images
+    differ only in the band along the terminator (and the shadow edges) as wide as the cluster.
+    The merged source is traced, all sources and the smooth part are refit by NNLS, and the
+    merge is kept when the residual sum of squares grows by at most 2 σ̂² per parameter it
+    removes (Mallows' C_p, Technometrics 15(4), 1973): each removed source carries 2 + C
+    parameters (its direction and its irradiance per channel), and σ̂² = RSS / (d C) of the
+    fit before the merge (every error the model leaves, as the scaled lasso's σ̂).
+
+    Parameters
+    ----------
+    cols : _Columns
+    E : (n, C) float64
+        Irradiance of each column.
+    A : (J, C) float64
+        Lobe coefficients.
+    cluster : (m,) int
+        The columns to merge, m ≥ 2, all lit (E > 0).
+
+    Returns
+    -------
+    E : (n + 1, C) float64
+        The fit after the merge, or before it (the traced column n then dark).
+    A : (J, C) float64
+    record : dict
+        ``direction`` of the merged source, ``merged_sources`` m, ``accepted``, and
+        ``rss_increase_sigma2``: the growth of the residual sum of squares in units of σ̂².
+    kkt : float
+        Scaled KKT violation of the refit.
+    """
+    C = E.shape[1]
+    moment = E[cluster].T @ cols.directions[cluster]  # (C, 3): Σ_k E_k ω_k per channel
+    omega = _normalise(moment.mean(axis=0))
+    b2 = float(np.sum(cols.b * cols.b))
+    active = np.flatnonzero(E.mean(axis=1) > 0)
+    Q, q = cols.problem(active)
+    rss = 2.0 * _objective(Q, q, np.vstack([E[active], A])) + b2  # Σ_c ‖b_c − B e_c‖²
+    k_new = cols.add(omega, cols.transport.source_images(omega[None])[:, 0].astype(np.float64))
+    E = np.vstack([E, np.linalg.norm(moment, axis=1)[None, :]])
+    idx = np.append(np.setdiff1d(active, cluster), k_new)
+    Q, q = cols.problem(idx)
+    X, kkt = nnls_with_lobes(Q, q, len(idx), x0=np.vstack([E[idx], A]))
+    rss_merged = 2.0 * _objective(Q, q, X) + b2
+    sigma2 = max(rss, 0.0) / (len(cols.b) * C)
+    accepted = rss_merged - rss <= 2.0 * sigma2 * (len(cluster) - 1) * (2 + C)
+    if accepted:
+        E[:] = 0.0
+        E[idx], A = X[: len(idx)], X[len(idx) :]
+    else:
+        E[k_new] = 0.0
+    record = {
+        "direction": [float(v) for v in omega],
+        "merged_sources": int(len(cluster)),
+        "accepted": bool(accepted),
+        "rss_increase_sigma2": float((rss_merged - rss) / max(sigma2, 1e-300)),
+    }
+    return E, A, record, kkt
 
 
 class _Columns:
