@@ -17,6 +17,7 @@ sky): its dominant direction leans from the sun toward the zenith by the sky's m
 the grazing lights. The reference is Lambertian least squares on the lit pixels with the true
 normals (I_p = b·n_p, direction b/‖b‖). For `sparse`, a last line counts the clusters its
 step 5 tried to merge and the growth of the residual (in σ̂²) that kept them or merged them.
+A fit that raises (a solve missing its KKT guard) is listed and scored as a failure: 180°, share 0.
 
 The cast-shadow half (``--cast``) runs the same lights (every third) on the builtin teacup and
 table-chairs with their own (Lambertian) materials, where shadows carry the direction.
@@ -157,28 +158,35 @@ def lambertian_reference(scene, image):
 
 
 def recover(scene_file, png, method, directions):
-    """``sparselight recover SCENE PNG --linear --method M --json``: the summary it prints; the lighting's params."""
+    """``sparselight recover SCENE PNG --linear --method M --json``: the summary it prints; the lighting's params.
+
+    (None, message) when the fit raises RuntimeError (a solve that misses its KKT guard): the
+    user gets no lighting, and the image is scored as a failure.
+    """
     out = io.StringIO()
     with (
         tempfile.TemporaryDirectory() as tmp,
         contextlib.redirect_stdout(out),
         contextlib.redirect_stderr(io.StringIO()),
     ):
-        rc = cli_main(
-            [
-                "recover",
-                str(scene_file),
-                str(png),
-                "--linear",
-                "--method",
-                method,
-                "--json",
-                "--directions",
-                str(directions),
-                "--out",
-                str(Path(tmp) / "light.json"),
-            ]
-        )
+        try:
+            rc = cli_main(
+                [
+                    "recover",
+                    str(scene_file),
+                    str(png),
+                    "--linear",
+                    "--method",
+                    method,
+                    "--json",
+                    "--directions",
+                    str(directions),
+                    "--out",
+                    str(Path(tmp) / "light.json"),
+                ]
+            )
+        except RuntimeError as exc:
+            return None, str(exc)
         if rc not in (0, None):
             raise RuntimeError(f"recover exited {rc}")
         params = json.loads((Path(tmp) / "light.json").read_text())["params"]
@@ -200,7 +208,7 @@ def _score(row, dom, source, omega):
 
 
 def run(scenes, lights, args, folder, glossy, label):
-    rows = {m: {"angle": [], "share": [], "source": [], "merged": []} for m in args.methods}
+    rows = {m: {"angle": [], "share": [], "source": [], "merged": [], "failed": []} for m in args.methods}
     ref_angles, truth = [], {"angle": [], "share": [], "source": []}
     rng = np.random.default_rng(20)
     t0 = time.perf_counter()
@@ -217,6 +225,10 @@ def run(scenes, lights, args, folder, glossy, label):
                 _score(truth, dom, omega, omega)
                 for m in args.methods:
                     summary, params = recover(scene_file, png, m, args.directions)
+                    if summary is None:  # scored as no light found
+                        rows[m]["failed"].append(f"{name} light {i}: {params}")
+                        _score(rows[m], None, None, omega)
+                        continue
                     strongest = summary.get("strongest_source")
                     _score(rows[m], summary["dominant_direction"], strongest and strongest["direction"], omega)
                     rows[m]["merged"] += params.get("merged", [])
@@ -235,6 +247,8 @@ def run(scenes, lights, args, folder, glossy, label):
             f" {np.median(src):16.2f} {src.max():15.2f}"
         )
     for m in args.methods:
+        for failure in rows[m]["failed"]:
+            print(f"{m} failed (scored 180°, share 0): {failure}")
         if rows[m]["merged"]:  # sparse's step 5: growth of the residual by each merge tried, in σ̂²
             inc = np.array([r["rss_increase_sigma2"] for r in rows[m]["merged"]])
             ok = np.array([r["accepted"] for r in rows[m]["merged"]])
