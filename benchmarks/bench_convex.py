@@ -226,7 +226,7 @@ def run(scenes, lights, args, folder, glossy, label):
                 for m in args.methods:
                     summary, params = recover(scene_file, png, m, args.directions)
                     if summary is None:  # scored as no light found
-                        rows[m]["failed"].append(f"{name} light {i}: {params}")
+                        rows[m]["failed"].append((len(rows[m]["angle"]), f"{name} light {i}: {params}"))
                         _score(rows[m], None, None, omega)
                         continue
                     strongest = summary.get("strongest_source")
@@ -247,8 +247,12 @@ def run(scenes, lights, args, folder, glossy, label):
             f" {np.median(src):16.2f} {src.max():15.2f}"
         )
     for m in args.methods:
-        for failure in rows[m]["failed"]:
+        for _, failure in rows[m]["failed"]:
             print(f"{m} failed (scored 180°, share 0): {failure}")
+        if rows[m]["failed"]:
+            fitted = np.setdiff1d(np.arange(n), [k for k, _ in rows[m]["failed"]])
+            a, src = (np.array(rows[m][k])[fitted] for k in ("angle", "source"))
+            print(f"{m}: worst over the {len(fitted)} images fitted: {a.max():.2f}°, source {src.max():.2f}°")
         if rows[m]["merged"]:  # sparse's step 5: growth of the residual by each merge tried, in σ̂²
             inc = np.array([r["rss_increase_sigma2"] for r in rows[m]["merged"]])
             ok = np.array([r["accepted"] for r in rows[m]["merged"]])
