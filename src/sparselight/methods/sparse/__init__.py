@@ -188,10 +188,10 @@ class SparseMethod(Method):
        C_p, Technometrics 15(4), 1973), with σ̂² = RSS / (d C) of the fit before it. The ℓ1
        penalty of step 3 cannot make this choice: a cluster and its merged source carry almost
        the same Σ_k E_k. Where cast shadows or a sharp terminator under low noise show the
-       members apart the residual grows by hundreds of σ̂² and they stay; on a glossy object
-       without cast shadows, whose gloss the Lambertian model leaves in the residual, a light
-       comes out of steps 3–4 as a source plus fragments 5–8° around it that cost ≤ 6 σ̂² to
-       merge (benchmarks/bench_convex.py).
+       members apart the residual grows by far more than the bound and they stay; on a glossy
+       object without cast shadows, whose gloss the Lambertian model leaves in the residual, a
+       light comes out of steps 3–4 as a source plus fragments 5–8° around it that cost a few
+       σ̂² to merge (`benchmarks/bench_convex.py` prints both).
 
     Cost: the image-independent Gram data (Q on all pixels, and for "cv" on each fold's training
     pixels: 1 or K + 1 matrices N × N in float64, 8 MB each at N = 1000) is computed once per
