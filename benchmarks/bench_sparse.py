@@ -289,10 +289,8 @@ def print_timings(transports, timing_images, load_before):
 
 
 def forget_gram_data(transport):
-    """Forget the method's Gram data cached for ``transport``, so that the next fit measures basis_s."""
-    from sparselight.methods import sparse
-
-    sparse._CACHE.pop(transport, None)
+    """Forget the harmonic projection cached on ``transport``, so that the next fit measures basis_s."""
+    transport.__dict__.pop("projection", None)
 
 
 if __name__ == "__main__":

@@ -173,6 +173,21 @@ def test_selection_satisfies_kkt(box_transport, grid_sources, fitted):
     assert method.kkt_ < 1e-7
 
 
+def test_a_solve_short_of_the_kkt_tolerance_warns_and_a_failed_one_raises(box_transport, grid_sources, monkeypatch):
+    """Between KKT_TOL and KKT_FAIL the lighting is returned with a ConvergenceWarning (its violation in params)."""
+    import sparselight.methods.sparse as sparse_module
+    from sparselight.errors import ConvergenceWarning
+
+    image = grid_sources[2]
+    monkeypatch.setattr(sparse_module, "KKT_TOL", 0.0)
+    with pytest.warns(ConvergenceWarning, match="KKT conditions met only to"):
+        lighting = SparseMethod(refine=False).fit(box_transport, image)
+    assert lighting.n_sources > 0 and lighting.params["kkt_violation"] >= 0
+    monkeypatch.setattr(sparse_module, "KKT_FAIL", -1.0)
+    with pytest.raises(RuntimeError, match="KKT conditions violated"):
+        SparseMethod(refine=False).fit(box_transport, image)
+
+
 @pytest.fixture(scope="module")
 def pole_transport_fine():
     """A thicker pole, 2×2 sub-pixels: its shadow moves visibly within a grid cell."""

@@ -20,7 +20,7 @@ from scipy.linalg import solve_triangular
 from scipy.linalg.blas import dtrmm
 from scipy.linalg.lapack import dgesv, dpotrf, dtrtri
 
-__all__ = ["ActiveSet", "KKT_TOL", "kkt_violation", "nnls_columns", "solve_nonneg_lasso_gram"]
+__all__ = ["ActiveSet", "KKT_FAIL", "KKT_TOL", "kkt_violation", "nnls_columns", "solve_nonneg_lasso_gram"]
 
 _EPS = np.finfo(np.float64).eps
 
@@ -47,12 +47,15 @@ _BATCH = 64
 _BACKUP = 3
 # Fraction of the factor's positions held at zero by the Schur complement before they are removed.
 _HELD_FRACTION = 0.25
-# Largest scaled KKT violation accepted from a solve (see `kkt_violation`); a larger one raises.
+# Largest scaled KKT violation of a converged solve (see `kkt_violation`).
 # It is the resolution limit of a Gram-form solve: a column whose part outside the span of the
 # passive ones is below ~√(10·k·eps) of its norm fails the pivot test, and its dual value cannot be
 # driven below ~√(10·k·eps)·‖column‖·‖residual‖ (`nnls.nnls_gram`, Notes): up to a few 1e-7 of the
 # scale, measured, where neighbouring directions' images on a smooth surface are near-parallel.
 KKT_TOL = 1e-6
+# Above KKT_TOL and up to KKT_FAIL a fit returns with a `ConvergenceWarning` (the solution is then within
+# ~√KKT_FAIL of the optimum in the objective's scale); above it the solve has failed and raises.
+KKT_FAIL = 1e-3
 
 
 class _Factor:

@@ -35,13 +35,15 @@ and checked against its KKT conditions. Layout: this module holds the estimator;
 rules; `_offgrid` the refinement and the merge; the Gram data come from `Transport.projection`.
 """
 
+import warnings
 from numbers import Integral, Real
 
 import numpy as np
 
 from ..._arrays import readonly
+from ...errors import ConvergenceWarning
 from ...lighting import Lighting
-from ...solvers.active_set import KKT_TOL, ActiveSet
+from ...solvers.active_set import KKT_FAIL, KKT_TOL, ActiveSet
 from ..base import Interval, Method, Options
 from ._cone import nnls_with_lobes
 from ._lambda import choose, cross_validate, fold_layout, lambda_path, scaled_lasso
@@ -118,7 +120,8 @@ class SparseMethod(Method):
         `observability` of each grid direction, in [0, 1].
     kkt_ : float
         Largest scaled KKT violation over the solves that make the lighting (selection at λ, refits,
-        refinement); above `solvers.active_set.KKT_TOL` (1e-6) the fit raises.
+        refinement); above `solvers.active_set.KKT_TOL` (1e-6) the fit warns (`ConvergenceWarning`),
+        above ``KKT_FAIL`` (1e-3) it raises.
     lambda_rule_kkt_ : float
         The same over the free-SH solves by which the λ rule chose λ (reported, not guarded: they
         only choose λ).
@@ -334,8 +337,14 @@ class SparseMethod(Method):
         order = np.argsort(-s.mean(axis=1), kind="stable")
         directions, s, source_obs = directions[order], s[order], source_obs[order]
         self.kkt_ = kkt
+        if kkt > KKT_FAIL:
+            raise RuntimeError(f"SparseMethod: KKT conditions violated (scaled violation {kkt:.3g} > {KKT_FAIL:g})")
         if kkt > KKT_TOL:
-            raise RuntimeError(f"SparseMethod: KKT conditions violated (scaled violation {kkt:.3g} > {KKT_TOL:g})")
+            warnings.warn(
+                f"SparseMethod: KKT conditions met only to {kkt:.3g} (tolerance {KKT_TOL:g}); the lighting is returned",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
         params = {
             "lambda": float(self.lambda_),
             "lambda_ratio": float(self.lambda_ratio_),
