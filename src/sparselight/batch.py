@@ -328,13 +328,21 @@ def _transport(scene, spec, client, memory_limit, out_of_core, cache, log):
     from .transport.blocked import build_blocked_transport, incore_bytes
 
     t0 = time.perf_counter()
-    N, spp = spec["n_directions"], spec["spp"]
+    N, spp, adaptive_spp = spec["n_directions"], spec["spp"], spec.get("adaptive_spp")
     if out_of_core or incore_bytes(scene, N) > memory_limit:
+        if adaptive_spp is not None:  # `run_batch` refused it with out_of_core already
+            raise InputError(
+                f"scene {scene.name!r}: its {scene.camera.width}x{scene.camera.height} transport exceeds the memory "
+                "limit and would be built out of core, where adaptive sub-pixel sampling is not available; drop "
+                "--adaptive-spp or raise --memory-limit"
+            )
         tr = build_blocked_transport(scene, N, spp, cache=cache, memory_limit=memory_limit, client=client)
         where = f"out of core in {tr.timings.get('blocks', 'stored')} blocks of {tr.block_rows} rows"
     else:
-        tr = build_transport(scene, N, spp, cache=cache)
+        tr = build_transport(scene, N, spp, cache=cache, adaptive_spp=adaptive_spp)
         where = "in core"
+        if tr.adaptive_spp:
+            where += f", {tr.adaptive_spp} sub-pixel samples on {tr.refined_share:.1%} of the pixels"
     _ = tr.projection  # TᵀT and the harmonic projection, computed here once and shipped with the transport
     tr.harmonic_images(2)
     cached = " (cached)" if tr.timings.get("cached") else ""
@@ -354,6 +362,7 @@ def run_batch(
     params=None,
     n_directions=None,
     spp=None,
+    adaptive_spp=None,
     cache=True,
     scheduler=None,
     n_workers=None,
@@ -381,6 +390,9 @@ def run_batch(
         Its hyper-parameters.
     n_directions, spp : int, optional
         The transport's grid and sub-pixel samples (defaults of `build_transport`).
+    adaptive_spp : int, optional
+        Adaptive sub-pixel sampling of the transport (`build_transport`); in core only: an
+        out-of-core transport (``out_of_core`` or over ``memory_limit``) with it raises `InputError`.
     cache : bool or path-like, default=True
         The transport cache (`build_transport`).
     scheduler : str, optional
@@ -437,7 +449,10 @@ def run_batch(
         "eight_bit": eight_bit,
         "n_directions": int(n_directions or DEFAULT_DIRECTIONS),
         "spp": int(spp or DEFAULT_SPP),
+        "adaptive_spp": None if adaptive_spp is None else int(adaptive_spp),
     }
+    if out_of_core and spec["adaptive_spp"] is not None:
+        raise InputError("adaptive sub-pixel sampling (--adaptive-spp) is not available out of core (--out-of-core)")
     fit_spec = {k: spec[k] for k in ("method", "params", "linear", "eight_bit")}
     out = Path(out).absolute()
     (out / "lighting").mkdir(parents=True, exist_ok=True)
@@ -577,6 +592,7 @@ def _write_outputs(out, rows, spec, cluster_info, wall, n_fitted):
         "params": spec["params"],
         "n_directions": spec["n_directions"],
         "spp": spec["spp"],
+        "adaptive_spp": spec["adaptive_spp"],
         "cluster": cluster_info,
         "wall_s": wall,
         # frames fitted per second of the fitting phase (after the cluster and the transports were ready)

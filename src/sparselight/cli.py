@@ -82,6 +82,13 @@ def _add_transport_args(p):
         metavar="S",
         help=f"sub-pixel samples, a square number (default {DEFAULT_SPP})",
     )
+    p.add_argument(
+        "--adaptive-spp",
+        type=int,
+        metavar="S",
+        help="trace again with S sub-pixel samples (a square number >= --spp) the pixels whose samples disagree: "
+        "silhouettes, depth edges, shadow boundaries under some of the directions (default: off)",
+    )
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="override the camera's image size")
     _add_bounces_arg(p)
 
@@ -483,14 +490,25 @@ class _Context:
             cache=self.cache,
             progress=not self.quiet,
             bounces=_bounces(self.args),
+            adaptive_spp=self.args.adaptive_spp,
         )
         cached = " (cached)" if tr.timings.get("cached") else ""
         bounces = f", {tr.bounces} bounces" if tr.bounces > 1 else ""
         self.say(
-            f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}{bounces}"
-            f"{cached}, {time.perf_counter() - t:.1f} s"
+            f"transport {scene.name}: {tr.n_pixels} pixels x {tr.n_directions} directions, spp {tr.spp}"
+            f"{_refined(tr)}{bounces}{cached}, {time.perf_counter() - t:.1f} s"
         )
+        self.summary["transport"] = {"pixels": tr.n_pixels, "directions": tr.n_directions, "spp": tr.spp}
+        if tr.adaptive_spp:
+            self.summary["transport"].update(adaptive_spp=tr.adaptive_spp, refined_share=tr.refined_share)
         return tr
+
+
+def _refined(transport):
+    """ ", spp S' on P% of the pixels" for an adaptive transport (`build_transport`), else ""."""
+    if not getattr(transport, "adaptive_spp", None):
+        return ""
+    return f", {transport.adaptive_spp} on {transport.refined_share:.1%} of the pixels (adaptive)"
 
 
 def _probe(spec, rotate=0.0):
@@ -791,6 +809,7 @@ def cmd_batch(ctx):
         params=_parse_params(a.param),
         n_directions=a.directions,
         spp=a.spp,
+        adaptive_spp=a.adaptive_spp,
         cache=ctx.cache,
         scheduler=a.scheduler,
         n_workers=a.workers,

@@ -15,7 +15,7 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
 - **Sub-pixel samples.** Every pixel first gets S = ``spp`` samples. Where they disagree — a hit
   and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
   the pixel, or a step rather than a ramp in any of those between the pixel and its row or
-  column neighbours (`_edges`) — the pixel is rendered again with S = ``edge_spp`` samples
+  column neighbours (`_edges`, `transport._edges`) — the pixel is rendered again with S = ``edge_spp`` samples
   (adaptive anti-aliasing; 15-30 % of the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
   ray per sample and source; no noise, no cell.
@@ -61,6 +61,7 @@ from threadpoolctl import threadpool_limits
 
 from .errors import InputError
 from .sphere import _legendre_norm, sh_count
+from .transport._edges import EDGE_SHADING, GEOMETRY_FEATURES, geometry_stats, geometry_tolerances, refine
 from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
@@ -84,10 +85,6 @@ _TFAR = np.float32(1e37)  # sky rays run to infinity
 _RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
 _SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
 _SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of them and their rays' temporaries)
-# Pixels whose samples disagree get the preset's edge_spp samples instead (`_edges`):
-_EDGE_NORMAL_DEG = 10.0  # normals of one pixel spread over more than this: a crease or a silhouette
-_EDGE_DEPTH = 0.05  # distances from the eye differ by more than this fraction: a depth edge
-_EDGE_SHADING = 1.0 / 255  # direct light of the samples spans more than this × the image's maximum
 
 
 def quality_help():
@@ -287,79 +284,32 @@ def _source_irradiance(tracer, origin, normal, directions, irradiance, name, pro
     return out
 
 
-def _bends(image, tolerance):
-    """(H, W) bool: where |2 v_p − v_left − v_right| or the same down the column exceeds 2 × ``tolerance``.
-
-    ``image`` (H, W, F), ``tolerance`` (F,) or a number. Zero on a linear ramp (which a pixel's box
-    filter integrates exactly); large on both sides of a step between neighbouring pixels.
-    """
-    v = np.pad(image, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    across = np.abs(2 * v[1:-1, 1:-1] - v[1:-1, :-2] - v[1:-1, 2:])
-    down = np.abs(2 * v[1:-1, 1:-1] - v[:-2, 1:-1] - v[2:, 1:-1])
-    return np.any(np.maximum(across, down) > 2 * np.asarray(tolerance), axis=2)
-
-
 def _pixel_stats(samples, direct, spp, eye):
     """What `_edges` needs of some pixels' samples: (geometric (d,) bool, spread (d,), features (d, 8 + C)).
 
-    ``geometric``: some samples hit and some miss; the normals spread over more than
-    `_EDGE_NORMAL_DEG` from their mean; the albedo differs; the distance from the eye differs by
-    over `_EDGE_DEPTH` of its smallest. ``spread``: the span of the samples' direct (source)
-    radiance, largest over channels. ``features``: coverage, mean normal (3), mean RGB albedo (3),
-    mean distance, mean direct radiance (C).
+    ``geometric`` and the first 8 features: `transport._edges.geometry_stats`. ``spread``: the span
+    of the samples' direct (source) radiance, largest over channels; the last C features its mean.
     """
-    d = len(samples["normal"]) // spp
-    hit = np.any(samples["normal"] != 0, axis=1).reshape(d, spp)
-    n_hit = np.maximum(hit.sum(axis=1), 1)[:, None]
-    normal = samples["normal"].reshape(d, spp, 3).astype(np.float64)
-    mean = normal.sum(axis=1)
-    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30)
-    cos = np.where(hit, np.einsum("psk,pk->ps", normal, mean), 1.0)
-    albedo = samples["albedo"].reshape(d, spp, 3)
-    big = np.where(hit[..., None], albedo, -np.inf).max(axis=1)
-    small = np.where(hit[..., None], albedo, np.inf).min(axis=1)
-    depth = np.linalg.norm(samples["origin"].astype(np.float64) - eye, axis=1).reshape(d, spp)
-    near = np.where(hit, depth, np.inf).min(axis=1)
-    far = np.where(hit, depth, -np.inf).max(axis=1)
-    direct = direct.reshape(d, spp, -1)
-    geometric = (
-        (hit.any(axis=1) & ~hit.all(axis=1))
-        | (cos.min(axis=1) < np.cos(np.radians(_EDGE_NORMAL_DEG)))
-        | np.any(big - small > 1e-6, axis=1)
-        | (far - near > _EDGE_DEPTH * near)
-    )
-    mean_depth = np.where(hit, depth, 0.0).sum(axis=1) / n_hit[:, 0]
-    features = np.concatenate(
-        [hit.mean(axis=1)[:, None], mean, albedo.sum(axis=1) / n_hit, mean_depth[:, None], direct.mean(axis=1)], axis=1
-    )
-    return geometric, np.ptp(direct, axis=1).max(axis=1), features
+    geometric, features = geometry_stats(samples, spp, eye)
+    direct = direct.reshape(len(features), spp, -1)
+    return geometric, np.ptp(direct, axis=1).max(axis=1), np.concatenate([features, direct.mean(axis=1)], axis=1)
 
 
 def _edges(pixel_index, geometric, spread, features, shape, scale):
     """Flat indices of the pixels to sample again, finer, from `_pixel_stats` of every pixel seen.
 
-    Within a pixel: ``geometric``, or the direct radiance spanning over `_EDGE_SHADING` × ``scale``
-    (the image's largest value). Across pixels: a step (`_bends`: not a ramp) between a pixel
-    and its row or column neighbours in any feature, by the same tolerances (the distance's
-    relative to the median distance): a boundary that falls between the few samples of a pixel
-    shows there, and a pixel none of whose samples hit may be next to one. The sky's part is
-    noisy and is left out.
+    Within a pixel: ``geometric``, or the direct radiance spanning `EDGE_SHADING` × ``scale`` (the
+    image's largest value). Across pixels: a step between a pixel and its row or column neighbours
+    in any feature (`transport._edges.refine`), the direct radiance's by the same tolerance. The
+    sky's part is noisy and is left out.
     """
-    grid = np.zeros((shape[0] * shape[1], features.shape[1]))
-    grid[pixel_index] = features
-    depth_scale = max(float(np.median(features[:, 7])), 1e-30)
     tolerance = np.concatenate(
         [
-            [1e-6],
-            np.full(3, np.sin(np.radians(_EDGE_NORMAL_DEG))),
-            np.full(3, 1e-6),
-            [_EDGE_DEPTH * depth_scale],
-            np.full(features.shape[1] - 8, _EDGE_SHADING * scale),
+            geometry_tolerances(features[:, :GEOMETRY_FEATURES]),
+            np.full(features.shape[1] - GEOMETRY_FEATURES, EDGE_SHADING * scale),
         ]
     )
-    across = _bends(grid.reshape(shape[0], shape[1], -1), tolerance).ravel()  # background pixels included
-    within = geometric | (spread > _EDGE_SHADING * scale)
-    return np.union1d(pixel_index[within], np.flatnonzero(across))
+    return refine(pixel_index, geometric | (spread >= EDGE_SHADING * scale), features, tolerance, shape)
 
 
 def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):

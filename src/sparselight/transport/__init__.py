@@ -32,7 +32,7 @@ from threadpoolctl import threadpool_limits
 from .._arrays import readonly
 from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
-from . import _memory
+from . import _edges, _memory
 from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, check_bounces
 from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
@@ -72,10 +72,24 @@ def _check_directions(n):
         raise InputError(f"the number of directions must be an integer in [1, {MAX_DIRECTIONS}]; got {n!r}")
 
 
-def _check_spp(spp):
+def _check_spp(spp, name="spp"):
     s = int(round(np.sqrt(spp))) if isinstance(spp, (int, np.integer)) and spp > 0 else 0
     if isinstance(spp, bool) or s * s != spp or not 1 <= spp <= MAX_SPP:
-        raise InputError(f"spp must be a square number in [1, {MAX_SPP}] (1, 4, 9, 16, ...); got {spp!r}")
+        raise InputError(f"{name} must be a square number in [1, {MAX_SPP}] (1, 4, 9, 16, ...); got {spp!r}")
+
+
+def _check_adaptive(spp, adaptive_spp, tolerance):
+    """``(adaptive_spp, tolerance)`` of an adaptive build, checked; None when no pixel is to be refined."""
+    if adaptive_spp is None:
+        return None
+    _check_spp(adaptive_spp, "adaptive_spp")
+    if adaptive_spp < spp:
+        raise InputError(f"adaptive_spp must be at least spp = {spp}; got {adaptive_spp}")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.integer, np.floating)):
+        raise InputError(f"adaptive_tolerance must be a number >= 0; got {tolerance!r}")
+    if not tolerance >= 0:  # NaN too
+        raise InputError(f"adaptive_tolerance must be a number >= 0; got {tolerance!r}")
+    return None if adaptive_spp == spp else (int(adaptive_spp), float(tolerance))
 
 
 class Transport:
@@ -97,12 +111,30 @@ class Transport:
     chroma : (d, 3) float32
         RGB albedo over gray albedo per pixel (ones for gray scenes).
     spp : int
-        Sub-pixel samples per pixel.
+        Sub-pixel samples per pixel (of the pixels not refined).
+    adaptive_spp : int or None
+        Sub-pixel samples of the refined pixels; None for a transport sampled at ``spp`` everywhere.
+    refined : (d,) bool
+        The pixels sampled at ``adaptive_spp`` (module docstring: adaptive sub-pixel sampling).
     bounces : int
         K, surface interactions per light path (1: direct light only; DESIGN.md §9).
     """
 
-    def __init__(self, scene, omega, solid_angle, T, pixel_index, chroma, samples, spp, *, bounce=None):
+    def __init__(
+        self,
+        scene,
+        omega,
+        solid_angle,
+        T,
+        pixel_index,
+        chroma,
+        samples,
+        spp,
+        *,
+        bounce=None,
+        refined=None,
+        adaptive_spp=None,
+    ):
         self.scene = scene
         self.omega = readonly(np.asarray(omega, dtype=np.float64))
         self.solid_angle = readonly(np.asarray(solid_angle, dtype=np.float64))
@@ -111,6 +143,8 @@ class Transport:
         self.chroma = readonly(np.asarray(chroma, dtype=np.float32))
         self._samples = {k: readonly(v) for k, v in samples.items()}
         self.spp = int(spp)
+        self.adaptive_spp = None if adaptive_spp is None else int(adaptive_spp)
+        self.refined = readonly(np.zeros(len(self.T), dtype=bool) if refined is None else np.asarray(refined, bool))
         self._bounce = bounce  # `BounceOperator` of the interreflections (K > 1), else None
         self.bounces = 1 if bounce is None else bounce.bounces
         self.timings = {}
@@ -129,7 +163,27 @@ class Transport:
     def __repr__(self):
         h, w = self.image_shape
         k = f", bounces={self.bounces}" if self.bounces > 1 else ""
-        return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{k})"
+        a = f", adaptive_spp={self.adaptive_spp} ({self.refined_share:.1%} refined)" if self.adaptive_spp else ""
+        return (
+            f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{a}{k})"
+        )
+
+    @property
+    def refined_share(self):
+        """The share of the geometry pixels sampled at ``adaptive_spp``, in [0, 1]."""
+        return float(np.mean(self.refined)) if self.n_pixels else 0.0
+
+    @cached_property
+    def _sample_counts(self):
+        """(d,) int64: the sub-pixel samples of each pixel, in the pixel-major order of ``_samples``."""
+        return readonly(np.where(self.refined, self.adaptive_spp or self.spp, self.spp).astype(np.int64))
+
+    def _sample_rows(self, rows):
+        """Indices (into ``_samples``) of the samples of the pixels ``rows`` (d',) int, pixel after pixel."""
+        counts = self._sample_counts
+        first = np.cumsum(counts) - counts
+        n = counts[rows]
+        return np.repeat(first[rows] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
 
     @property
     def bounce_settings(self):
@@ -158,10 +212,10 @@ class Transport:
         (shading), so a pixel of a surface with albedo A shows A/ρ_p times what the transport
         predicts. A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
         """
-        weight = self._samples["weight"].astype(np.float64).reshape(-1, self.spp)  # ρ/π per sample
-        hit = np.any(self._samples["normal"] != 0, axis=1).reshape(-1, self.spp)
-        n_hit = hit.sum(axis=1)
-        gray = np.divide(np.pi * weight.sum(axis=1), n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
+        first = np.cumsum(self._sample_counts) - self._sample_counts
+        weight = np.add.reduceat(self._samples["weight"].astype(np.float64), first)  # Σ ρ/π over the samples
+        n_hit = np.add.reduceat(np.any(self._samples["normal"] != 0, axis=1).astype(np.int64), first)
+        gray = np.divide(np.pi * weight, n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
         return readonly(gray[:, None] * self.chroma.astype(np.float64))
 
     @property
@@ -200,7 +254,7 @@ class Transport:
                 raise ValueError(f"weights must be finite, non-negative and of shape {rows.shape}; got {w.shape}")
             scale = np.sqrt(w)
             T = T * scale.astype(np.float32)[:, None]
-        sample_rows = (rows[:, None] * self.spp + np.arange(self.spp)).ravel()
+        sample_rows = self._sample_rows(rows)
         samples = {k: v[sample_rows] for k, v in self._samples.items()}
         bounce = None if self._bounce is None else self._bounce.subset(rows, scale)
         sub = Transport(
@@ -213,9 +267,12 @@ class Transport:
             samples,
             self.spp,
             bounce=bounce,
+            refined=self.refined[rows],
+            adaptive_spp=self.adaptive_spp,
         )
         if weights is not None:
-            sub._samples["weight"] = (samples["weight"] * np.repeat(np.sqrt(w), self.spp)).astype(np.float32)
+            scale_s = np.repeat(np.sqrt(w), self._sample_counts[rows])
+            sub._samples["weight"] = (samples["weight"] * scale_s).astype(np.float32)
         sub.__dict__["_tracer"] = self._tracer
         return sub
 
@@ -264,7 +321,18 @@ class Transport:
             transport's interreflections (its cache's direct irradiance traced at ``omega`` too).
         """
         omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
-        images = trace_sources(self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name)
+        if not self.refined.any():
+            images = trace_sources(
+                self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name
+            )
+        else:  # the pixels of each sample count apart
+            images = np.empty((self.n_pixels, len(omega)), dtype=np.float32)
+            for spp in np.unique(self._sample_counts):
+                rows = np.flatnonzero(self._sample_counts == spp)
+                samples = {k: v[self._sample_rows(rows)] for k, v in self._samples.items()}
+                images[rows] = trace_sources(
+                    self._tracer, samples, omega, len(rows), int(spp), progress, self.scene.name
+                )
         if self._bounce is not None:
             images += self._bounce.images(self._tracer, omega, progress, self.scene.name)
         return images
@@ -368,10 +436,11 @@ def object_coverage(scene, spp=4):
     return (counts / spp).reshape(cam.height, cam.width, len(scene.objects))
 
 
-def _describe(scene, n_directions, spp, bounces=1):
+def _describe(scene, n_directions, spp, bounces=1, adaptive=None):
     cam = scene.camera
     k = f", bounces={bounces}" if bounces > 1 else ""
-    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}{k}"
+    a = f", adaptive_spp={adaptive[0]}" if adaptive else ""
+    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}{a}{k}"
 
 
 def _check_memory_before_tracing(scene, n_directions, spp):
@@ -414,6 +483,8 @@ def build_transport(
     progress=False,
     bounces=DEFAULT_BOUNCES,
     bounce_settings=None,
+    adaptive_spp=None,
+    adaptive_tolerance=1.0,
 ):
     """Ray trace (or load from the cache) the light transport of a scene.
 
@@ -442,6 +513,16 @@ def build_transport(
         read from or written to the cache). Its cache entry is keyed by K and ``bounce_settings``.
     bounce_settings : BounceSettings, optional
         Rays and cache points of the interreflections (defaults: `BounceSettings`); unused for K = 1.
+    adaptive_spp : int, optional
+        Adaptive sub-pixel sampling (module docstring): pixels whose ``spp`` samples disagree (a
+        silhouette, a depth edge, a shadow boundary under some of the directions) are traced again
+        with ``adaptive_spp`` samples, a square number ≥ spp; the share refined is the transport's
+        `Transport.refined_share`. None (default) or ``spp`` samples every pixel at ``spp``, as
+        before. Part of the cache key; the interreflections (K > 1) gather from the same samples.
+    adaptive_tolerance : float, default=1.0
+        A factor on every tolerance of the detector (`sparselight.transport._edges`): smaller
+        refines more pixels, 0 every one (then the transport is the one at ``adaptive_spp``), ``inf``
+        none (the one at ``spp``). Part of the cache key.
 
     Returns
     -------
@@ -450,7 +531,7 @@ def build_transport(
     Raises
     ------
     InputError
-        For out-of-range N, spp or K, a camera that sees no geometry, and a transport that would not
+        For out-of-range N, spp, adaptive_spp or K, a camera that sees no geometry, and a transport that would not
         fit in memory (`sparselight.transport._memory`: half the available memory, or
         ``$SPARSELIGHT_MAX_MEMORY``), checked before it is allocated.
     """
@@ -465,20 +546,25 @@ def build_transport(
             raise InputError("light directions must lie on the upper hemisphere (z > 0)")
         solid_angle = np.full(len(omega), 2 * np.pi / len(omega))
     _check_spp(spp)
+    adaptive = _check_adaptive(spp, adaptive_spp, adaptive_tolerance)
     check_bounces(bounces)
     settings = BounceSettings() if bounce_settings is None else bounce_settings
     if not isinstance(settings, BounceSettings):
         raise InputError(f"bounce_settings must be a BounceSettings; got {type(settings).__name__}")
-    return _build(scene, omega, solid_angle, spp, cache, progress, int(bounces), settings)
+    return _build(scene, omega, solid_angle, spp, cache, progress, int(bounces), settings, adaptive)
 
 
-def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=None):
-    """`build_transport` after its checks: from the cache, or traced (and then cached)."""
+def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=None, adaptive=None):
+    """`build_transport` after its checks: from the cache, or traced (and then cached).
+
+    ``adaptive``: ``(adaptive_spp, tolerance)`` for adaptive sub-pixel sampling, else None.
+    """
     n = len(omega)
-    what = _describe(scene, n, spp, bounces)
+    what = _describe(scene, n, spp, bounces, adaptive)
     entry = None
     if cache:
-        extra = settings.key(bounces) if bounces > 1 else None
+        keys = [_edges.detector_key(*adaptive) if adaptive else None, settings.key(bounces) if bounces > 1 else None]
+        extra = ";".join(k for k in keys if k) or None  # None: the key of a transport without either
         folder = default_cache_dir() if cache is True else Path(cache)
         entry = CacheEntry.for_transport(folder, scene, omega, spp, extra)
         if entry.npz.is_file():  # loading reads the arrays into memory
@@ -504,13 +590,17 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
                 samples,
                 int(meta["spp"]),
                 bounce=bounce,
+                refined=arrays.get("refined"),
+                adaptive_spp=meta.get("adaptive_spp"),
             )
             transport.timings = {**meta.get("timings", {}), "cached": True}
             transport._cache_entry = CacheEntry(entry.npz, entry.meta, meta["sha256"])
             return transport
 
     if bounces > 1:
-        transport = _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what)
+        transport = _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what, adaptive)
+    elif adaptive:
+        transport = _build_adaptive(scene, omega, solid_angle, spp, progress, *adaptive)
     else:
         transport = _build_direct(scene, omega, solid_angle, spp, progress)
     if entry is not None:
@@ -526,6 +616,9 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
         if bounces > 1:
             arrays.update({f"bounce_{k}": v for k, v in transport._bounce.arrays().items()})
             meta.update(bounces=bounces, bounce_settings=asdict(settings))
+        if adaptive:
+            arrays["refined"] = transport.refined
+            meta.update(adaptive_spp=adaptive[0], adaptive_tolerance=adaptive[1])
         try:
             transport._cache_entry = entry.save(arrays, transport._samples, meta)
         except OSError as exc:  # a cache folder that cannot be written: go on without it
@@ -533,12 +626,14 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
     return transport
 
 
-def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what):
+def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what, adaptive=None):
     """T_K = T₁ + the interreflections (`_bounce`), T₁ from the cache or traced (and cached)."""
-    direct = _build(scene, omega, solid_angle, spp, cache, progress)
+    direct = _build(scene, omega, solid_angle, spp, cache, progress, adaptive=adaptive)
     tracer = direct._tracer
     t0 = time.perf_counter()
-    operator, timings = build_bounce(scene, tracer, direct._samples, spp, direct.pixel_index, bounces, settings, what)
+    operator, timings = build_bounce(
+        scene, tracer, direct._samples, direct._sample_counts, direct.pixel_index, bounces, settings, what
+    )
     operator.check_memory(len(omega), what)
     t1 = time.perf_counter()
     E0 = operator.cache_irradiance(tracer, omega, progress, scene.name)
@@ -548,7 +643,17 @@ def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, set
     np.add(T, direct.T, out=T)
     t3 = time.perf_counter()
     transport = Transport(
-        scene, omega, solid_angle, T, direct.pixel_index, direct.chroma, direct._samples, spp, bounce=operator
+        scene,
+        omega,
+        solid_angle,
+        T,
+        direct.pixel_index,
+        direct.chroma,
+        direct._samples,
+        spp,
+        bounce=operator,
+        refined=direct.refined,
+        adaptive_spp=direct.adaptive_spp,
     )
     transport.__dict__["_tracer"] = tracer
     transport.timings = {
@@ -578,4 +683,96 @@ def _build_direct(scene, omega, solid_angle, spp, progress):
     transport = Transport(scene, omega, solid_angle, T, pixel_index, chroma, samples, spp)
     transport.__dict__["_tracer"] = tracer
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
+    return transport
+
+
+def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tolerance):
+    """T₁ with adaptive sub-pixel sampling (module docstring): traced at ``spp``, refined at ``adaptive_spp``.
+
+    The camera rays at ``spp`` give the geometric edges (`_edges.geometry_stats`, `_edges.refine`),
+    which are not traced at ``spp``; the other pixels' shadow rays give T and each pixel's spread of
+    shadows (`_edges.shadow_edges`). The pixels of both kinds are traced again at ``adaptive_spp``
+    and their rows replace the coarse ones; rows stay in pixel order, samples pixel-major.
+    """
+    n = len(omega)
+    what = _describe(scene, n, spp, adaptive=(adaptive_spp, tolerance))
+    _check_memory_before_tracing(scene, n, spp)
+    cam = scene.camera
+    t0 = time.perf_counter()
+    tracer, pixel_index, chroma, samples = primary_samples(scene, spp, shading=True)
+    geometric, features = _edges.geometry_stats(samples, spp, cam.center, tolerance)
+    edges = _edges.refine(
+        pixel_index, geometric, features, _edges.geometry_tolerances(features, tolerance), (cam.height, cam.width)
+    )
+    coarse = np.flatnonzero(~np.isin(pixel_index, edges))  # rows traced at spp
+    coarse_rows = (coarse[:, None] * spp + np.arange(spp)).ravel()
+    samples = {k: samples[k][coarse_rows] for k in ("origin", "normal", "weight")}
+    _memory.check_memory(
+        _memory.transport_bytes(len(coarse), n, spp, THREADS),
+        f"T: {len(coarse):,} pixels x {n} directions x 4 bytes",
+        what,
+    )
+    t1 = time.perf_counter()
+    if len(coarse):
+        T_coarse, spread = trace_sources(tracer, samples, omega, len(coarse), spp, progress, scene.name, spread=True)
+    else:  # every pixel is an edge
+        T_coarse, spread = np.zeros((0, n), dtype=np.float32), np.zeros(0)
+    shadow = _edges.shadow_edges(spread, spp, float(T_coarse.max(initial=0.0)), tolerance)
+    t2 = time.perf_counter()
+    fine = np.union1d(edges, pixel_index[coarse[shadow]])
+    _, fine_index, fine_chroma, fine_samples = primary_samples(scene, adaptive_spp, pixels=fine, tracer=tracer)
+    kept = ~shadow
+    d = int(np.count_nonzero(kept)) + len(fine_index)
+    if d == 0:
+        raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
+    _memory.check_memory(
+        4 * n * (len(coarse) + d) + _memory.transport_bytes(len(fine_index), n, adaptive_spp, THREADS),
+        f"T: {d:,} geometry pixels x {n} directions x 4 bytes, {len(fine_index):,} of them refined, and the "
+        f"{len(coarse):,} rows traced before",
+        what,
+    )
+    t3 = time.perf_counter()
+    if len(fine_index):
+        T_fine = trace_sources(tracer, fine_samples, omega, len(fine_index), adaptive_spp, progress, scene.name)
+    else:
+        T_fine = np.zeros((0, n), dtype=np.float32)
+    # rows in pixel order: the coarse rows kept, then the refined ones, each put in its place
+    source = np.concatenate([pixel_index[coarse[kept]], fine_index])
+    place = np.empty(d, dtype=np.int64)
+    place[np.argsort(source, kind="stable")] = np.arange(d)
+    T = np.empty((d, n), dtype=np.float32)
+    T[place[: d - len(fine_index)]] = T_coarse[kept]
+    del T_coarse
+    T[place[d - len(fine_index) :]] = T_fine
+    del T_fine
+    refined = np.zeros(d, dtype=bool)
+    refined[place[d - len(fine_index) :]] = True
+    all_chroma = np.empty((d, 3), dtype=chroma.dtype)
+    all_chroma[place] = np.concatenate([chroma[coarse[kept]], fine_chroma])
+    kept_rows = (np.flatnonzero(kept)[:, None] * spp + np.arange(spp)).ravel()
+    owner = np.concatenate(
+        [np.repeat(place[: d - len(fine_index)], spp), np.repeat(place[d - len(fine_index) :], adaptive_spp)]
+    )
+    order = np.argsort(owner, kind="stable")  # pixel-major, each pixel's samples in stratum order
+    all_samples = {k: np.concatenate([samples[k][kept_rows], fine_samples[k]])[order] for k in samples}
+    t4 = time.perf_counter()
+    transport = Transport(
+        scene,
+        omega,
+        solid_angle,
+        T,
+        np.sort(source),
+        all_chroma,
+        all_samples,
+        spp,
+        refined=refined,
+        adaptive_spp=adaptive_spp,
+    )
+    transport.__dict__["_tracer"] = tracer
+    transport.timings = {
+        "primary_s": t1 - t0,
+        "shadow_s": t2 - t1,
+        "refine_primary_s": t3 - t2,
+        "refine_shadow_s": t4 - t3,
+    }
     return transport

@@ -413,20 +413,25 @@ class BounceOperator:
         )
 
 
-def _sample_faces(scene, spp, pixel_index):
-    """The triangle hit by each sub-pixel sample of the kept pixels (as `primary_samples` traces them), −1 on a miss."""
+def _sample_faces(scene, counts, pixel_index):
+    """The triangle hit by each sub-pixel sample of the kept pixels (as `primary_samples` traces them), −1 on a miss.
+
+    ``counts`` (d,) int: the samples of each pixel of ``pixel_index`` (d,), pixel-major.
+    """
     from ._embree import EmbreeTracer
 
     cam = scene.camera
-    eye, dirs = cam.rays(cam.pixel_samples(spp))
-    keep = np.zeros(cam.width * cam.height, dtype=bool)
-    keep[pixel_index] = True
-    sel = np.repeat(keep, spp)
-    prim, _ = EmbreeTracer(scene.triangles).intersect(np.broadcast_to(eye, dirs.shape)[sel], dirs[sel])
+    tracer = EmbreeTracer(scene.triangles)
+    prim = np.empty(int(np.sum(counts)), dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    for spp in np.unique(counts):
+        rows = np.flatnonzero(counts == spp)
+        eye, dirs = cam.rays(cam.pixel_samples(int(spp), pixel_index[rows]))
+        prim[(first[rows, None] + np.arange(spp)).ravel()] = tracer.intersect(np.broadcast_to(eye, dirs.shape), dirs)[0]
     return prim
 
 
-def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=None, what="the transport"):
+def build_bounce(scene, tracer, samples, counts, pixel_index, bounces, settings=None, what="the transport"):
     """Trace the cache and the gather operators of the K-bounce transport (module docstring).
 
     Parameters
@@ -435,9 +440,10 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     tracer : EmbreeTracer
         Of ``scene.triangles``.
     samples : dict
-        The direct transport's sub-pixel samples (``origin``, ``normal``, ``weight`` = ρ̄/π), S per pixel.
-    spp : int
-        S.
+        The direct transport's sub-pixel samples (``origin``, ``normal``, ``weight`` = ρ̄/π), pixel-major.
+    counts : (d,) int
+        S, the samples of each pixel (``spp``, or more where the transport refined the pixel). A pixel's
+        samples share its ``pixel_rays`` final-gather rays, ⌈pixel_rays / S⌉ each.
     pixel_index : (d,) int
         The geometry pixels, in the order of the samples.
     bounces : int
@@ -468,9 +474,12 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     gray = bool(np.all(face_albedo.max(axis=1) == face_albedo.min(axis=1)))
     channels = 1 if gray else 3
     offset = _RAY_OFFSET * scene.diagonal
-    r_s = -(-settings.pixel_rays // spp)
+    counts = np.asarray(counts, dtype=np.int64)
+    owner = np.repeat(np.arange(d), counts)  # the pixel of each sample
+    live_counts = counts[owner[live]]  # S of each live sample's pixel
+    r_s = -(-settings.pixel_rays // live_counts)  # final-gather rays per live sample
     m_rule = settings.cache_points or int(np.clip(d, _MIN_CACHE_POINTS, _MAX_CACHE_POINTS))
-    n_rays = len(live) * r_s + m_rule * settings.cache_rays
+    n_rays = int(np.sum(r_s)) + m_rule * settings.cache_rays
     _memory.check_memory(
         _BYTES_PER_GATHER_RAY * channels * n_rays + _BYTES_PER_TRACED_RAY * _RAYS_PER_CHUNK,
         f"interreflections: {n_rays:,} gather rays",
@@ -559,11 +568,21 @@ def build_bounce(scene, tracer, samples, spp, pixel_index, bounces, settings=Non
     if channels == 1:
         albedo_s = weight[live, None] * np.pi  # ρ̄_s
     else:  # each sample's own RGB albedo
-        sface = _sample_faces(scene, spp, pixel_index)[live]
+        sface = _sample_faces(scene, counts, pixel_index)[live]
         albedo_s = face_albedo[np.where(sface >= 0, sface, 0)] * (sface >= 0)[:, None]
-    P, hits_p, lost_p = gather(
-        origin[live], normal[live], r_s, live // spp, albedo_s / (np.pi * spp * r_s * channels), d, pixel_rng
-    )
+    P, hits_p, lost_p = None, 0, 0
+    for rays in np.unique(r_s):  # one gather per count of rays (one for a transport of S samples everywhere)
+        group = np.flatnonzero(r_s == rays)
+        part, hits, lost = gather(
+            origin[live[group]],
+            normal[live[group]],
+            int(rays),
+            owner[live[group]],
+            albedo_s[group] / (np.pi * live_counts[group, None] * rays * channels),
+            d,
+            pixel_rng,
+        )
+        P, hits_p, lost_p = (part if P is None else P + part), hits_p + hits, lost_p + lost
     t3 = time.perf_counter()
     timings = {
         "bounce_pilot_s": t1 - t0,

@@ -164,7 +164,7 @@ def _direction_blocks(n, threads, largest):
         start += size
 
 
-def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
+def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spread=False):
     """T for the given directions: blocks of consecutive directions over a pool of `THREADS` threads.
 
     Per direction (Eq. 2), one Embree occlusion query runs over all the samples, with those facing
@@ -175,6 +175,11 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
     Tᵀ), so per direction nothing of the image's size is allocated but embreex's result, and a
     block's columns of T are written together (`_BLOCK_DIRECTIONS`). T itself is allocated by the
     first task, while the other thread starts tracing.
+
+    With ``spread``, returns (T, spread): spread (n_pixels,) float64 is the standard deviation of
+    the term ρ/π · max(0, n·ω_k) · V over each pixel's samples, averaged over the directions (what
+    `_edges.shadow_edges` reads). Each thread sums its directions in float64, so the sum's order
+    (which thread traced which block) changes its last bits only.
     """
     origin, normal, weight = samples["origin"], samples["normal"], samples["weight"]
     n_samples = len(origin)
@@ -183,6 +188,7 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
     box = np.full(spp, 1.0 / spp, dtype=np.float32)
     largest = max(1, min(_BLOCK_DIRECTIONS, _BLOCK_BYTES // (4 * n_pixels), len(omega)))
     exact_mask = tracer.mask_is_exact
+    lock, spreads = threading.Lock(), []  # each thread's sum of σ over its directions
 
     def buffers():
         bufs = getattr(local, "bufs", None)
@@ -193,6 +199,12 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
                 "contrib": np.empty(n_samples, dtype=np.float32) if spp > 1 else None,
                 "rows": np.empty((largest, n_pixels), dtype=np.float32),
             }
+            if spread:
+                bufs["deviation"] = np.empty((n_pixels, spp), dtype=np.float32)
+                bufs["variance"] = np.empty(n_pixels, dtype=np.float32)
+                bufs["spread"] = np.zeros(n_pixels)
+                with lock:
+                    spreads.append(bufs["spread"])
         return bufs
 
     def one(k, row, bufs):
@@ -218,6 +230,13 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
             np.copyto(contrib, 0, where=free != -1)  # · V
         if spp > 1:
             np.matmul(contrib.reshape(n_pixels, spp), box, out=row)  # box filter, 1/spp each
+        if spread and spp > 1:  # σ_p = √(mean_s (c_s − T_p)²), from the deviations: exactly 0 where they agree
+            dev, var = bufs["deviation"], bufs["variance"]
+            np.subtract(contrib.reshape(n_pixels, spp), row[:, None], out=dev)
+            np.multiply(dev, dev, out=dev)
+            np.matmul(dev, box, out=var)
+            np.sqrt(var, out=var)
+            bufs["spread"] += var
 
     def block(span):
         start, stop = span
@@ -236,4 +255,6 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name):
         with tqdm(total=len(omega), desc=f"transport {name}", unit="dir", disable=not progress, leave=False) as bar:
             for done in jobs:
                 bar.update(done)
+    if spread:
+        return out.result(), sum(spreads, np.zeros(n_pixels)) / max(1, len(omega))
     return out.result()

@@ -494,6 +494,7 @@ class BlockedTransport(Transport):
         self.scene = scene
         self.path = Path(path)
         self.spp = int(spp)
+        self.adaptive_spp = None  # adaptive sub-pixel sampling is in core only (`sparselight.batch` refuses it here)
         self.block_rows = int(block_rows)
         group = zarr.open_group(str(self.path), mode="r")
         self.omega = readonly(group["omega"][:])
@@ -504,6 +505,7 @@ class BlockedTransport(Transport):
         pixel_index, chroma = group["pixel_index"][:], group["chroma"][:]
         self.pixel_index = readonly(pixel_index if rows is None else pixel_index[self._rows])
         self.chroma = readonly(chroma if rows is None else chroma[self._rows])
+        self.refined = readonly(np.zeros(len(self.pixel_index), dtype=bool))
         self._samples = None
         self.timings = {}
         self._cache_entry = None

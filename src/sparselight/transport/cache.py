@@ -2,11 +2,12 @@
 
 An entry is ``KEY.npz`` (the transport's arrays), ``KEY.json`` (what it is, its checksum, its
 build timings) and, once a fit has needed it, ``KEY.gram.npy`` (TᵀT, its checksum in the JSON).
-KEY hashes the cache version, the scene's content hash, the light directions and spp (and, for a
-transport with interreflections, K and its sampling settings: `BounceSettings.key`), so a changed
-scene or grid never reads a stale entry. Such an entry also holds its bounce operator, arrays
-named ``bounce_*``. A corrupt, stale or incomplete entry warns and is
-rebuilt.
+KEY hashes the cache version, the scene's content hash, the light directions and spp (and, for an
+adaptive build, its samples and detector: `_edges.detector_key`; for a transport with
+interreflections, K and its sampling settings: `BounceSettings.key`), so a changed scene or grid
+never reads a stale entry. An adaptive entry also holds which pixels were refined (``refined``), a
+K-bounce one its bounce operator (arrays named ``bounce_*``). A corrupt, stale or incomplete entry
+warns and is rebuilt.
 
 Several processes may build and read one entry at once, and a writer may be killed at any point:
 
@@ -43,8 +44,9 @@ except ImportError:  # pragma: no cover - not POSIX
 __all__ = ["CacheEntry", "default_cache_dir", "list_entries", "clear", "warn_unwritable"]
 
 VERSION = "sparselight.transport/1"
-# The arrays of an entry, beside the per-sample ones (``sample_<name>``).
+# The arrays of an entry, beside the per-sample ones (``sample_<name>``); an adaptive build's also ``refined``.
 _ARRAYS = ("omega", "solid_angle", "T", "pixel_index", "chroma")
+_OPTIONAL = ("refined",)
 _SAMPLES = ("origin", "normal", "weight")
 _warned_unwritable = set()  # cache folders this process has warned about (`warn_unwritable`)
 
@@ -79,7 +81,7 @@ def _key(scene, omega, spp, extra=None):
     h.update(scene.content_hash.encode())
     h.update(np.ascontiguousarray(omega, dtype=np.float64).tobytes())
     h.update(str(spp).encode())
-    if extra is not None:  # K > 1 bounces; the direct transport's key is unchanged
+    if extra is not None:  # adaptive sampling, K > 1 bounces; a transport without either keeps its key
         h.update(extra.encode())
     return h.hexdigest()[:32]
 
@@ -125,7 +127,7 @@ class CacheEntry:
 
     @classmethod
     def for_transport(cls, folder, scene, omega, spp, extra=None):
-        """The entry of a transport; ``extra`` (a string) keys what else it depends on (bounces)."""
+        """The entry of a transport; ``extra`` (a string) keys what else it depends on (adaptive sampling, bounces)."""
         key = _key(scene, omega, spp, extra)
         folder = Path(folder)
         return cls(folder / f"{key}.npz", folder / f"{key}.json")
@@ -186,7 +188,7 @@ class CacheEntry:
     def load(self, scene):
         """(arrays, samples, meta) of a verified entry for ``scene``, or None when absent.
 
-        ``arrays`` holds `_ARRAYS` and any ``bounce_*`` arrays the entry was saved with.
+        ``arrays`` holds `_ARRAYS` and any ``bounce_*`` and `_OPTIONAL` arrays the entry was saved with.
         ``meta["sha256"]`` is the checksum of the arrays read. A corrupt, stale or incomplete
         entry (one of its two files missing: a build was killed) warns and returns None (the
         caller rebuilds it).
@@ -209,8 +211,8 @@ class CacheEntry:
                     with np.load(f, allow_pickle=False) as z:
                         arrays = {k: z[k] for k in z.files}
                 samples = {k: arrays.pop(f"sample_{k}") for k in _SAMPLES}
-                bounce = {k: v for k, v in arrays.items() if k.startswith("bounce_")}
-                return {**{k: arrays[k] for k in _ARRAYS}, **bounce}, samples, meta
+                extra = {k: v for k, v in arrays.items() if k.startswith("bounce_") or k in _OPTIONAL}
+                return {**{k: arrays[k] for k in _ARRAYS}, **extra}, samples, meta
             except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
                 self._unusable(self.npz.name, exc, "rebuilding it", 3)  # build_transport's caller
                 return None
@@ -220,10 +222,10 @@ class CacheEntry:
 
         Under the entry's exclusive lock: remove killed writers' temporary files and the old JSON
         and TᵀT, write the arrays (`_ARRAYS`, samples), then the JSON with their checksum, each
-        atomically; ``bounce_*`` arrays too. Raises `OSError` when the folder cannot be written.
+        atomically; ``bounce_*`` and `_OPTIONAL` arrays too. Raises `OSError` when the folder cannot be written.
         """
         payload = {k: arrays[k] for k in _ARRAYS}
-        payload.update({k: v for k, v in arrays.items() if k.startswith("bounce_")})
+        payload.update({k: v for k, v in arrays.items() if k.startswith("bounce_") or k in _OPTIONAL})
         payload.update({f"sample_{k}": v for k, v in samples.items()})
         with self._locked(exclusive=True):
             self._remove_orphans()
@@ -291,6 +293,8 @@ def list_entries(folder):
         try:
             meta = json.loads(path.read_text())
             desc = f"{meta['scene']} {meta['shape'][1]}x{meta['shape'][0]} N={meta['n_directions']} spp={meta['spp']}"
+            if meta.get("adaptive_spp"):
+                desc += f" adaptive_spp={meta['adaptive_spp']}"
             if meta.get("bounces", 1) > 1:
                 desc += f" bounces={meta['bounces']}"
         except (OSError, ValueError, KeyError, IndexError, TypeError):
