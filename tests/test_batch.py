@@ -212,6 +212,8 @@ def test_manifest_and_frame_errors_name_the_file_and_key(tmp_path):
     assert read_manifest(good) == [Frame(tmp_path / "x" / "a.exr"), Frame(tmp_path / "b.exr", mask=tmp_path / "m.png")]
     with pytest.raises(InputError, match="would both write lighting/a.json"):
         run_batch(pole_scene(8, 8), [Frame(tmp_path / "x" / "a.exr"), Frame(tmp_path / "a.exr")], tmp_path)
+    with pytest.raises(InputError, match="not available out of core"):
+        run_batch(pole_scene(8, 8), [Frame(tmp_path / "a.exr")], tmp_path, out_of_core=True, adaptive_spp=16)
 
 
 def test_dominant_direction_reports_the_horizontal_irradiance():

@@ -184,6 +184,16 @@ def _error(capsys, *argv):
     return lines[0]
 
 
+def test_adaptive_spp_reports_the_share_of_pixels_refined(tmp_path, capsys):
+    img = tmp_path / "teacup.exr"
+    argv = ["synth", "teacup", "--envmap", "interior", "--out", img, "--adaptive-spp", "4", *SMALL]
+    code, _, err = _run(capsys, *argv)
+    assert code == 0 and "4 on" in err and "of the pixels (adaptive)" in err
+    code, out, _ = _run(capsys, *argv, "--json")
+    transport = json.loads(out)["transport"]
+    assert transport["spp"] == 1 and transport["adaptive_spp"] == 4 and 0 < transport["refined_share"] < 1
+
+
 def test_user_errors_are_one_line_with_status_2(tmp_path, capsys):
     out = tmp_path / "out.json"
     good = tmp_path / "good.exr"
@@ -206,6 +216,9 @@ def test_user_errors_are_one_line_with_status_2(tmp_path, capsys):
         capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--directions", "0"
     )
     assert "spp" in _error(capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--spp", "3")
+    assert "adaptive_spp" in _error(
+        capsys, "synth", "teacup", "--envmap", "interior", "--out", tmp_path / "a.exr", "--adaptive-spp", "2"
+    )
     assert "lam" in _error(
         capsys, "recover", "teacup", good, "--method", "paper", "--param", "lam=-1", "--out", out, *SMALL
     )
