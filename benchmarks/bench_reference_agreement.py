@@ -169,11 +169,47 @@ def best_build_times(scene, n, spp, bounces, repeats):
     return t1, tk, load
 
 
+def best_adaptive_times(scene, n, spp, adaptive_spp, repeats):
+    """Best of ``repeats`` uncached builds at spp, at adaptive_spp and adaptive spp → adaptive_spp, interleaved.
+
+    Returns ({"spp": s, "fine": s, "adaptive": s}, the adaptive build's timings, load averages before and after).
+    """
+    import os
+
+    load = [os.getloadavg()[0]]
+    best = dict.fromkeys(("spp", "fine", "adaptive"), float("inf"))
+    steps = {"fine": {}, "adaptive": {"adaptive_spp": adaptive_spp}}
+    parts = None
+    for r in range(repeats):
+        for name in ("spp", "fine", "adaptive") if r % 2 == 0 else ("adaptive", "fine", "spp"):
+            t0 = time.perf_counter()
+            tr = build_transport(scene, n, adaptive_spp if name == "fine" else spp, cache=False, **steps.get(name, {}))
+            t = time.perf_counter() - t0
+            if name == "adaptive" and t < best[name]:
+                parts = tr.timings
+            best[name] = min(best[name], t)
+            del tr
+    load.append(os.getloadavg()[0])
+    return best, parts, load
+
+
+def sampling(spp, adaptive_spp):
+    """The column label of a transport's sub-pixel sampling: "spp=4", or "4>16" for adaptive 4 → 16."""
+    return f"spp={spp}" if adaptive_spp is None else f"{spp}>{adaptive_spp}"
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--size", type=int, default=128, help="image width and height (default 128)")
     parser.add_argument("--directions", type=int, nargs="+", default=[250, 1000, 4000], help="N values")
     parser.add_argument("--spp", type=int, nargs="+", default=[1, 4, 16], help="transport sub-pixel sample counts")
+    parser.add_argument(
+        "--adaptive-spp",
+        type=int,
+        default=None,
+        metavar="S",
+        help="also each spp < S refined to S where its samples disagree (build_transport's adaptive_spp)",
+    )
     parser.add_argument("--mitsuba-spp", type=int, default=1024, help="Mitsuba samples per pixel per seed (power of 4)")
     parser.add_argument("--scenes", nargs="+", default=["pole", *BUILTINS], help="pole and/or builtin scene names")
     parser.add_argument("--probes", nargs="+", default=None, help="probe file names in --probe-dir (default all)")
@@ -197,7 +233,8 @@ def main(argv=None):
         type=int,
         default=0,
         metavar="R",
-        help="with --bounces: also time R uncached builds of T_1 and T_K per scene, N and spp (best of R)",
+        help="with --bounces: also time R uncached builds of T_1 and T_K per scene, N and spp (best of R); with "
+        "--adaptive-spp S: of spp, S and spp -> S",
     )
     args = parser.parse_args(argv)
     if args.quick:
@@ -215,7 +252,10 @@ def main(argv=None):
         log(f"probe {p.name}: {probes[p.name].shape[1]}x{probes[p.name].shape[0]}")
 
     levels = sorted({1, args.bounces})
-    results, timing = [], []
+    configs = [(s, None) for s in args.spp]
+    if args.adaptive_spp:
+        configs += [(s, args.adaptive_spp) for s in args.spp if s < args.adaptive_spp]
+    results, timing, adaptive_timing = [], [], []
     for scene in scenes(args.size, args.scenes):
         log(f"\n== {scene!r}")
         refs, noise = {}, {}
@@ -228,14 +268,18 @@ def main(argv=None):
                 noise[k, name] = (a, b)
                 log(f"  mitsuba {name}, bounces {k}: 2 × {args.mitsuba_spp} spp, {time.perf_counter() - t0:.1f} s")
         for n in args.directions:
-            for spp in args.spp:
+            for spp, adaptive_spp in configs:
                 transports = {}
+                label = sampling(spp, adaptive_spp)
                 for k in levels:
                     t0 = time.perf_counter()
-                    transports[k] = build_transport(scene, n, spp, cache=args.cache or False, bounces=k)
+                    transports[k] = build_transport(
+                        scene, n, spp, cache=args.cache or False, bounces=k, adaptive_spp=adaptive_spp
+                    )
                     t_build = time.perf_counter() - t0
+                    refined = f", {transports[k].refined_share:.1%} refined" if adaptive_spp else ""
                     log(
-                        f"  transport N={n} spp={spp} bounces={k}: {t_build:.1f} s"
+                        f"  transport N={n} {label} bounces={k}: {t_build:.1f} s{refined}"
                         + (" (cached)" if transports[k].timings.get("cached") else "")
                     )
                 direct = transports[1]
@@ -254,6 +298,9 @@ def main(argv=None):
                                 "probe": name,
                                 "N": n,
                                 "spp": spp,
+                                "adaptive_spp": adaptive_spp,
+                                "sampling": label,
+                                "refined_share": transport.refined_share,
                                 "bounces": k,
                                 "d": transport.n_pixels,
                                 "rms": rms255(ours, ref, transport.pixel_index),
@@ -262,7 +309,19 @@ def main(argv=None):
                                 "mitsuba_noise": one_noise,
                             }
                         )
-                if args.bounces > 1 and args.time_repeats > 0:
+                if adaptive_spp and args.time_repeats > 0:
+                    best, parts, load = best_adaptive_times(scene, n, spp, adaptive_spp, args.time_repeats)
+                    share = transports[1].refined_share
+                    adaptive_timing.append(
+                        {"scene": scene.name, "N": n, "sampling": label, **best, "refined_share": share}
+                        | {"parts": parts, "load": load}
+                    )
+                    log(
+                        f"  builds N={n}: spp={spp} {best['spp']:.1f} s, spp={adaptive_spp} {best['fine']:.1f} s, "
+                        f"{label} {best['adaptive']:.1f} s ({share:.1%} refined; best of {args.time_repeats}, load "
+                        f"{load[0]:.1f} -> {load[1]:.1f})"
+                    )
+                if args.bounces > 1 and args.time_repeats > 0 and not adaptive_spp:
                     t1, tk, load = best_build_times(scene, n, spp, args.bounces, args.time_repeats)
                     timing.append({"scene": scene.name, "N": n, "spp": spp, "t1_s": t1, "tK_s": tk, "load": load})
                     log(
@@ -273,32 +332,30 @@ def main(argv=None):
     direct_results = [r for r in results if r["bounces"] == 1]
 
     # -- tables ------------------------------------------------------------------------------
-    spps = args.spp
+    labels = list(dict.fromkeys(sampling(*c) for c in configs))
     print(
         f"\nRMS (255 scale, Mitsuba max = 255) of the transport image vs Mitsuba ({args.mitsuba_spp} spp × 2 seeds), "
         f"{args.size}²"
     )
-    head = (
-        f"{'scene':<14} {'probe':<24} {'N':>5} " + " ".join(f"{'spp=' + str(s):>8}" for s in spps) + f" {'mi noise':>9}"
-    )
+    head = f"{'scene':<14} {'probe':<24} {'N':>5} " + " ".join(f"{s:>8}" for s in labels) + f" {'mi noise':>9}"
     print(head)
     print("-" * len(head))
     key = lambda r: (r["scene"], r["probe"], r["N"])  # noqa: E731
     rows = {}
     for r in direct_results:
-        rows.setdefault(key(r), {})[r["spp"]] = r
+        rows.setdefault(key(r), {})[r["sampling"]] = r
     for (scene_name, probe, n), by_spp in rows.items():
-        cells = " ".join(f"{by_spp[s]['rms']:8.2f}" if s in by_spp else f"{'':>8}" for s in spps)
-        print(f"{scene_name:<14} {probe:<24} {n:>5} {cells} {by_spp[spps[0]]['mitsuba_noise']:9.2f}")
+        cells = " ".join(f"{by_spp[s]['rms']:8.2f}" if s in by_spp else f"{'':>8}" for s in labels)
+        print(f"{scene_name:<14} {probe:<24} {n:>5} {cells} {by_spp[labels[0]]['mitsuba_noise']:9.2f}")
 
     print("\nMean over probes")
-    head = f"{'scene':<14} {'N':>5} " + " ".join(f"{'spp=' + str(s):>8}" for s in spps) + f" {'mi noise':>9}"
+    head = f"{'scene':<14} {'N':>5} " + " ".join(f"{s:>8}" for s in labels) + f" {'mi noise':>9}"
     print(head)
     print("-" * len(head))
     for scene_name in dict.fromkeys(r["scene"] for r in results):
         for n in args.directions:
             sel = [r for r in direct_results if r["scene"] == scene_name and r["N"] == n]
-            cells = " ".join(f"{np.mean([r['rms'] for r in sel if r['spp'] == s]):8.2f}" for s in spps)
+            cells = " ".join(f"{np.mean([r['rms'] for r in sel if r['sampling'] == s]):8.2f}" for s in labels)
             print(f"{scene_name:<14} {n:>5} {cells} {np.mean([r['mitsuba_noise'] for r in sel]):9.2f}")
     print("\nMitsuba noise: one render's RMS, RMS(seed0 − seed1)/√2; the two-seed reference carries 1/√2 of it.")
     if args.bounces > 1:
@@ -309,27 +366,27 @@ def main(argv=None):
             f"transport vs Mitsuba direct (K = 1); mean RMS over probes"
         )
         head = (
-            f"{'scene':<14} {'N':>5} {'spp':>4} {'K=1':>7} {'K=' + str(k):>7} {'ratio':>6} {'T1 vs K':>8} "
+            f"{'scene':<14} {'N':>5} {'spp':>6} {'K=1':>7} {'K=' + str(k):>7} {'ratio':>6} {'T1 vs K':>8} "
             f"{'noise 1':>8} {'noise K':>8}"
         )
         print(head)
         print("-" * len(head))
         for scene_name in dict.fromkeys(r["scene"] for r in results):
             for n in args.directions:
-                for spp in spps:
+                for spp in labels:
 
                     def mean(field, bounces, scene_name=scene_name, n=n, spp=spp):
                         return np.mean(
                             [
                                 r[field]
                                 for r in results
-                                if (r["scene"], r["N"], r["spp"], r["bounces"]) == (scene_name, n, spp, bounces)
+                                if (r["scene"], r["N"], r["sampling"], r["bounces"]) == (scene_name, n, spp, bounces)
                             ]
                         )
 
                     one, many = mean("rms", 1), mean("rms", k)
                     print(
-                        f"{scene_name:<14} {n:>5} {spp:>4} {one:7.2f} {many:7.2f} {many / one:6.2f} "
+                        f"{scene_name:<14} {n:>5} {spp:>6} {one:7.2f} {many:7.2f} {many / one:6.2f} "
                         f"{mean('rms_direct', k):8.2f} "
                         f"{mean('mitsuba_noise', 1):8.2f} {mean('mitsuba_noise', k):8.2f}"
                     )
@@ -351,9 +408,34 @@ def main(argv=None):
                     f"{t['tK_s'] / t['t1_s']:6.2f} "
                     f"{t['load'][0]:5.1f}->{t['load'][1]:.1f}"
                 )
+    if adaptive_timing:
+        print(
+            f"\nAdaptive sub-pixel sampling: build time uncached, best of {args.time_repeats} (interleaved), "
+            "mean RMS over probes; load average (1 min) before -> after"
+        )
+        head = (
+            f"{'scene':<14} {'N':>5} {'adaptive':>8} {'refined':>8} {'RMS spp':>8} {'RMS fine':>8} {'RMS adapt':>9} "
+            f"{'t spp':>6} {'t fine':>6} {'t adapt':>7} {'/t spp':>6} {'load':>11}"
+        )
+        print(head)
+        print("-" * len(head))
+        for t in adaptive_timing:
+            spp, fine = (int(v) for v in t["sampling"].split(">"))
+            sel = [r for r in direct_results if r["scene"] == t["scene"] and r["N"] == t["N"]]
+            rms = {s: np.mean([r["rms"] for r in sel if r["sampling"] == s]) for s in {r["sampling"] for r in sel}}
+            missing = float("nan")
+            print(
+                f"{t['scene']:<14} {t['N']:>5} {t['sampling']:>8} {t['refined_share']:8.1%} "
+                f"{rms.get(sampling(spp, None), missing):8.2f} {rms.get(sampling(fine, None), missing):8.2f} "
+                f"{rms[t['sampling']]:9.2f} {t['spp']:6.1f} {t['fine']:6.1f} {t['adaptive']:7.1f} "
+                f"{t['adaptive'] / t['spp']:6.2f} {t['load'][0]:5.1f}->{t['load'][1]:.1f}"
+            )
+        print("RMS fine: the transport at the refined count everywhere (nan where --spp does not list it).")
     print(f"total {time.perf_counter() - t_start:.0f} s")
     if args.json:
-        Path(args.json).write_text(json.dumps({"results": results, "timing": timing} if timing else results, indent=1))
+        extra = {"timing": timing} if timing else {}
+        extra.update({"adaptive_timing": adaptive_timing} if adaptive_timing else {})
+        Path(args.json).write_text(json.dumps({"results": results, **extra} if extra else results, indent=1))
 
 
 if __name__ == "__main__":
