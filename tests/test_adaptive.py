@@ -43,14 +43,38 @@ def test_infinite_tolerance_refines_none_and_gives_the_transport_at_spp(scene, p
     assert not adaptive.refined.any() and adaptive.refined_share == 0.0
 
 
-def test_refined_rows_are_those_at_adaptive_spp_and_the_others_those_at_spp(scene, plain):
+def _rows_at(ref, pixels):
+    at = np.searchsorted(ref.pixel_index, pixels)
+    assert np.array_equal(ref.pixel_index[at], pixels)
+    return at
+
+
+def test_refined_pixels_take_the_values_at_adaptive_spp_and_the_others_those_at_spp(scene, plain):
+    """A refined pixel's entries are those of the transport at 16 samples (an edge: all of them; a shadow
+    edge: where its samples disagreed, else those at 4), the others' those at 4; its samples are the 16."""
     adaptive = build_transport(scene, N, 4, cache=False, adaptive_spp=16)
     assert 0 < adaptive.refined_share < 1
-    for spp, rows in ((16, adaptive.refined), (4, ~adaptive.refined)):
-        ref = plain[spp]
-        at = np.searchsorted(ref.pixel_index, adaptive.pixel_index[rows])
-        assert np.array_equal(ref.pixel_index[at], adaptive.pixel_index[rows])
-        np.testing.assert_allclose(adaptive.T[rows], ref.T[at], rtol=1e-6, atol=1e-7)
+    fine, coarse = adaptive.refined, ~adaptive.refined
+    T16 = plain[16].T[_rows_at(plain[16], adaptive.pixel_index[fine])]
+    T4 = plain[4].T[_rows_at(plain[4], adaptive.pixel_index[coarse])]
+    np.testing.assert_allclose(adaptive.T[coarse], T4, rtol=1e-6, atol=1e-7)
+    as_fine = np.isclose(adaptive.T[fine], T16, rtol=1e-6, atol=1e-7)
+    seen = np.isin(adaptive.pixel_index[fine], plain[4].pixel_index)  # pixels some of whose 4 samples hit
+    as_coarse = np.zeros_like(as_fine)
+    as_coarse[seen] = np.isclose(
+        adaptive.T[fine][seen], plain[4].T[_rows_at(plain[4], adaptive.pixel_index[fine][seen])]
+    )
+    assert np.all(as_fine | as_coarse) and as_fine.mean() > 0.9 and as_fine[~seen].all()
+    images = adaptive.source_images(adaptive.omega)
+    np.testing.assert_allclose(images[fine], T16, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(images[coarse], T4, rtol=1e-6, atol=1e-7)
+
+
+def _rows_at(ref, pixels):
+    """Rows of transport ``ref`` of the flat ``pixels`` (all of them among its geometry pixels)."""
+    at = np.searchsorted(ref.pixel_index, pixels)
+    assert np.array_equal(ref.pixel_index[at], pixels)
+    return at
 
 
 def test_silhouettes_and_shadow_boundaries_are_refined_and_flat_lit_ground_is_not():
@@ -67,6 +91,9 @@ def test_silhouettes_and_shadow_boundaries_are_refined_and_flat_lit_ground_is_no
     on_box = (samples["face"] >= len(scene.objects[0].mesh.faces)).reshape(-1, 4)
     silhouette = pixel_index[on_box.any(axis=1) & ~on_box.all(axis=1)]
     assert len(silhouette) > 10 and refined[silhouette].all()
+    fine = build_transport(scene, omega=omega, spp=16, cache=False)  # one direction: refined rows are all at 16
+    rows = adaptive.refined
+    np.testing.assert_allclose(adaptive.T[rows], fine.T[_rows_at(fine, adaptive.pixel_index[rows])], rtol=1e-6)
 
     lit = RHO / np.pi * np.float32(0.8) / np.linalg.norm(omega)  # an unoccluded ground pixel, ρ/π cos θ
     value = np.zeros(40 * 40)
@@ -89,14 +116,13 @@ def test_silhouettes_and_shadow_boundaries_are_refined_and_flat_lit_ground_is_no
     assert calm.sum() > 400 and not refined[calm.ravel()].any()
 
 
-def test_source_images_and_subsets_trace_each_pixel_with_its_own_samples(scene):
+def test_subsets_trace_each_pixel_with_its_own_samples(scene):
     adaptive = build_transport(scene, N, 4, cache=False, adaptive_spp=16)
-    np.testing.assert_allclose(adaptive.source_images(adaptive.omega[:3]), adaptive.T[:, :3], rtol=1e-6, atol=1e-7)
     rows = np.arange(0, adaptive.n_pixels, 3)
     w = np.linspace(0.5, 2.0, len(rows))
     sub = adaptive.subset(rows, w)
     assert np.array_equal(sub.refined, adaptive.refined[rows])
-    expected = adaptive.T[rows, 3:5] * np.sqrt(w)[:, None].astype(np.float32)
+    expected = adaptive.source_images(adaptive.omega[3:5])[rows] * np.sqrt(w)[:, None].astype(np.float32)
     np.testing.assert_allclose(sub.source_images(adaptive.omega[3:5]), expected, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(sub.albedo, adaptive.albedo[rows] * np.sqrt(w)[:, None], rtol=1e-6)
 

@@ -15,6 +15,41 @@ For RGB albedo, channel c of the image is ``chroma[:, c] * (T x_c)`` where chrom
 the pixel's RGB albedo to its gray albedo; this is exact wherever a pixel's samples share one
 albedo colour (everywhere but boundaries between objects of different colour).
 
+**Adaptive sub-pixel sampling** (``adaptive_spp=S′``; default off). The S stratum centres of a
+pixel are the midpoint rule for its box filter: exact for a smooth (linear) integrand, aliased
+where a silhouette, a depth edge or a shadow boundary crosses the pixel. `build_transport` then
+traces the camera rays at S and finds the pixels whose samples disagree (the detector the
+renderer uses too, `sparselight.transport._edges`):
+
+- in geometry (`_edges.geometry_stats`, `_edges.refine`): some samples hit and some miss, the
+  normals spread over 10°, the albedo differs, the distances differ by 5 %, or any of those makes
+  a step rather than a ramp to a row or column neighbour. These pixels are traced at S′ only.
+- in shadow, over the N directions (`_edges.shadow_edges`), for the other pixels, from their
+  shadow rays at S: σ_pk, the standard deviation over the samples of ρ/π · max(0, n·ω_k) · V,
+  gives an aliasing error of about σ_pk · S^(−3/4) (stratified sampling of an edge, Mitchell
+  1996); averaged over k, the pixel's expected error under a sun from a random direction. A pixel
+  whose expected error is at least 1/255 of T's maximum, one grey level of the brightest pixel
+  under that sun, is traced again at S′, for the directions where its S samples disagree (some
+  lit, some not) and the 6 nearest directions of each (a shadow boundary moves continuously with
+  ω: where it separates the samples at ω_k, it crosses the pixel, maybe between them, nearby).
+  At its other directions the samples agree, all lit or all dark, and the midpoint rule of S
+  samples is exact on a plane and second-order on a curved surface: the pixel keeps its value.
+
+A refined pixel keeps its S′ samples (`Transport.source_images` traces them); the others their S.
+The tolerances are those of a visible difference (1/255 on the scale of the paper's RMS; 10° and
+5 % far above float32 noise and far below a real crease or an object in front of another: the
+renderer's), chosen on that principle, not on results: levels of 0.5 to 4 grey levels were tried
+on the builtin scenes (the share refined and the error both move smoothly with it) and one grey
+level kept; the 6 neighbouring directions were added after a trial without them left part of the
+shadow edges' error. ``adaptive_tolerance`` scales every tolerance (0
+refines every pixel as an edge: the transport at S′; ``inf`` none: the one at S). Not detected:
+a shadow edge that falls between all S samples of a pixel and its neighbours', and a thin part
+that no sample hits (a test of steps between neighbours over the N directions would find more
+edges, but near every object some direction's shadow passes: it refines most pixels). The
+S^(−3/4) estimate is an order of magnitude, with no constant fitted. Measured by
+``benchmarks/bench_reference_agreement.py --adaptive-spp 16`` at 128², N = 1000, 4 → 16:
+MEASURED.
+
 With ``bounces=K`` > 1 (DESIGN.md §9), T also carries the light reflected up to K − 1 times off the
 scene's Lambertian surfaces before reaching the surface seen: `sparselight.transport._bounce`
 (a surface cache, gather operators traced once, bounced by sparse products; its estimator, bias,
@@ -65,6 +100,11 @@ _ADJOINT_ROWS = 64
 # Camera rays traced, at most this many per side, to estimate the geometry's share of the pixels
 # before a transport too large for the memory is refused (`_check_memory_before_tracing`).
 _COVERAGE_PROBE = 64
+# A pixel refined for its shadows is traced again at the directions where its samples disagree, and at
+# the nearest directions of each: a shadow boundary moves continuously with the direction, so where it
+# separates the samples at ω_k it crosses the pixel, maybe between the samples, at the neighbours of ω_k.
+# Six: the cells around a cell of a near-uniform grid (a Fibonacci spiral's are hexagons, mostly).
+_DIRECTION_NEIGHBOURS = 6
 
 
 def _check_directions(n):
@@ -85,9 +125,8 @@ def _check_adaptive(spp, adaptive_spp, tolerance):
     _check_spp(adaptive_spp, "adaptive_spp")
     if adaptive_spp < spp:
         raise InputError(f"adaptive_spp must be at least spp = {spp}; got {adaptive_spp}")
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.integer, np.floating)):
-        raise InputError(f"adaptive_tolerance must be a number >= 0; got {tolerance!r}")
-    if not tolerance >= 0:  # NaN too
+    number = not isinstance(tolerance, bool) and isinstance(tolerance, (int, float, np.integer, np.floating))
+    if not number or not tolerance >= 0:  # NaN too
         raise InputError(f"adaptive_tolerance must be a number >= 0; got {tolerance!r}")
     return None if adaptive_spp == spp else (int(adaptive_spp), float(tolerance))
 
@@ -115,7 +154,8 @@ class Transport:
     adaptive_spp : int or None
         Sub-pixel samples of the refined pixels; None for a transport sampled at ``spp`` everywhere.
     refined : (d,) bool
-        The pixels sampled at ``adaptive_spp`` (module docstring: adaptive sub-pixel sampling).
+        The pixels sampled at ``adaptive_spp`` (module docstring: adaptive sub-pixel sampling; a
+        shadow edge's row takes those samples at the directions where its ``spp`` ones disagreed).
     bounces : int
         K, surface interactions per light path (1: direct light only; DESIGN.md §9).
     """
@@ -690,9 +730,10 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
     """T₁ with adaptive sub-pixel sampling (module docstring): traced at ``spp``, refined at ``adaptive_spp``.
 
     The camera rays at ``spp`` give the geometric edges (`_edges.geometry_stats`, `_edges.refine`),
-    which are not traced at ``spp``; the other pixels' shadow rays give T and each pixel's spread of
-    shadows (`_edges.shadow_edges`). The pixels of both kinds are traced again at ``adaptive_spp``
-    and their rows replace the coarse ones; rows stay in pixel order, samples pixel-major.
+    traced at ``adaptive_spp`` only. The other pixels' shadow rays at ``spp`` give their rows of T,
+    their spread (`_edges.shadow_edges`) and, per direction, whether their samples disagree; the
+    pixels of shadow edges are traced again at ``adaptive_spp`` for those directions only. Rows stay
+    in pixel order, samples pixel-major.
     """
     n = len(omega)
     what = _describe(scene, n, spp, adaptive=(adaptive_spp, tolerance))
@@ -704,58 +745,80 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
     edges = _edges.refine(
         pixel_index, geometric, features, _edges.geometry_tolerances(features, tolerance), (cam.height, cam.width)
     )
-    coarse = np.flatnonzero(~np.isin(pixel_index, edges))  # rows traced at spp
-    coarse_rows = (coarse[:, None] * spp + np.arange(spp)).ravel()
-    samples = {k: samples[k][coarse_rows] for k in ("origin", "normal", "weight")}
+    coarse = np.flatnonzero(~np.isin(pixel_index, edges))  # rows of pixel_index traced at spp
+    samples = {k: samples[k][_rows_of_samples(coarse, spp)] for k in ("origin", "normal", "weight")}
     _memory.check_memory(
-        _memory.transport_bytes(len(coarse), n, spp, THREADS),
+        _memory.transport_bytes(len(coarse), n, spp, THREADS) + n * len(coarse) // 8,
         f"T: {len(coarse):,} pixels x {n} directions x 4 bytes",
         what,
     )
     t1 = time.perf_counter()
     if len(coarse):
-        T_coarse, spread = trace_sources(tracer, samples, omega, len(coarse), spp, progress, scene.name, spread=True)
+        T_coarse, spread, disagree = trace_sources(
+            tracer, samples, omega, len(coarse), spp, progress, scene.name, disagreement=True
+        )
     else:  # every pixel is an edge
-        T_coarse, spread = np.zeros((0, n), dtype=np.float32), np.zeros(0)
-    shadow = _edges.shadow_edges(spread, spp, float(T_coarse.max(initial=0.0)), tolerance)
+        T_coarse, spread, disagree = np.zeros((0, n), dtype=np.float32), np.zeros(0), np.zeros((n, 0), np.uint8)
+    shadow = np.flatnonzero(_edges.shadow_edges(spread, spp, float(T_coarse.max(initial=0.0)), tolerance))
     t2 = time.perf_counter()
-    fine = np.union1d(edges, pixel_index[coarse[shadow]])
-    _, fine_index, fine_chroma, fine_samples = primary_samples(scene, adaptive_spp, pixels=fine, tracer=tracer)
-    kept = ~shadow
-    d = int(np.count_nonzero(kept)) + len(fine_index)
+    _, edge_index, edge_chroma, edge_samples = primary_samples(scene, adaptive_spp, pixels=edges, tracer=tracer)
+    _, shadow_index, shadow_chroma, shadow_samples = primary_samples(
+        scene, adaptive_spp, pixels=pixel_index[coarse[shadow]], tracer=tracer
+    )
+    shadow = shadow[np.isin(pixel_index[coarse[shadow]], shadow_index)]  # (all, unless no finer sample hits)
+    kept = np.setdiff1d(np.arange(len(coarse)), shadow)  # rows of T_coarse that stay as they are
+    d = len(kept) + len(edge_index) + len(shadow_index)
     if d == 0:
         raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
+    fine = len(edge_index) + len(shadow_index)
     _memory.check_memory(
-        4 * n * (len(coarse) + d) + _memory.transport_bytes(len(fine_index), n, adaptive_spp, THREADS),
-        f"T: {d:,} geometry pixels x {n} directions x 4 bytes, {len(fine_index):,} of them refined, and the "
+        4 * n * (len(coarse) + d) + _memory.transport_bytes(fine, n, adaptive_spp, THREADS),
+        f"T: {d:,} geometry pixels x {n} directions x 4 bytes, {fine:,} of them refined, and the "
         f"{len(coarse):,} rows traced before",
         what,
     )
+    # per direction, the shadow edges' pixels whose samples at spp disagree there or at a neighbouring
+    # direction (`_DIRECTION_NEIGHBOURS`): packed bits over shadow_index
+    disagree = np.stack([np.packbits(np.unpackbits(row, count=len(coarse))[shadow]) for row in disagree])
+    active = np.bitwise_or.reduce(disagree[_direction_neighbours(omega)], axis=1)
+    del disagree
     t3 = time.perf_counter()
-    if len(fine_index):
-        T_fine = trace_sources(tracer, fine_samples, omega, len(fine_index), adaptive_spp, progress, scene.name)
-    else:
-        T_fine = np.zeros((0, n), dtype=np.float32)
-    # rows in pixel order: the coarse rows kept, then the refined ones, each put in its place
-    source = np.concatenate([pixel_index[coarse[kept]], fine_index])
+
+    def trace(index, fine_samples, **kw):
+        if not len(index):
+            return np.zeros((0, n), dtype=np.float32)
+        return trace_sources(tracer, fine_samples, omega, len(index), adaptive_spp, progress, scene.name, **kw)
+
+    T_edge = trace(edge_index, edge_samples)
+    t_edge = time.perf_counter()
+    T_shadow = trace(shadow_index, shadow_samples, active=active)
+    t4 = time.perf_counter()
+    # rows in pixel order: the coarse rows kept, the edges', the shadow edges', each put in its place
+    parts = [(pixel_index[coarse[kept]], spp), (edge_index, adaptive_spp), (shadow_index, adaptive_spp)]
+    source = np.concatenate([p for p, _ in parts])
     place = np.empty(d, dtype=np.int64)
     place[np.argsort(source, kind="stable")] = np.arange(d)
+    at = np.split(place, np.cumsum([len(p) for p, _ in parts])[:-1])
     T = np.empty((d, n), dtype=np.float32)
-    T[place[: d - len(fine_index)]] = T_coarse[kept]
-    del T_coarse
-    T[place[d - len(fine_index) :]] = T_fine
-    del T_fine
+    T[at[0]] = T_coarse[kept]
+    T[at[1]] = T_edge
+    del T_edge
+    for a in range(0, len(shadow), _BLOCK_ROWS):  # where its samples at spp agreed, a shadow edge keeps its value
+        b = min(a + _BLOCK_ROWS, len(shadow))
+        traced = np.unpackbits(active[:, a // 8 : -(-b // 8)], axis=1, count=b - a).T.astype(bool)
+        T[at[2][a:b]] = np.where(traced, T_shadow[a:b], T_coarse[shadow[a:b]])
+    del T_coarse, T_shadow
     refined = np.zeros(d, dtype=bool)
-    refined[place[d - len(fine_index) :]] = True
+    refined[np.concatenate(at[1:])] = True
     all_chroma = np.empty((d, 3), dtype=chroma.dtype)
-    all_chroma[place] = np.concatenate([chroma[coarse[kept]], fine_chroma])
-    kept_rows = (np.flatnonzero(kept)[:, None] * spp + np.arange(spp)).ravel()
-    owner = np.concatenate(
-        [np.repeat(place[: d - len(fine_index)], spp), np.repeat(place[d - len(fine_index) :], adaptive_spp)]
-    )
+    all_chroma[place] = np.concatenate([chroma[coarse[kept]], edge_chroma, shadow_chroma])
+    owner = np.concatenate([np.repeat(rows, count) for rows, (_, count) in zip(at, parts)])
     order = np.argsort(owner, kind="stable")  # pixel-major, each pixel's samples in stratum order
-    all_samples = {k: np.concatenate([samples[k][kept_rows], fine_samples[k]])[order] for k in samples}
-    t4 = time.perf_counter()
+    all_samples = {
+        k: np.concatenate([samples[k][_rows_of_samples(kept, spp)], edge_samples[k], shadow_samples[k]])[order]
+        for k in samples
+    }
+    t5 = time.perf_counter()
     transport = Transport(
         scene,
         omega,
@@ -773,6 +836,27 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
         "primary_s": t1 - t0,
         "shadow_s": t2 - t1,
         "refine_primary_s": t3 - t2,
-        "refine_shadow_s": t4 - t3,
+        "refine_edges_s": t_edge - t3,
+        "refine_shadows_s": t4 - t_edge,
+        "refine_merge_s": t5 - t4,
+        "refined_edges": len(edge_index),
+        "refined_shadows": len(shadow_index),
+        # of the shadow edges' (pixel, direction) pairs, the share traced again
+        "refined_shadow_directions": float(np.unpackbits(active, axis=1, count=len(shadow_index)).mean())
+        if len(shadow_index)
+        else 0.0,
     }
     return transport
+
+
+def _direction_neighbours(omega):
+    """(N, 1 + `_DIRECTION_NEIGHBOURS`) int: each direction and its nearest ones (unit vectors (N, 3))."""
+    from scipy.spatial import cKDTree
+
+    k = min(len(omega), 1 + _DIRECTION_NEIGHBOURS)
+    return cKDTree(omega).query(omega, k)[1].reshape(len(omega), k)
+
+
+def _rows_of_samples(rows, spp):
+    """Indices of the samples of pixels ``rows`` (d',) int among samples stored ``spp`` per pixel: (d'·spp,) int."""
+    return (np.asarray(rows)[:, None] * spp + np.arange(spp)).ravel()

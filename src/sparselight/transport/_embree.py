@@ -164,7 +164,7 @@ def _direction_blocks(n, threads, largest):
         start += size
 
 
-def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spread=False):
+def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, disagreement=False, active=None):
     """T for the given directions: blocks of consecutive directions over a pool of `THREADS` threads.
 
     Per direction (Eq. 2), one Embree occlusion query runs over all the samples, with those facing
@@ -176,19 +176,24 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spre
     block's columns of T are written together (`_BLOCK_DIRECTIONS`). T itself is allocated by the
     first task, while the other thread starts tracing.
 
-    With ``spread``, returns (T, spread): spread (n_pixels,) float64 is the standard deviation of
-    the term ρ/π · max(0, n·ω_k) · V over each pixel's samples, averaged over the directions (what
-    `_edges.shadow_edges` reads). Each thread sums its directions in float64, so the sum's order
-    (which thread traced which block) changes its last bits only.
+    With ``disagreement``, returns (T, spread, disagree) for `_edges.shadow_edges` and the
+    refinement: spread (n_pixels,) float64 is the standard deviation of the term
+    ρ/π · max(0, n·ω_k) · V over each pixel's samples, averaged over the directions (each thread sums
+    its directions in float64, so the order of the sum changes its last bits only); disagree
+    (N, ⌈n_pixels/8⌉) uint8 holds, packed (`np.packbits`) per direction, whether some of the
+    pixel's samples receive light from ω_k and some do not. ``active``, such packed bits, traces
+    each direction for its pixels only: the others' samples get tfar < 0, and their values are 0.
     """
     origin, normal, weight = samples["origin"], samples["normal"], samples["weight"]
     n_samples = len(origin)
     omega_f = np.ascontiguousarray(omega, dtype=_EMBREE_DTYPE)
     local = threading.local()
     box = np.full(spp, 1.0 / spp, dtype=np.float32)
+    ones = np.ones(spp, dtype=np.float32)
     largest = max(1, min(_BLOCK_DIRECTIONS, _BLOCK_BYTES // (4 * n_pixels), len(omega)))
     exact_mask = tracer.mask_is_exact
     lock, spreads = threading.Lock(), []  # each thread's sum of σ over its directions
+    disagree = np.zeros((len(omega), -(-n_pixels // 8)), dtype=np.uint8) if disagreement else None
 
     def buffers():
         bufs = getattr(local, "bufs", None)
@@ -199,9 +204,10 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spre
                 "contrib": np.empty(n_samples, dtype=np.float32) if spp > 1 else None,
                 "rows": np.empty((largest, n_pixels), dtype=np.float32),
             }
-            if spread:
-                bufs["deviation"] = np.empty((n_pixels, spp), dtype=np.float32)
-                bufs["variance"] = np.empty(n_pixels, dtype=np.float32)
+            if disagreement:
+                bufs["square"] = np.empty(n_samples, dtype=np.float32)
+                bufs["lit"] = np.empty(n_samples, dtype=np.float32)
+                bufs["per_pixel"] = np.empty(n_pixels, dtype=np.float32)
                 bufs["spread"] = np.zeros(n_pixels)
                 with lock:
                     spreads.append(bufs["spread"])
@@ -219,6 +225,13 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spre
         # tfar < tnear = 0, a ray Embree skips; n·ω = +0 exactly is traced and contributes 0
         np.bitwise_and(cos.view(np.int32), _SIGN_BIT, out=tfar.view(np.int32))
         np.bitwise_or(tfar.view(np.int32), _TFAR_BITS, out=tfar.view(np.int32))
+        if active is not None:  # the samples of the pixels not traced for ω_k: tfar < 0, skipped
+            skip = np.unpackbits(active[k], count=n_pixels) == 0
+            np.bitwise_or(
+                tfar.view(np.int32),
+                np.repeat(np.where(skip, _SIGN_BIT, 0).astype(np.int32), spp),
+                out=tfar.view(np.int32),
+            )
         free = tracer.occlusion_mask(origin, w, tfar)  # −1 free, 0 in shadow or skipped
         contrib = row if spp == 1 else bufs["contrib"]
         if exact_mask:
@@ -230,13 +243,18 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spre
             np.copyto(contrib, 0, where=free != -1)  # · V
         if spp > 1:
             np.matmul(contrib.reshape(n_pixels, spp), box, out=row)  # box filter, 1/spp each
-        if spread and spp > 1:  # σ_p = √(mean_s (c_s − T_p)²), from the deviations: exactly 0 where they agree
-            dev, var = bufs["deviation"], bufs["variance"]
-            np.subtract(contrib.reshape(n_pixels, spp), row[:, None], out=dev)
-            np.multiply(dev, dev, out=dev)
-            np.matmul(dev, box, out=var)
-            np.sqrt(var, out=var)
-            bufs["spread"] += var
+        if disagreement and spp > 1:
+            # σ_p² = mean_s c_s² − T_p²: 0 exactly where the samples agree (spp a power of 2: sums of equal
+            # float32 halves are exact), and at float32 rounding elsewhere, 3e-4 T_p, far below a grey level
+            square, lit, per_pixel = bufs["square"], bufs["lit"], bufs["per_pixel"]
+            np.multiply(contrib, contrib, out=square)
+            np.matmul(square.reshape(n_pixels, spp), box, out=per_pixel)
+            np.subtract(per_pixel, np.square(row), out=per_pixel)
+            np.maximum(per_pixel, 0, out=per_pixel)
+            bufs["spread"] += np.sqrt(per_pixel, out=per_pixel)
+            np.greater(contrib, 0, out=lit)  # (matmul counts faster than any/all along an axis of spp)
+            np.matmul(lit.reshape(n_pixels, spp), ones, out=per_pixel)  # samples lit
+            disagree[k] = np.packbits((per_pixel > 0) & (per_pixel < spp))
 
     def block(span):
         start, stop = span
@@ -255,6 +273,6 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, spre
         with tqdm(total=len(omega), desc=f"transport {name}", unit="dir", disable=not progress, leave=False) as bar:
             for done in jobs:
                 bar.update(done)
-    if spread:
-        return out.result(), sum(spreads, np.zeros(n_pixels)) / max(1, len(omega))
+    if disagreement:
+        return out.result(), sum(spreads, np.zeros(n_pixels)) / max(1, len(omega)), disagree
     return out.result()

@@ -21,6 +21,10 @@ keeps of freed blocks: 2× the bound measured with glibc, `benchmarks/bench_batc
 it come the per-pixel vectors of one image (the image itself, Tᵀ's input, the harmonic images:
 about 100 bytes a pixel, not proportional to N) and each method's own N × N matrices.
 
+Adaptive sub-pixel sampling (`build_transport`'s ``adaptive_spp``) is in core only: its detector
+compares each pixel with its neighbours and scales by T's maximum, both across blocks, and
+`sparselight.batch` refuses it out of core.
+
 Two phases build the store: tasks over bands of image rows count each row's geometry pixels
 (camera rays only, 1/N of the work), then the block tasks, aligned to the chunks so that no two
 tasks write one chunk.
