@@ -172,22 +172,24 @@ def best_build_times(scene, n, spp, bounces, repeats):
 def best_adaptive_times(scene, n, spp, adaptive_spp, repeats):
     """Best of ``repeats`` uncached builds at spp, at adaptive_spp and adaptive spp → adaptive_spp, interleaved.
 
-    Returns ({"spp": s, "fine": s, "adaptive": s}, the adaptive build's timings, load averages before and after).
+    Returns ({"spp": s, "fine": s, "adaptive": s, "cpu_spp": s, ...}, the adaptive build's timings, load averages
+    before and after): best wall and best CPU (user + system, all threads) seconds of each.
     """
     import os
 
     load = [os.getloadavg()[0]]
-    best = dict.fromkeys(("spp", "fine", "adaptive"), float("inf"))
+    best = dict.fromkeys(("spp", "fine", "adaptive", "cpu_spp", "cpu_fine", "cpu_adaptive"), float("inf"))
     steps = {"fine": {}, "adaptive": {"adaptive_spp": adaptive_spp}}
     parts = None
     for r in range(repeats):
         for name in ("spp", "fine", "adaptive") if r % 2 == 0 else ("adaptive", "fine", "spp"):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             tr = build_transport(scene, n, adaptive_spp if name == "fine" else spp, cache=False, **steps.get(name, {}))
-            t = time.perf_counter() - t0
+            t, cpu = time.perf_counter() - t0, time.process_time() - c0
             if name == "adaptive" and t < best[name]:
                 parts = tr.timings
             best[name] = min(best[name], t)
+            best[f"cpu_{name}"] = min(best[f"cpu_{name}"], cpu)
             del tr
     load.append(os.getloadavg()[0])
     return best, parts, load
@@ -415,7 +417,7 @@ def main(argv=None):
         )
         head = (
             f"{'scene':<14} {'N':>5} {'adaptive':>8} {'refined':>8} {'RMS spp':>8} {'RMS fine':>8} {'RMS adapt':>9} "
-            f"{'t spp':>6} {'t fine':>6} {'t adapt':>7} {'/t spp':>6} {'load':>11}"
+            f"{'t spp':>6} {'t fine':>6} {'t adapt':>7} {'/t spp':>6} {'cpu /':>6} {'load':>11}"
         )
         print(head)
         print("-" * len(head))
@@ -428,9 +430,14 @@ def main(argv=None):
                 f"{t['scene']:<14} {t['N']:>5} {t['sampling']:>8} {t['refined_share']:8.1%} "
                 f"{rms.get(sampling(spp, None), missing):8.2f} {rms.get(sampling(fine, None), missing):8.2f} "
                 f"{rms[t['sampling']]:9.2f} {t['spp']:6.1f} {t['fine']:6.1f} {t['adaptive']:7.1f} "
-                f"{t['adaptive'] / t['spp']:6.2f} {t['load'][0]:5.1f}->{t['load'][1]:.1f}"
+                f"{t['adaptive'] / t['spp']:6.2f} {t['cpu_adaptive'] / t['cpu_spp']:6.2f} "
+                f"{t['load'][0]:5.1f}->{t['load'][1]:.1f}"
             )
-        print("RMS fine: the transport at the refined count everywhere (nan where --spp does not list it).")
+        print(
+            "RMS fine: the transport at the refined count everywhere (nan where --spp does not list it). t: wall "
+            "seconds; /t spp: the adaptive build's over the build at spp; cpu /: the same ratio of the best CPU "
+            "times (user + system, both threads), which other jobs on the machine disturb less."
+        )
     print(f"total {time.perf_counter() - t_start:.0f} s")
     if args.json:
         extra = {"timing": timing} if timing else {}

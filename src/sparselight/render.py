@@ -15,8 +15,9 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
 - **Sub-pixel samples.** Every pixel first gets S = ``spp`` samples. Where they disagree — a hit
   and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
   the pixel, or a step rather than a ramp in any of those between the pixel and its row or
-  column neighbours (`_edges`, `transport._edges`) — the pixel is rendered again with S = ``edge_spp`` samples
-  (adaptive anti-aliasing; 15-30 % of the pixels of the builtin scenes at 128²).
+  column neighbours (`_edges`; the detector is `transport._edges`, shared with the transport) —
+  the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-30 % of
+  the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
   ray per sample and source; no noise, no cell.
 - **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere

@@ -69,7 +69,7 @@ from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
 from . import _edges, _memory
 from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, check_bounces
-from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
+from ._embree import THREADS, EmbreeTracer, _zeros, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
 __all__ = [
@@ -799,7 +799,7 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
     place = np.empty(d, dtype=np.int64)
     place[np.argsort(source, kind="stable")] = np.arange(d)
     at = np.split(place, np.cumsum([len(p) for p, _ in parts])[:-1])
-    T = np.empty((d, n), dtype=np.float32)
+    T = _zeros((d, n), dtype=np.float32)  # (small pages: `_zeros`)
     T[at[0]] = T_coarse[kept]
     T[at[1]] = T_edge
     del T_edge

@@ -208,6 +208,7 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, disa
                 bufs["square"] = np.empty(n_samples, dtype=np.float32)
                 bufs["lit"] = np.empty(n_samples, dtype=np.float32)
                 bufs["per_pixel"] = np.empty(n_pixels, dtype=np.float32)
+                bufs["row_square"] = np.empty(n_pixels, dtype=np.float32)
                 bufs["spread"] = np.zeros(n_pixels)
                 with lock:
                     spreads.append(bufs["spread"])
@@ -249,7 +250,7 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, disa
             square, lit, per_pixel = bufs["square"], bufs["lit"], bufs["per_pixel"]
             np.multiply(contrib, contrib, out=square)
             np.matmul(square.reshape(n_pixels, spp), box, out=per_pixel)
-            np.subtract(per_pixel, np.square(row), out=per_pixel)
+            np.subtract(per_pixel, np.square(row, out=bufs["row_square"]), out=per_pixel)
             np.maximum(per_pixel, 0, out=per_pixel)
             bufs["spread"] += np.sqrt(per_pixel, out=per_pixel)
             np.greater(contrib, 0, out=lit)  # (matmul counts faster than any/all along an axis of spp)
