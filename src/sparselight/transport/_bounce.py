@@ -304,13 +304,17 @@ class BounceOperator:
     def n_points(self):
         return len(self.points)
 
+    @property
+    def origins(self):
+        """(M, 3) float32: the cache points stepped off their surface along their normals (shadow-ray origins)."""
+        return (self.points.astype(np.float64) + (_RAY_OFFSET * self._diagonal) * self.normals).astype(_EMBREE_DTYPE)
+
     def cache_irradiance(self, tracer, omega, progress=False, name="scene"):
         """E₀ (M, N) float32: direct irradiance max(0, n_c·ω_k) V(x_c, ω_k) at the cache points, Embree."""
         if self.n_points == 0:
             return np.zeros((0, len(omega)), dtype=np.float32)
-        origin = self.points.astype(np.float64) + (_RAY_OFFSET * self._diagonal) * self.normals
         samples = {
-            "origin": origin.astype(_EMBREE_DTYPE),
+            "origin": self.origins,
             "normal": self.normals,
             "weight": np.ones(self.n_points, dtype=np.float32),
         }
@@ -441,9 +445,9 @@ def build_bounce(scene, tracer, samples, counts, pixel_index, bounces, settings=
         Of ``scene.triangles``.
     samples : dict
         The direct transport's sub-pixel samples (``origin``, ``normal``, ``weight`` = ρ̄/π), pixel-major.
-    counts : (d,) int
-        S, the samples of each pixel (``spp``, or more where the transport refined the pixel). A pixel's
-        samples share its ``pixel_rays`` final-gather rays, ⌈pixel_rays / S⌉ each.
+    counts : int or (d,) int
+        S, the samples of each pixel: ``spp``, or per pixel (more where an adaptive transport refined
+        it). A pixel's samples share its ``pixel_rays`` final-gather rays, ⌈pixel_rays / S⌉ each.
     pixel_index : (d,) int
         The geometry pixels, in the order of the samples.
     bounces : int
@@ -474,7 +478,7 @@ def build_bounce(scene, tracer, samples, counts, pixel_index, bounces, settings=
     gray = bool(np.all(face_albedo.max(axis=1) == face_albedo.min(axis=1)))
     channels = 1 if gray else 3
     offset = _RAY_OFFSET * scene.diagonal
-    counts = np.asarray(counts, dtype=np.int64)
+    counts = np.broadcast_to(np.asarray(counts, dtype=np.int64), (d,))
     owner = np.repeat(np.arange(d), counts)  # the pixel of each sample
     live_counts = counts[owner[live]]  # S of each live sample's pixel
     r_s = -(-settings.pixel_rays // live_counts)  # final-gather rays per live sample
