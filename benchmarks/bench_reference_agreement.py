@@ -58,6 +58,28 @@ on two cores: other agents' jobs), mean RMS over the two probes:
 
 (grace 1.59 → 2.98 from K = 1 to 3, pedestrian_overpass 6.43 → 6.47); 15.8 and 16.6 s per image (2 threads,
 one run each), nearly all of it the 1000 sources' shadow rays.
+
+Adaptive sub-pixel sampling (``--adaptive-spp 16``: ``build_transport(..., adaptive_spp=16)`` from
+spp 4, beside spp 4 and 16; build times with ``--time-repeats 2``), run 2026-12-21 on two shared
+cores at load average 3.2–3.9 (other agents' jobs; the builds got about one core), the six builtin
+scenes, 128², N = 1000, mean RMS over the five probes::
+
+    python benchmarks/bench_reference_agreement.py --directions 1000 --spp 4 16 --adaptive-spp 16 \
+        --scenes teacup table-chairs flagpole chair1 chair2 couch --time-repeats 2 --cache DIR
+
+    scene         refined  spp=4  spp=16   4>16   wall s: 4 / 16 / 4>16   CPU ratio 4>16 : 4
+    teacup          13.1%   4.57    3.90   4.05         6.8 / 23.8 / 6.3                1.49
+    table-chairs    31.6%   7.73    6.36   6.44         3.1 / 11.6 / 6.6                2.12
+    flagpole         0.4%   5.47    5.42   5.46         2.2 /  8.1 / 2.7                1.13
+    chair1          18.4%   6.54    5.35   5.43         2.3 /  8.7 / 4.0                1.54
+    chair2          20.3%   6.62    5.44   5.51         2.4 /  9.5 / 4.0                1.57
+    couch           17.4%   3.73    3.22   3.35         1.7 /  6.2 / 2.7                1.52
+
+The adaptive transport goes 75–94 % of the way from 4 samples to 16 (flagpole, where 16 gains
+0.05, aside) at 1.1–2.1× the 4-sample build's CPU time (16 samples: 3.6–4.1×); the teacup's wall
+time below its 4-sample one is the load changing between runs. The largest gaps to 16 samples are
+under interior and royal_esplanade (teacup 3.46 against 3.17, 4.00 against 3.74), probes with a
+small bright source, whose shadow edges the detector finds only where they separate 4 samples.
 """
 
 import argparse

@@ -47,8 +47,13 @@ a shadow edge that falls between all S samples of a pixel and its neighbours', a
 that no sample hits (a test of steps between neighbours over the N directions would find more
 edges, but near every object some direction's shadow passes: it refines most pixels). The
 S^(−3/4) estimate is an order of magnitude, with no constant fitted. Measured by
-``benchmarks/bench_reference_agreement.py --adaptive-spp 16`` at 128², N = 1000, 4 → 16:
-MEASURED.
+``benchmarks/bench_reference_agreement.py --adaptive-spp 16`` at 128², N = 1000, 4 → 16, against
+Mitsuba under the five probes (mean RMS): 0.4 % (flagpole) to 32 % (table-chairs) of the pixels
+refined; 75–94 % of the way from 4 samples to 16 on the five scenes where 16 helps (teacup
+4.57 → 4.05, 16 samples 3.90; table-chairs 7.73 → 6.44, 6.36); builds 1.1–2.1× the 4-sample one
+(CPU time, best of 2; the 16-sample one: 3.6–4.1×). Default off: every result of the project
+was measured without it, and turning it on changes every transport and its cache key; it is the
+cheaper way to most of the 16-sample accuracy (``--adaptive-spp 16``).
 
 With ``bounces=K`` > 1 (DESIGN.md §9), T also carries the light reflected up to K − 1 times off the
 scene's Lambertian surfaces before reaching the surface seen: `sparselight.transport._bounce`
