@@ -10,7 +10,8 @@ crosses the pixel. Such a pixel is sampled again with more samples (`sparselight
   differs; their distances from the eye differ by `EDGE_DEPTH` of the nearest (a depth edge);
   and what each caller adds for its light: the spread of the sources' light (`sparselight.render`)
   or of the shadow patterns over the N directions (`shadow_edges`);
-- **across** pixels, any of those features (coverage, mean normal, albedo, distance, ...) makes a
+- **across** pixels, any of those features (coverage, mean normal, albedo, distance, and the
+  renderer's mean source light; the transport's shadows are compared within pixels only) makes a
   step rather than a ramp between the pixel and its row or column neighbours (`bends`), by the
   same tolerances (`geometry_tolerances`): an edge that falls between the few samples of a pixel
   shows there, and a pixel none of whose samples hit may lie beside one (`refine`).
