@@ -15,6 +15,46 @@ For RGB albedo, channel c of the image is ``chroma[:, c] * (T x_c)`` where chrom
 the pixel's RGB albedo to its gray albedo; this is exact wherever a pixel's samples share one
 albedo colour (everywhere but boundaries between objects of different colour).
 
+**Adaptive sub-pixel sampling** (``adaptive_spp=S′``; default off). The S stratum centres of a
+pixel are the midpoint rule for its box filter: exact for a smooth (linear) integrand, aliased
+where a silhouette, a depth edge or a shadow boundary crosses the pixel. `build_transport` then
+traces the camera rays at S and finds the pixels whose samples disagree (the detector the
+renderer uses too, `sparselight.transport._edges`):
+
+- in geometry (`_edges.geometry_stats`, `_edges.refine`): some samples hit and some miss, the
+  normals spread over 10°, the albedo differs, the distances differ by 5 %, or any of those makes
+  a step rather than a ramp to a row or column neighbour. These pixels are traced at S′ only.
+- in shadow, over the N directions (`_edges.shadow_edges`), for the other pixels, from their
+  shadow rays at S: σ_pk, the standard deviation over the samples of ρ/π · max(0, n·ω_k) · V,
+  gives an aliasing error of about σ_pk · S^(−3/4) (stratified sampling of an edge, Mitchell
+  1996); averaged over k, the pixel's expected error under a sun from a random direction. A pixel
+  whose expected error is at least 1/255 of T's maximum, one grey level of the brightest pixel
+  under that sun, is traced again at S′, for the directions where its S samples disagree (some
+  lit, some not) and the 6 nearest directions of each (a shadow boundary moves continuously with
+  ω: where it separates the samples at ω_k, it crosses the pixel, maybe between them, nearby).
+  At its other directions the samples agree, all lit or all dark, and the midpoint rule of S
+  samples is exact on a plane and second-order on a curved surface: the pixel keeps its value.
+
+A refined pixel keeps its S′ samples (`Transport.source_images` traces them); the others their S.
+The tolerances are those of a visible difference (1/255 on the scale of the paper's RMS; 10° and
+5 % far above float32 noise and far below a real crease or an object in front of another: the
+renderer's), chosen on that principle, not on results: levels of 0.5 to 4 grey levels were tried
+on the builtin scenes (the share refined and the error both move smoothly with it) and one grey
+level kept; the 6 neighbouring directions were added after a trial without them left part of the
+shadow edges' error. ``adaptive_tolerance`` scales every tolerance (0
+refines every pixel as an edge: the transport at S′; ``inf`` none: the one at S). Not detected:
+a shadow edge that falls between all S samples of a pixel and its neighbours', and a thin part
+that no sample hits (a test of steps between neighbours over the N directions would find more
+edges, but near every object some direction's shadow passes: it refines most pixels). The
+S^(−3/4) estimate is an order of magnitude, with no constant fitted. Measured by
+``benchmarks/bench_reference_agreement.py --adaptive-spp 16`` at 128², N = 1000, 4 → 16, against
+Mitsuba under the five probes (mean RMS): 0.4 % (flagpole) to 32 % (table-chairs) of the pixels
+refined; 75–94 % of the way from 4 samples to 16 on the five scenes where 16 helps (teacup
+4.57 → 4.05, 16 samples 3.90; table-chairs 7.73 → 6.44, 6.36); builds 1.1–2.1× the 4-sample one
+(CPU time, best of 2; the 16-sample one: 3.6–4.1×). Default off: every result of the project
+was measured without it, and turning it on changes every transport and its cache key; it is the
+cheaper way to most of the 16-sample accuracy (``--adaptive-spp 16``).
+
 With ``bounces=K`` > 1 (DESIGN.md §9), T also carries the light reflected up to K − 1 times off the
 scene's Lambertian surfaces before reaching the surface seen: `sparselight.transport._bounce`
 (a surface cache, gather operators traced once, bounced by sparse products; its estimator, bias,
@@ -32,9 +72,9 @@ from threadpoolctl import threadpool_limits
 from .._arrays import readonly
 from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
-from . import _memory
+from . import _edges, _memory
 from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, check_bounces
-from ._embree import THREADS, EmbreeTracer, primary_samples, trace_sources
+from ._embree import THREADS, EmbreeTracer, _zeros, primary_samples, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
 __all__ = [
@@ -65,6 +105,11 @@ _ADJOINT_ROWS = 64
 # Camera rays traced, at most this many per side, to estimate the geometry's share of the pixels
 # before a transport too large for the memory is refused (`_check_memory_before_tracing`).
 _COVERAGE_PROBE = 64
+# A pixel refined for its shadows is traced again at the directions where its samples disagree, and at
+# the nearest directions of each: a shadow boundary moves continuously with the direction, so where it
+# separates the samples at ω_k it crosses the pixel, maybe between the samples, at the neighbours of ω_k.
+# Six: the cells around a cell of a near-uniform grid (a Fibonacci spiral's are hexagons, mostly).
+_DIRECTION_NEIGHBOURS = 6
 
 
 def _check_directions(n):
@@ -72,10 +117,23 @@ def _check_directions(n):
         raise InputError(f"the number of directions must be an integer in [1, {MAX_DIRECTIONS}]; got {n!r}")
 
 
-def _check_spp(spp):
+def _check_spp(spp, name="spp"):
     s = int(round(np.sqrt(spp))) if isinstance(spp, (int, np.integer)) and spp > 0 else 0
     if isinstance(spp, bool) or s * s != spp or not 1 <= spp <= MAX_SPP:
-        raise InputError(f"spp must be a square number in [1, {MAX_SPP}] (1, 4, 9, 16, ...); got {spp!r}")
+        raise InputError(f"{name} must be a square number in [1, {MAX_SPP}] (1, 4, 9, 16, ...); got {spp!r}")
+
+
+def _check_adaptive(spp, adaptive_spp, tolerance):
+    """``(adaptive_spp, tolerance)`` of an adaptive build, checked; None when no pixel is to be refined."""
+    if adaptive_spp is None:
+        return None
+    _check_spp(adaptive_spp, "adaptive_spp")
+    if adaptive_spp < spp:
+        raise InputError(f"adaptive_spp must be at least spp = {spp}; got {adaptive_spp}")
+    number = not isinstance(tolerance, bool) and isinstance(tolerance, (int, float, np.integer, np.floating))
+    if not number or not tolerance >= 0:  # NaN too
+        raise InputError(f"adaptive_tolerance must be a number >= 0; got {tolerance!r}")
+    return None if adaptive_spp == spp else (int(adaptive_spp), float(tolerance))
 
 
 class Transport:
@@ -97,12 +155,31 @@ class Transport:
     chroma : (d, 3) float32
         RGB albedo over gray albedo per pixel (ones for gray scenes).
     spp : int
-        Sub-pixel samples per pixel.
+        Sub-pixel samples per pixel (of the pixels not refined).
+    adaptive_spp : int or None
+        Sub-pixel samples of the refined pixels; None for a transport sampled at ``spp`` everywhere.
+    refined : (d,) bool
+        The pixels sampled at ``adaptive_spp`` (module docstring: adaptive sub-pixel sampling; a
+        shadow edge's row takes those samples at the directions where its ``spp`` ones disagreed).
     bounces : int
         K, surface interactions per light path (1: direct light only; DESIGN.md §9).
     """
 
-    def __init__(self, scene, omega, solid_angle, T, pixel_index, chroma, samples, spp, *, bounce=None):
+    def __init__(
+        self,
+        scene,
+        omega,
+        solid_angle,
+        T,
+        pixel_index,
+        chroma,
+        samples,
+        spp,
+        *,
+        bounce=None,
+        refined=None,
+        adaptive_spp=None,
+    ):
         self.scene = scene
         self.omega = readonly(np.asarray(omega, dtype=np.float64))
         self.solid_angle = readonly(np.asarray(solid_angle, dtype=np.float64))
@@ -111,6 +188,8 @@ class Transport:
         self.chroma = readonly(np.asarray(chroma, dtype=np.float32))
         self._samples = {k: readonly(v) for k, v in samples.items()}
         self.spp = int(spp)
+        self.adaptive_spp = None if adaptive_spp is None else int(adaptive_spp)
+        self.refined = readonly(np.zeros(len(self.T), dtype=bool) if refined is None else np.asarray(refined, bool))
         self._bounce = bounce  # `BounceOperator` of the interreflections (K > 1), else None
         self.bounces = 1 if bounce is None else bounce.bounces
         self.timings = {}
@@ -129,7 +208,27 @@ class Transport:
     def __repr__(self):
         h, w = self.image_shape
         k = f", bounces={self.bounces}" if self.bounces > 1 else ""
-        return f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{k})"
+        a = f", adaptive_spp={self.adaptive_spp} ({self.refined_share:.1%} refined)" if self.adaptive_spp else ""
+        return (
+            f"Transport({self.scene.name!r}, {w}x{h}, d={self.n_pixels}, N={self.n_directions}, spp={self.spp}{a}{k})"
+        )
+
+    @property
+    def refined_share(self):
+        """The share of the geometry pixels sampled at ``adaptive_spp``, in [0, 1]."""
+        return float(np.mean(self.refined)) if self.n_pixels else 0.0
+
+    @cached_property
+    def _sample_counts(self):
+        """(d,) int64: the sub-pixel samples of each pixel, in the pixel-major order of ``_samples``."""
+        return readonly(np.where(self.refined, self.adaptive_spp or self.spp, self.spp).astype(np.int64))
+
+    def _sample_rows(self, rows):
+        """Indices (into ``_samples``) of the samples of the pixels ``rows`` (d',) int, pixel after pixel."""
+        counts = self._sample_counts
+        first = np.cumsum(counts) - counts
+        n = counts[rows]
+        return np.repeat(first[rows] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
 
     @property
     def bounce_settings(self):
@@ -158,10 +257,10 @@ class Transport:
         (shading), so a pixel of a surface with albedo A shows A/ρ_p times what the transport
         predicts. A weighted `subset` (rows scaled by √w_p) reports √w_p times it.
         """
-        weight = self._samples["weight"].astype(np.float64).reshape(-1, self.spp)  # ρ/π per sample
-        hit = np.any(self._samples["normal"] != 0, axis=1).reshape(-1, self.spp)
-        n_hit = hit.sum(axis=1)
-        gray = np.divide(np.pi * weight.sum(axis=1), n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
+        first = np.cumsum(self._sample_counts) - self._sample_counts
+        weight = np.add.reduceat(self._samples["weight"].astype(np.float64), first)  # Σ ρ/π over the samples
+        n_hit = np.add.reduceat(np.any(self._samples["normal"] != 0, axis=1).astype(np.int64), first)
+        gray = np.divide(np.pi * weight, n_hit, out=np.zeros(len(n_hit)), where=n_hit > 0)
         return readonly(gray[:, None] * self.chroma.astype(np.float64))
 
     @property
@@ -200,7 +299,7 @@ class Transport:
                 raise ValueError(f"weights must be finite, non-negative and of shape {rows.shape}; got {w.shape}")
             scale = np.sqrt(w)
             T = T * scale.astype(np.float32)[:, None]
-        sample_rows = (rows[:, None] * self.spp + np.arange(self.spp)).ravel()
+        sample_rows = self._sample_rows(rows)
         samples = {k: v[sample_rows] for k, v in self._samples.items()}
         bounce = None if self._bounce is None else self._bounce.subset(rows, scale)
         sub = Transport(
@@ -213,9 +312,12 @@ class Transport:
             samples,
             self.spp,
             bounce=bounce,
+            refined=self.refined[rows],
+            adaptive_spp=self.adaptive_spp,
         )
         if weights is not None:
-            sub._samples["weight"] = (samples["weight"] * np.repeat(np.sqrt(w), self.spp)).astype(np.float32)
+            scale_s = np.repeat(np.sqrt(w), self._sample_counts[rows])
+            sub._samples["weight"] = (samples["weight"] * scale_s).astype(np.float32)
         sub.__dict__["_tracer"] = self._tracer
         return sub
 
@@ -264,7 +366,18 @@ class Transport:
             transport's interreflections (its cache's direct irradiance traced at ``omega`` too).
         """
         omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
-        images = trace_sources(self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name)
+        if not self.refined.any():
+            images = trace_sources(
+                self._tracer, self._samples, omega, self.n_pixels, self.spp, progress, self.scene.name
+            )
+        else:  # the pixels of each sample count apart
+            images = np.empty((self.n_pixels, len(omega)), dtype=np.float32)
+            for spp in np.unique(self._sample_counts):
+                rows = np.flatnonzero(self._sample_counts == spp)
+                samples = {k: v[self._sample_rows(rows)] for k, v in self._samples.items()}
+                images[rows] = trace_sources(
+                    self._tracer, samples, omega, len(rows), int(spp), progress, self.scene.name
+                )
         if self._bounce is not None:
             images += self._bounce.images(self._tracer, omega, progress, self.scene.name)
         return images
@@ -368,10 +481,11 @@ def object_coverage(scene, spp=4):
     return (counts / spp).reshape(cam.height, cam.width, len(scene.objects))
 
 
-def _describe(scene, n_directions, spp, bounces=1):
+def _describe(scene, n_directions, spp, bounces=1, adaptive=None):
     cam = scene.camera
     k = f", bounces={bounces}" if bounces > 1 else ""
-    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}{k}"
+    a = f", adaptive_spp={adaptive[0]}" if adaptive else ""
+    return f"the transport of scene {scene.name!r} at {cam.width}x{cam.height}, N={n_directions}, spp={spp}{a}{k}"
 
 
 def _check_memory_before_tracing(scene, n_directions, spp):
@@ -414,6 +528,8 @@ def build_transport(
     progress=False,
     bounces=DEFAULT_BOUNCES,
     bounce_settings=None,
+    adaptive_spp=None,
+    adaptive_tolerance=1.0,
 ):
     """Ray trace (or load from the cache) the light transport of a scene.
 
@@ -442,6 +558,16 @@ def build_transport(
         read from or written to the cache). Its cache entry is keyed by K and ``bounce_settings``.
     bounce_settings : BounceSettings, optional
         Rays and cache points of the interreflections (defaults: `BounceSettings`); unused for K = 1.
+    adaptive_spp : int, optional
+        Adaptive sub-pixel sampling (module docstring): pixels whose ``spp`` samples disagree (a
+        silhouette, a depth edge, a shadow boundary under some of the directions) are traced again
+        with ``adaptive_spp`` samples, a square number ≥ spp; the share refined is the transport's
+        `Transport.refined_share`. None (default) or ``spp`` samples every pixel at ``spp``, as
+        before. Part of the cache key; the interreflections (K > 1) gather from the same samples.
+    adaptive_tolerance : float, default=1.0
+        A factor on every tolerance of the detector (`sparselight.transport._edges`): smaller
+        refines more pixels, 0 every one (then the transport is the one at ``adaptive_spp``), ``inf``
+        none (the one at ``spp``). Part of the cache key.
 
     Returns
     -------
@@ -450,7 +576,7 @@ def build_transport(
     Raises
     ------
     InputError
-        For out-of-range N, spp or K, a camera that sees no geometry, and a transport that would not
+        For out-of-range N, spp, adaptive_spp or K, a camera that sees no geometry, and a transport that would not
         fit in memory (`sparselight.transport._memory`: half the available memory, or
         ``$SPARSELIGHT_MAX_MEMORY``), checked before it is allocated.
     """
@@ -465,20 +591,25 @@ def build_transport(
             raise InputError("light directions must lie on the upper hemisphere (z > 0)")
         solid_angle = np.full(len(omega), 2 * np.pi / len(omega))
     _check_spp(spp)
+    adaptive = _check_adaptive(spp, adaptive_spp, adaptive_tolerance)
     check_bounces(bounces)
     settings = BounceSettings() if bounce_settings is None else bounce_settings
     if not isinstance(settings, BounceSettings):
         raise InputError(f"bounce_settings must be a BounceSettings; got {type(settings).__name__}")
-    return _build(scene, omega, solid_angle, spp, cache, progress, int(bounces), settings)
+    return _build(scene, omega, solid_angle, spp, cache, progress, int(bounces), settings, adaptive)
 
 
-def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=None):
-    """`build_transport` after its checks: from the cache, or traced (and then cached)."""
+def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=None, adaptive=None):
+    """`build_transport` after its checks: from the cache, or traced (and then cached).
+
+    ``adaptive``: ``(adaptive_spp, tolerance)`` for adaptive sub-pixel sampling, else None.
+    """
     n = len(omega)
-    what = _describe(scene, n, spp, bounces)
+    what = _describe(scene, n, spp, bounces, adaptive)
     entry = None
     if cache:
-        extra = settings.key(bounces) if bounces > 1 else None
+        keys = [_edges.detector_key(*adaptive) if adaptive else None, settings.key(bounces) if bounces > 1 else None]
+        extra = ";".join(k for k in keys if k) or None  # None: the key of a transport without either
         folder = default_cache_dir() if cache is True else Path(cache)
         entry = CacheEntry.for_transport(folder, scene, omega, spp, extra)
         if entry.npz.is_file():  # loading reads the arrays into memory
@@ -504,13 +635,17 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
                 samples,
                 int(meta["spp"]),
                 bounce=bounce,
+                refined=arrays.get("refined"),
+                adaptive_spp=meta.get("adaptive_spp"),
             )
             transport.timings = {**meta.get("timings", {}), "cached": True}
             transport._cache_entry = CacheEntry(entry.npz, entry.meta, meta["sha256"])
             return transport
 
     if bounces > 1:
-        transport = _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what)
+        transport = _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what, adaptive)
+    elif adaptive:
+        transport = _build_adaptive(scene, omega, solid_angle, spp, progress, *adaptive)
     else:
         transport = _build_direct(scene, omega, solid_angle, spp, progress)
     if entry is not None:
@@ -526,6 +661,9 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
         if bounces > 1:
             arrays.update({f"bounce_{k}": v for k, v in transport._bounce.arrays().items()})
             meta.update(bounces=bounces, bounce_settings=asdict(settings))
+        if adaptive:
+            arrays["refined"] = transport.refined
+            meta.update(adaptive_spp=adaptive[0], adaptive_tolerance=adaptive[1])
         try:
             transport._cache_entry = entry.save(arrays, transport._samples, meta)
         except OSError as exc:  # a cache folder that cannot be written: go on without it
@@ -533,12 +671,14 @@ def _build(scene, omega, solid_angle, spp, cache, progress, bounces=1, settings=
     return transport
 
 
-def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what):
+def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, settings, what, adaptive=None):
     """T_K = T₁ + the interreflections (`_bounce`), T₁ from the cache or traced (and cached)."""
-    direct = _build(scene, omega, solid_angle, spp, cache, progress)
+    direct = _build(scene, omega, solid_angle, spp, cache, progress, adaptive=adaptive)
     tracer = direct._tracer
     t0 = time.perf_counter()
-    operator, timings = build_bounce(scene, tracer, direct._samples, spp, direct.pixel_index, bounces, settings, what)
+    operator, timings = build_bounce(
+        scene, tracer, direct._samples, direct._sample_counts, direct.pixel_index, bounces, settings, what
+    )
     operator.check_memory(len(omega), what)
     t1 = time.perf_counter()
     E0 = operator.cache_irradiance(tracer, omega, progress, scene.name)
@@ -548,7 +688,17 @@ def _build_bounced(scene, omega, solid_angle, spp, cache, progress, bounces, set
     np.add(T, direct.T, out=T)
     t3 = time.perf_counter()
     transport = Transport(
-        scene, omega, solid_angle, T, direct.pixel_index, direct.chroma, direct._samples, spp, bounce=operator
+        scene,
+        omega,
+        solid_angle,
+        T,
+        direct.pixel_index,
+        direct.chroma,
+        direct._samples,
+        spp,
+        bounce=operator,
+        refined=direct.refined,
+        adaptive_spp=direct.adaptive_spp,
     )
     transport.__dict__["_tracer"] = tracer
     transport.timings = {
@@ -579,3 +729,139 @@ def _build_direct(scene, omega, solid_angle, spp, progress):
     transport.__dict__["_tracer"] = tracer
     transport.timings = {"primary_s": t1 - t0, "shadow_s": t2 - t1}
     return transport
+
+
+def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tolerance):
+    """T₁ with adaptive sub-pixel sampling (module docstring): traced at ``spp``, refined at ``adaptive_spp``.
+
+    The camera rays at ``spp`` give the geometric edges (`_edges.geometry_stats`, `_edges.refine`),
+    traced at ``adaptive_spp`` only. The other pixels' shadow rays at ``spp`` give their rows of T,
+    their spread (`_edges.shadow_edges`) and, per direction, whether their samples disagree; the
+    pixels of shadow edges are traced again at ``adaptive_spp`` for those directions only. Rows stay
+    in pixel order, samples pixel-major.
+    """
+    n = len(omega)
+    what = _describe(scene, n, spp, adaptive=(adaptive_spp, tolerance))
+    _check_memory_before_tracing(scene, n, spp)
+    cam = scene.camera
+    t0 = time.perf_counter()
+    tracer, pixel_index, chroma, samples = primary_samples(scene, spp, shading=True)
+    geometric, features = _edges.geometry_stats(samples, spp, cam.center, tolerance)
+    edges = _edges.refine(
+        pixel_index, geometric, features, _edges.geometry_tolerances(features, tolerance), (cam.height, cam.width)
+    )
+    coarse = np.flatnonzero(~np.isin(pixel_index, edges))  # rows of pixel_index traced at spp
+    samples = {k: samples[k][_rows_of_samples(coarse, spp)] for k in ("origin", "normal", "weight")}
+    _memory.check_memory(
+        _memory.transport_bytes(len(coarse), n, spp, THREADS) + n * len(coarse) // 8,
+        f"T: {len(coarse):,} pixels x {n} directions x 4 bytes",
+        what,
+    )
+    t1 = time.perf_counter()
+    if len(coarse):
+        T_coarse, spread, disagree = trace_sources(
+            tracer, samples, omega, len(coarse), spp, progress, scene.name, disagreement=True
+        )
+    else:  # every pixel is an edge
+        T_coarse, spread, disagree = np.zeros((0, n), dtype=np.float32), np.zeros(0), np.zeros((n, 0), np.uint8)
+    shadow = np.flatnonzero(_edges.shadow_edges(spread, spp, float(T_coarse.max(initial=0.0)), tolerance))
+    t2 = time.perf_counter()
+    _, edge_index, edge_chroma, edge_samples = primary_samples(scene, adaptive_spp, pixels=edges, tracer=tracer)
+    _, shadow_index, shadow_chroma, shadow_samples = primary_samples(
+        scene, adaptive_spp, pixels=pixel_index[coarse[shadow]], tracer=tracer
+    )
+    shadow = shadow[np.isin(pixel_index[coarse[shadow]], shadow_index)]  # (all, unless no finer sample hits)
+    kept = np.setdiff1d(np.arange(len(coarse)), shadow)  # rows of T_coarse that stay as they are
+    d = len(kept) + len(edge_index) + len(shadow_index)
+    if d == 0:
+        raise InputError(f"scene {scene.name!r}: the camera sees no geometry (every camera ray misses)")
+    fine = len(edge_index) + len(shadow_index)
+    _memory.check_memory(
+        4 * n * (len(coarse) + d) + _memory.transport_bytes(fine, n, adaptive_spp, THREADS),
+        f"T: {d:,} geometry pixels x {n} directions x 4 bytes, {fine:,} of them refined, and the "
+        f"{len(coarse):,} rows traced before",
+        what,
+    )
+    # per direction, the shadow edges' pixels whose samples at spp disagree there or at a neighbouring
+    # direction (`_DIRECTION_NEIGHBOURS`): packed bits over shadow_index
+    disagree = np.stack([np.packbits(np.unpackbits(row, count=len(coarse))[shadow]) for row in disagree])
+    active = np.bitwise_or.reduce(disagree[_direction_neighbours(omega)], axis=1)
+    del disagree
+    t3 = time.perf_counter()
+
+    def trace(index, fine_samples, **kw):
+        if not len(index):
+            return np.zeros((0, n), dtype=np.float32)
+        return trace_sources(tracer, fine_samples, omega, len(index), adaptive_spp, progress, scene.name, **kw)
+
+    T_edge = trace(edge_index, edge_samples)
+    t_edge = time.perf_counter()
+    T_shadow = trace(shadow_index, shadow_samples, active=active)
+    t4 = time.perf_counter()
+    # rows in pixel order: the coarse rows kept, the edges', the shadow edges', each put in its place
+    parts = [(pixel_index[coarse[kept]], spp), (edge_index, adaptive_spp), (shadow_index, adaptive_spp)]
+    source = np.concatenate([p for p, _ in parts])
+    place = np.empty(d, dtype=np.int64)
+    place[np.argsort(source, kind="stable")] = np.arange(d)
+    at = np.split(place, np.cumsum([len(p) for p, _ in parts])[:-1])
+    T = _zeros((d, n), dtype=np.float32)  # (small pages: `_zeros`)
+    T[at[0]] = T_coarse[kept]
+    T[at[1]] = T_edge
+    del T_edge
+    for a in range(0, len(shadow), _BLOCK_ROWS):  # where its samples at spp agreed, a shadow edge keeps its value
+        b = min(a + _BLOCK_ROWS, len(shadow))
+        traced = np.unpackbits(active[:, a // 8 : -(-b // 8)], axis=1, count=b - a).T.astype(bool)
+        T[at[2][a:b]] = np.where(traced, T_shadow[a:b], T_coarse[shadow[a:b]])
+    del T_coarse, T_shadow
+    refined = np.zeros(d, dtype=bool)
+    refined[np.concatenate(at[1:])] = True
+    all_chroma = np.empty((d, 3), dtype=chroma.dtype)
+    all_chroma[place] = np.concatenate([chroma[coarse[kept]], edge_chroma, shadow_chroma])
+    owner = np.concatenate([np.repeat(rows, count) for rows, (_, count) in zip(at, parts)])
+    order = np.argsort(owner, kind="stable")  # pixel-major, each pixel's samples in stratum order
+    all_samples = {
+        k: np.concatenate([samples[k][_rows_of_samples(kept, spp)], edge_samples[k], shadow_samples[k]])[order]
+        for k in samples
+    }
+    t5 = time.perf_counter()
+    transport = Transport(
+        scene,
+        omega,
+        solid_angle,
+        T,
+        np.sort(source),
+        all_chroma,
+        all_samples,
+        spp,
+        refined=refined,
+        adaptive_spp=adaptive_spp,
+    )
+    transport.__dict__["_tracer"] = tracer
+    transport.timings = {
+        "primary_s": t1 - t0,
+        "shadow_s": t2 - t1,
+        "refine_primary_s": t3 - t2,
+        "refine_edges_s": t_edge - t3,
+        "refine_shadows_s": t4 - t_edge,
+        "refine_merge_s": t5 - t4,
+        "refined_edges": len(edge_index),
+        "refined_shadows": len(shadow_index),
+        # of the shadow edges' (pixel, direction) pairs, the share traced again
+        "refined_shadow_directions": float(np.unpackbits(active, axis=1, count=len(shadow_index)).mean())
+        if len(shadow_index)
+        else 0.0,
+    }
+    return transport
+
+
+def _direction_neighbours(omega):
+    """(N, 1 + `_DIRECTION_NEIGHBOURS`) int: each direction and its nearest ones (unit vectors (N, 3))."""
+    from scipy.spatial import cKDTree
+
+    k = min(len(omega), 1 + _DIRECTION_NEIGHBOURS)
+    return cKDTree(omega).query(omega, k)[1].reshape(len(omega), k)
+
+
+def _rows_of_samples(rows, spp):
+    """Indices of the samples of pixels ``rows`` (d',) int among samples stored ``spp`` per pixel: (d'·spp,) int."""
+    return (np.asarray(rows)[:, None] * spp + np.arange(spp)).ravel()

@@ -21,6 +21,10 @@ keeps of freed blocks: 2× the bound measured with glibc, `benchmarks/bench_batc
 it come the per-pixel vectors of one image (the image itself, Tᵀ's input, the harmonic images:
 about 100 bytes a pixel, not proportional to N) and each method's own N × N matrices.
 
+Adaptive sub-pixel sampling (`build_transport`'s ``adaptive_spp``) is in core only: its detector
+compares each pixel with its neighbours and scales by T's maximum, both across blocks, and
+`sparselight.batch` refuses it out of core.
+
 Two phases build the store: tasks over bands of image rows count each row's geometry pixels
 (camera rays only, 1/N of the work), then the block tasks, aligned to the chunks so that no two
 tasks write one chunk.
@@ -494,6 +498,7 @@ class BlockedTransport(Transport):
         self.scene = scene
         self.path = Path(path)
         self.spp = int(spp)
+        self.adaptive_spp = None  # adaptive sub-pixel sampling is in core only (`sparselight.batch` refuses it here)
         self.block_rows = int(block_rows)
         group = zarr.open_group(str(self.path), mode="r")
         self.omega = readonly(group["omega"][:])
@@ -504,6 +509,7 @@ class BlockedTransport(Transport):
         pixel_index, chroma = group["pixel_index"][:], group["chroma"][:]
         self.pixel_index = readonly(pixel_index if rows is None else pixel_index[self._rows])
         self.chroma = readonly(chroma if rows is None else chroma[self._rows])
+        self.refined = readonly(np.zeros(len(self.pixel_index), dtype=bool))
         self._samples = None
         self.timings = {}
         self._cache_entry = None
