@@ -211,8 +211,9 @@ def test_a_value_of_another_json_type_is_refused_naming_the_key(folder, data):
     parts = data.draw(st.sampled_from([p for p in _nodes(doc) if not _path(p).startswith("params.")]))
     original = _get(doc, parts)
     value = data.draw(_json_values().filter(lambda v: _json_type(v) != _json_type(original)))
-    if re.search(r"\.(albedo|scale)$", _path(parts)) and isinstance(value, list):
-        return  # the other form of a number-or-3-numbers field: checked by the valid-file tests
+    either_form = {_json_type(original), _json_type(value)} <= {"number", "list"}
+    if re.search(r"\.(albedo|scale)$", _path(parts)) and either_form:
+        return  # the other form of a number-or-3-numbers field (either way): checked by the valid-file tests
     path = write_json_file(folder, name, _mutated(doc, parts, value))
     with pytest.raises(InputError) as info:
         loader(path)
