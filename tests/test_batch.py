@@ -2,7 +2,6 @@
 
 import csv
 import json
-import logging
 
 import numpy as np
 import pytest
@@ -33,15 +32,10 @@ SUNS = [_unit([np.cos(a), np.sin(a), 1.2]) for a in np.radians([10, 60, 110, 160
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",
-        silence_logs=logging.ERROR,
-    ) as cluster:
+    pytest.importorskip("distributed")
+    from sparselight.batch import local_cluster
+
+    with local_cluster(2) as cluster:
         yield cluster.scheduler_address
 
 
