@@ -74,7 +74,7 @@ from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
 from . import _edges, _memory
 from ._bounce import MAX_BOUNCES, BounceOperator, BounceSettings, build_bounce, check_bounces
-from ._embree import THREADS, EmbreeTracer, _zeros, primary_samples, trace_sources
+from ._embree import THREADS, EmbreeTracer, _zeros, primary_samples, sample_rows, trace_sources
 from .cache import CacheEntry, default_cache_dir, warn_unwritable
 
 __all__ = [
@@ -225,10 +225,7 @@ class Transport:
 
     def _sample_rows(self, rows):
         """Indices (into ``_samples``) of the samples of the pixels ``rows`` (d',) int, pixel after pixel."""
-        counts = self._sample_counts
-        first = np.cumsum(counts) - counts
-        n = counts[rows]
-        return np.repeat(first[rows] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+        return sample_rows(self._sample_counts, rows)
 
     @property
     def bounce_settings(self):
@@ -751,7 +748,7 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
         pixel_index, geometric, features, _edges.geometry_tolerances(features, tolerance), (cam.height, cam.width)
     )
     coarse = np.flatnonzero(~np.isin(pixel_index, edges))  # rows of pixel_index traced at spp
-    samples = {k: samples[k][_rows_of_samples(coarse, spp)] for k in ("origin", "normal", "weight")}
+    samples = {k: samples[k][sample_rows(spp, coarse)] for k in ("origin", "normal", "weight")}
     _memory.check_memory(
         _memory.transport_bytes(len(coarse), n, spp, THREADS) + n * len(coarse) // 8,
         f"T: {len(coarse):,} pixels x {n} directions x 4 bytes",
@@ -820,7 +817,7 @@ def _build_adaptive(scene, omega, solid_angle, spp, progress, adaptive_spp, tole
     owner = np.concatenate([np.repeat(rows, count) for rows, (_, count) in zip(at, parts)])
     order = np.argsort(owner, kind="stable")  # pixel-major, each pixel's samples in stratum order
     all_samples = {
-        k: np.concatenate([samples[k][_rows_of_samples(kept, spp)], edge_samples[k], shadow_samples[k]])[order]
+        k: np.concatenate([samples[k][sample_rows(spp, kept)], edge_samples[k], shadow_samples[k]])[order]
         for k in samples
     }
     t5 = time.perf_counter()
@@ -860,8 +857,3 @@ def _direction_neighbours(omega):
 
     k = min(len(omega), 1 + _DIRECTION_NEIGHBOURS)
     return cKDTree(omega).query(omega, k)[1].reshape(len(omega), k)
-
-
-def _rows_of_samples(rows, spp):
-    """Indices of the samples of pixels ``rows`` (d',) int among samples stored ``spp`` per pixel: (d'·spp,) int."""
-    return (np.asarray(rows)[:, None] * spp + np.arange(spp)).ravel()

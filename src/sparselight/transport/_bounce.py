@@ -90,7 +90,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from . import _memory
-from ._embree import _EMBREE_DTYPE, _RAY_OFFSET, THREADS, trace_sources
+from ._embree import _EMBREE_DTYPE, _RAY_OFFSET, THREADS, sample_rows, trace_sources
 
 __all__ = ["BounceSettings", "BounceOperator", "build_bounce", "check_bounces", "MAX_BOUNCES"]
 
@@ -427,11 +427,10 @@ def _sample_faces(scene, counts, pixel_index):
     cam = scene.camera
     tracer = EmbreeTracer(scene.triangles)
     prim = np.empty(int(np.sum(counts)), dtype=np.int64)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     for spp in np.unique(counts):
         rows = np.flatnonzero(counts == spp)
         eye, dirs = cam.rays(cam.pixel_samples(int(spp), pixel_index[rows]))
-        prim[(first[rows, None] + np.arange(spp)).ravel()] = tracer.intersect(np.broadcast_to(eye, dirs.shape), dirs)[0]
+        prim[sample_rows(counts, rows)] = tracer.intersect(np.broadcast_to(eye, dirs.shape), dirs)[0]
     return prim
 
 

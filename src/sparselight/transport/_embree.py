@@ -16,7 +16,7 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import InputError
 
-__all__ = ["EmbreeTracer", "THREADS", "primary_samples", "trace_sources"]
+__all__ = ["EmbreeTracer", "THREADS", "primary_samples", "sample_rows", "trace_sources"]
 
 # Embree works in float32. A shadow ray starting exactly on its surface can hit that surface again
 # (shadow acne), so origins step off along the normal by a distance proportional to the scene's size:
@@ -152,6 +152,21 @@ def _zeros(shape, dtype=np.float32):
         return np.zeros(shape, dtype)
     buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | mmap.MAP_POPULATE)
     return np.frombuffer(buf, dtype).reshape(shape)  # anonymous pages read as zero; unmapped with the array
+
+
+def sample_rows(counts, rows):
+    """Indices of the samples of pixels ``rows`` (d',) int among samples stored pixel-major: (Σ counts[rows],) int.
+
+    ``counts`` is the number of samples of every pixel, (d,) int, or one int S for S per pixel (as
+    `primary_samples` returns them); each pixel's samples keep their order.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    if np.ndim(counts) == 0:
+        return (rows[:, None] * int(counts) + np.arange(int(counts))).ravel()
+    counts = np.asarray(counts, dtype=np.int64)
+    first = np.cumsum(counts) - counts
+    n = counts[rows]
+    return np.repeat(first[rows] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
 
 
 def _direction_blocks(n, threads, largest):
