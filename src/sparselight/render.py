@@ -366,10 +366,17 @@ def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, s
     return out
 
 
-def _source_irradiance(tracer, origin, normal, directions, irradiance, name, progress_bar):
-    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per sample (n, C) float64, shadow rays in blocks of sources."""
+def _source_irradiance(tracer, origin, normal, lighting, name, progress_bar):
+    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per point (n, C) float64 over ``lighting``'s sources, shadow rays in blocks.
+
+    Sources below the horizon are ignored (DESIGN.md §1).
+    """
+    up = lighting.directions[:, 2] > 0
+    directions, irradiance = lighting.directions[up], lighting.irradiance[up]
     n = len(origin)
     out = np.zeros((n, irradiance.shape[1]))
+    if n == 0:
+        return out
     unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
     block = max(1, _SOURCE_BYTES // (4 * n))
     for start in range(0, len(directions), block):
@@ -418,13 +425,10 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
     _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
     hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
     origin, normal = samples["origin"][hit], samples["normal"][hit]
-    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
-    directions, source_e = lighting.directions[up], lighting.irradiance[up]
     albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
     brdf = albedo.astype(np.float64) / np.pi
     direct = np.zeros((len(samples["normal"]), channels))
-    if len(directions) and len(hit):
-        direct[hit] = brdf * _source_irradiance(tracer, origin, normal, directions, source_e, scene.name, bar)
+    direct[hit] = brdf * _source_irradiance(tracer, origin, normal, lighting, scene.name, bar)
     radiance = direct.copy()
     if lighting.sh.shape[1] and np.any(lighting.sh != 0) and len(hit):
         # E₀ once per face and side seen (a face seen from its back has the flipped normal)
@@ -483,11 +487,7 @@ def _interreflections(scene, tracer, lighting, spp, rays, bounces, settings, bar
         return pixel_index, np.zeros((len(pixel_index), channels))
     origin, normal = operator.origins, operator.normals
     E0 = np.zeros((m, channels))
-    up = lighting.directions[:, 2] > 0  # DESIGN.md §1: sources below the horizon are ignored
-    if np.any(up):
-        E0 += _source_irradiance(
-            tracer, origin, normal, lighting.directions[up], lighting.irradiance[up], scene.name, bar
-        )
+    E0 += _source_irradiance(tracer, origin, normal, lighting, scene.name, bar)
     if lighting.sh.shape[1] and np.any(lighting.sh != 0):
         sides, which = np.unique(normal, axis=0, return_inverse=True)  # E₀ of the sky once per normal
         unoccluded = _unoccluded_irradiance(sides.astype(np.float64), lighting.sh)[which.reshape(-1)]
