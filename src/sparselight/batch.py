@@ -258,7 +258,7 @@ def fit_frame(transport, frame, spec, out_path, key):
         notes = sorted({f"{c.category.__name__}: {c.message}" for c in caught})
         row.update(status="ok", rms255=rms, n_pixels=len(prep.rows), error="; ".join(notes), **_summary_row(lighting))
     except Exception as exc:  # noqa: BLE001 - a bad frame is a row of the table, the run goes on
-        row.update(status="failed", error=f"{type(exc).__name__}: {exc}".replace("\n", " "))
+        row.update(_failed_row(frame, exc))
     row["seconds"] = time.perf_counter() - t0
     return row
 
