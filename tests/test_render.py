@@ -130,6 +130,32 @@ def test_a_directional_source_matches_the_transport_source_image():
     assert not np.any(render_lighting(scene, below, quality="draft"))
 
 
+def test_many_sources_are_sampled_without_bias():
+    # 200 sources (one of them strong) at draft: the 8 strongest traced exactly, the other 192 by
+    # 8 importance-sampled shadow rays per sample. Where the pixel's 4 and 16 samples agree, the
+    # mean over seeds is the transport's exact image Σ_k E_k T[:, k] within 4 standard errors.
+    scene = box_scene()
+    rng = np.random.default_rng(7)
+    directions = rng.normal(size=(200, 3))
+    directions[:, 2] = np.abs(directions[:, 2]) + 0.2
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    irradiance = rng.uniform(0.005, 0.02, size=(200, 1))
+    irradiance[0] = 1.5
+    lighting = Lighting(np.zeros((1, 0)), directions, irradiance)
+    lo, hi = (build_transport(scene, 50, QUALITY["draft"][k], cache=False) for k in ("spp", "edge_spp"))
+    exact_lo, exact_hi = (tr.to_image(tr.source_images(directions) @ irradiance[:, 0]) for tr in (lo, hi))
+    images = np.array([render_lighting(scene, lighting, quality="draft", seed=s) for s in range(SEEDS)])
+    mean, err = images.mean(axis=0), images.std(axis=0, ddof=1) / np.sqrt(SEEDS)
+    smooth = np.abs(exact_hi - exact_lo) < 1e-3 * exact_hi.max()
+    sampled = err > 0
+    assert smooth.mean() > 0.8 and (smooth & sampled).mean() > 0.5  # noise, where sampled sources are occluded
+    gap = np.abs(mean - exact_lo)[smooth]
+    assert np.mean(gap <= 4.0 * err[smooth] + 1e-5 * exact_lo.max()) > 0.99
+    # over all those pixels together, the mean error is within 4 of its standard errors of zero
+    total = (mean - exact_lo)[smooth].sum()
+    assert abs(total) <= 4.0 * np.sqrt((err[smooth] ** 2).sum()) + 1e-5 * np.abs(exact_lo[smooth]).sum()
+
+
 def test_rgb_is_exact_per_sample_albedo():
     # A red box on a gray ground: a white RGB lighting averages, over channels, to the gray one
     # (gray albedo = mean of RGB), and pixels wholly on one object have its colour exactly.

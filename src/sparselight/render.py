@@ -19,7 +19,23 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-30 % of
   the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
-  ray per sample and source; no noise, no cell.
+  ray per sample and source; no noise, no cell. A lighting with more sources above the horizon
+  than B = R/S (the sky rays per base sample: 16 at draft, 32 at default and final) would cost
+  more than its sky: its B/2 strongest sources are traced so, and the other K′ are *sampled by
+  importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with half the sky's rays, max(1, R/(2S′))
+  per sample at S′ samples, so R/2 per pixel in either pass:
+
+      E_s ≈ (1/R′) Σ_r (E_{k_r}/p_{k_r}) max(0, n_s·ω_{k_r}) V(x_s, ω_{k_r}),    k_r = F⁻¹(u_r),
+
+  F the cumulative p over the K′ sources in a serpentine order over the hemisphere
+  (`_serpentine`), u_r the pixel's R/2 stratified points (1/(R/2) apart, a Cranley–Patterson
+  rotation per pixel from a third stream of ``seed``). A pixel's rays then visit runs of
+  neighbouring sources, so that the estimate is a stratified integral over the hemisphere, unbiased
+  (``tests/test_render.py``). The detector below sees the traced sources only. Measured on the
+  teacup at 128², default, the 977-cell grid lighting of pedestrian_overpass (961 sources sampled):
+  noise 0.28 RMS (0.72 with the sources in order of strength), 7.1 s against 339 s traced (load
+  average 1-4)
+  (`benchmarks/bench_render.py`'s many-source cases give the error against Mitsuba).
 - **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
   (DESIGN.md §1), is integrated per sample by R rays. In the frame (t, b, n_s) with b
   horizontal, ω = sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n_s is above the horizon for
@@ -39,17 +55,19 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   sky, so the pixel integrates with all M points: M (``rays``) is what sets the noise.
 
 **Bias: none beyond the geometry.** A rotated lattice point is uniform on the square, so each ray
-is an unbiased estimate of its sample's integral for every seed-independent scene, and sources are
-exact (``tests/test_render.py`` checks means over seeds against closed forms). What remains is
+is an unbiased estimate of its sample's integral for every seed-independent scene, traced sources
+are exact and sampled ones unbiased (``tests/test_render.py`` checks means over seeds against closed
+forms and the transport). What remains is
 the camera's: each pixel's box-filter integral is the mean over its stratum centres (the midpoint
 rule), which aliases where an edge falls between samples and the detector above does not see
 it, and rays are float32, offset 1e-5 × the scene diagonal off their surface.
 
-**Noise** is the sky's only: none under a constant sky on an unoccluded horizontal surface (every
-ray carries the same radiance), largest where visibility cuts a shading point's hemisphere, and
-falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32, 0.20 RMS on the 255 scale for
-M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the standard deviation over
-seeds), time and error against Mitsuba are in `QUALITY`, measured by ``benchmarks/bench_render.py``.
+**Noise** is the sky's and the sampled sources' only. The sky's: none under a constant sky on an
+unoccluded horizontal surface (every ray carries the same radiance), largest where visibility cuts a
+shading point's hemisphere, and falling about as M^−0.7 (teacup, 128², 16 spp: 0.85, 0.52, 0.32,
+0.20 RMS on the 255 scale for M = 128, 256, 512, 1024). Each preset's noise (RMS over pixels of the
+standard deviation over seeds), time and error against Mitsuba are in `QUALITY`, measured by
+``benchmarks/bench_render.py``.
 
 **Interreflections** (``bounces`` K > 1; DESIGN.md §9). All of the above is the direct light,
 K = 1, and K = 1 is exactly that image. For K > 1 the light reflected up to K − 1 times off the
@@ -80,11 +98,11 @@ the channel mean, as T_K does.
   final gather's ``bounce_rays`` per pixel (`QUALITY`). Two scenes (`sparselight.insertion`'s R₀
   and R₁) get different caches, hence different patterns.
 - *Cost*: the operator's rays, S·d·min(K − 1, 2) pilot, S·d·⌈``bounce_rays``/S⌉ final-gather and
-  64·M cache-gather intersections (M = clip(d, 4096, 131072)); then M shadow rays per source and
-  M·R/S sky rays for E₀; and per channel K − 2 sparse products with G and one with P. The
-  operator is kept in this process, for the last `_OPERATORS_KEPT` (scene, spp, K, settings), so
-  that another lighting on the same scene reuses it; it is not written to the transport's disk
-  cache.
+  64·M cache-gather intersections (M = clip(d, 4096, 131072)); then M shadow rays per traced source,
+  M·R/(2S) for the sampled sources (at least M) and M·R/S sky rays for E₀; and per channel K − 2
+  sparse products with G and one with P. The operator is kept in this process, for the last
+  `_OPERATORS_KEPT` (scene, spp, K, settings), so that another lighting on the same scene reuses it;
+  it is not written to the transport's disk cache.
 
 Measured (``benchmarks/bench_render.py --size 64 --scenes table-chairs --probes --time-size 0
 --mitsuba-spp 1024 --seeds 3 --bounces K``; sun and sky; load average ~7 on two cores, other
@@ -105,6 +123,7 @@ over `transport._embree.THREADS` threads with one BLAS thread; rays are float32,
 import threading
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -332,10 +351,8 @@ def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, s
     points = points[_radical_inverse_ranks(spp)]  # sample s takes the points k = rank(s) + spp·r
     shift = shift.astype(np.float32)
     out = np.zeros((n, sh.shape[0]))
-    per_batch = max(1, _RAYS_PER_BATCH // rays)
 
-    def batch(start):
-        stop = min(start + per_batch, n)
+    def batch(start, stop):
         u = points[slot[start:stop]] + shift[start:stop, None, :]  # (b, R, 2), each in [0, 2)
         u -= u >= 1.0  # the rotation, mod 1
         nrm = normal[start:stop]
@@ -358,33 +375,129 @@ def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, s
         weight = (half.ravel() * ~free).reshape(stop - start, 1, rays)  # h · (1 − V): the blocked rays' weight
         radiance = _sh_radiance(order, omega, sh).reshape(stop - start, rays, -1)
         out[start:stop] = unoccluded[start:stop] - np.matmul(weight, radiance)[:, 0] / rays
-        return stop - start
 
-    with ThreadPoolExecutor(THREADS) as pool:
-        for done in pool.map(batch, range(0, n, per_batch)):
-            progress_bar.update(done * rays)
+    _in_batches(n, rays, batch, progress_bar)
     return out
 
 
-def _source_irradiance(tracer, origin, normal, lighting, name, progress_bar):
-    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per point (n, C) float64 over ``lighting``'s sources, shadow rays in blocks.
+class _Sources(NamedTuple):
+    """A lighting's sources above the horizon (DESIGN.md §1), split for the renderer (module docstring).
 
-    Sources below the horizon are ignored (DESIGN.md §1).
+    ``exact`` (K₁, 3) unit directions and ``exact_irradiance`` (K₁, C): traced one shadow ray per
+    point and source. ``sampled`` (K₂, 3), ``weight`` (K₂, C) = E_k / p_k and ``cdf`` (K₂,), the
+    cumulative p_k ∝ Σ_c |E_k,c| ending at 1: estimated by ``sampled_rays`` shadow rays per pixel.
+    """
+
+    exact: np.ndarray
+    exact_irradiance: np.ndarray
+    sampled: np.ndarray
+    weight: np.ndarray
+    cdf: np.ndarray
+
+
+def _split_sources(lighting, budget):
+    """`_Sources` of ``lighting`` for ``budget`` shadow rays per point (a pixel's sky rays per sample).
+
+    K ≤ budget sources above the horizon are all exact. Otherwise the budget/2 strongest (by
+    Σ_c |E_k,c|) are exact and the other K − budget/2 are sampled by importance with the other half.
     """
     up = lighting.directions[:, 2] > 0
     directions, irradiance = lighting.directions[up], lighting.irradiance[up]
+    strength = np.abs(irradiance).sum(axis=1)
+    keep = np.flatnonzero(strength > 0)
+    directions, irradiance, strength = directions[keep], irradiance[keep], strength[keep]
+    n_exact = len(directions) if len(directions) <= budget else budget // 2
+    order = np.argsort(-strength, kind="stable")
+    exact, rest = order[:n_exact], _serpentine(directions, order[n_exact:])
+    p = strength[rest] / strength[rest].sum() if len(rest) else strength[rest]
+    cdf = np.cumsum(p)
+    if len(cdf):
+        cdf[-1] = 1.0
+    return _Sources(
+        directions[exact],
+        irradiance[exact],
+        directions[rest],
+        irradiance[rest] / np.where(p > 0, p, 1.0)[:, None],
+        cdf,
+    )
+
+
+def _serpentine(directions, which):
+    """``which`` (K,) reordered so that neighbours in the order are neighbours on the hemisphere.
+
+    b = round(√(πK/8)) bands of equal solid angle (equal steps of ω_z), each about as high as the
+    sources' mean spacing √(2π/K), traversed in azimuth, alternately forward and backward. The
+    stratified points of `_sampled_source_irradiance` then fall on runs of nearby sources, whose
+    cosine and visibility are alike (stratified sampling of the hemisphere rather than of a list).
+    """
+    bands = max(1, int(round(np.sqrt(np.pi * len(which) / 8.0))))
+    d = directions[which]
+    band = np.minimum((d[:, 2] * bands).astype(np.int64), bands - 1)
+    azimuth = np.arctan2(d[:, 1], d[:, 0])
+    return which[np.lexsort((np.where(band % 2, -azimuth, azimuth), band))]
+
+
+def _source_irradiance(tracer, origin, normal, sources, name, progress_bar):
+    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per point (n, C) float64 over the exact `_Sources`, shadow rays in blocks."""
     n = len(origin)
-    out = np.zeros((n, irradiance.shape[1]))
+    out = np.zeros((n, sources.exact_irradiance.shape[1]))
     if n == 0:
         return out
     unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
     block = max(1, _SOURCE_BYTES // (4 * n))
-    for start in range(0, len(directions), block):
-        stop = min(start + block, len(directions))
-        shade = trace_sources(tracer, unit, directions[start:stop], n, 1, False, name)  # (n, k) float32
-        out += shade.astype(np.float64) @ irradiance[start:stop]
+    for start in range(0, len(sources.exact), block):
+        stop = min(start + block, len(sources.exact))
+        shade = trace_sources(tracer, unit, sources.exact[start:stop], n, 1, False, name)  # (n, k) float32
+        out += shade.astype(np.float64) @ sources.exact_irradiance[start:stop]
         progress_bar.update(n * (stop - start))
     return out
+
+
+def _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, rays, spp, progress_bar):
+    """The sampled `_Sources`' irradiance per point (n, C) float64: (1/R) Σ_r w_{k_r} max(0, n·ω_{k_r}) V(x, ω_{k_r}).
+
+    ``rays`` R per point; source k_r = F⁻¹(u_r) by the ``cdf`` for the stratified points
+    u = frac((rank(s) + spp·r + ½)/(spp·R) + Δ_p) of the pixel's samples (sample s its ``slot``,
+    ``shift`` (n,) its pixel's rotation Δ_p): each of the pixel's spp·R points lies in its own
+    1/(spp·R) of the cumulative probability, so a source of probability p gets ⌊spp·R·p⌋ or
+    ⌈spp·R·p⌉ of the pixel's rays. An unbiased estimate, since each u is uniform on [0, 1).
+    """
+    n = len(origin)
+    out = np.zeros((n, sources.weight.shape[1]))
+    if n == 0 or len(sources.sampled) == 0:
+        return out
+    base = ((_radical_inverse_ranks(spp)[:, None] + spp * np.arange(rays)) + 0.5) / (spp * rays)  # (spp, R)
+    directions = sources.sampled.astype(np.float32)
+
+    def batch(start, stop):
+        u = base[slot[start:stop]] + shift[start:stop, None]
+        u -= np.floor(u)
+        k = np.minimum(np.searchsorted(sources.cdf, u.ravel(), side="right"), len(sources.cdf) - 1)
+        omega = directions[k]
+        cos = np.einsum("ij,ij->i", np.repeat(normal[start:stop], rays, axis=0), omega)
+        tfar = np.where(cos > 0, _TFAR, -_TFAR).astype(np.float32)  # rays behind the surface are skipped
+        free = tracer.occlusion_mask(np.repeat(origin[start:stop], rays, axis=0), omega, tfar) == -1
+        term = (np.maximum(cos, 0.0) * free).reshape(stop - start, rays, 1) * sources.weight[k].reshape(
+            stop - start, rays, -1
+        )
+        out[start:stop] = term.mean(axis=1)
+
+    _in_batches(n, rays, batch, progress_bar)
+    return out
+
+
+def _in_batches(n, rays, batch, progress_bar):
+    """``batch(start, stop)`` over [0, n) in runs of `_RAYS_PER_BATCH` rays (``rays`` a point) on `THREADS` threads."""
+    per_batch = max(1, _RAYS_PER_BATCH // rays)
+
+    def run(start):
+        stop = min(start + per_batch, n)
+        batch(start, stop)
+        return stop - start
+
+    with ThreadPoolExecutor(THREADS) as pool:
+        for done in pool.map(run, range(0, n, per_batch)):
+            progress_bar.update(done * rays)
 
 
 def _pixel_stats(samples, direct, spp, eye):
@@ -415,11 +528,13 @@ def _edges(pixel_index, geometric, spread, features, shape, scale):
     return refine(pixel_index, geometric | (spread >= EDGE_SHADING * scale), features, tolerance, shape)
 
 
-def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
+def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stats=False):
     """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_pixel_stats` or None).
 
-    ``rays`` sky rays per pixel (spp divides it), ``shift`` (H·W, 2) the rotations of every pixel;
-    pixel_index keeps those of ``pixels`` that some sample sees geometry in.
+    ``sources`` the lighting's `_Sources`; ``rays`` sky rays per pixel (spp divides it), and half as
+    many (at least one per sample) for the sampled sources; ``shift`` (H·W, 3) the rotations of every
+    pixel, two coordinates for the sky and one for the sampled sources. pixel_index keeps those of
+    ``pixels`` that some sample sees geometry in.
     """
     channels = lighting.channels
     _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
@@ -428,8 +543,14 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
     albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
     brdf = albedo.astype(np.float64) / np.pi
     direct = np.zeros((len(samples["normal"]), channels))
-    direct[hit] = brdf * _source_irradiance(tracer, origin, normal, lighting, scene.name, bar)
+    direct[hit] = brdf * _source_irradiance(tracer, origin, normal, sources, scene.name, bar)
     radiance = direct.copy()
+    if len(sources.sampled) and len(hit):
+        pixel_shift = shift[pixel_index[hit // spp], 2]
+        source_rays = max(1, rays // (2 * spp))
+        radiance[hit] += brdf * _sampled_source_irradiance(
+            tracer, origin, normal, sources, pixel_shift, hit % spp, source_rays, spp, bar
+        )
     if lighting.sh.shape[1] and np.any(lighting.sh != 0) and len(hit):
         # E₀ once per face and side seen (a face seen from its back has the flipped normal)
         face = samples["face"][hit]
@@ -443,7 +564,7 @@ def _shade(scene, tracer, lighting, spp, rays, shift, pixels, bar, stats=False):
             origin,
             normal,
             unoccluded,
-            shift[pixel_index[hit // spp]],
+            shift[pixel_index[hit // spp], :2],
             hit % spp,
             lighting.sh,
             rays // spp,
@@ -473,12 +594,13 @@ def _bounce_operator(scene, tracer, spp, bounces, settings):
     return pixel_index, operator
 
 
-def _interreflections(scene, tracer, lighting, spp, rays, bounces, settings, bar):
+def _interreflections(scene, tracer, lighting, sources, spp, rays, bounces, settings, bar):
     """The light that reaches the surface seen after 1 to K − 1 diffuse reflections: (pixel_index (d,), (d, C)).
 
-    The lighting's direct irradiance at the M cache points, E₀ (M, C) = sources traced
-    (`_source_irradiance`) + the sky integrated with visibility by ``rays`` lattice rays per point
-    (`_sky_irradiance`, rotated by a second stream of ``settings.seed``), is bounced by the operator
+    The lighting's direct irradiance at the M cache points, E₀ (M, C) = its `_Sources` (exact ones
+    traced, `_source_irradiance`; sampled ones by max(1, ``rays``/2) rays per point) + the sky
+    integrated with visibility by ``rays`` lattice rays per point (`_sky_irradiance`), both rotated
+    by further streams of ``settings.seed``, is bounced by the operator
     (`BounceOperator.indirect_channels`): radiance, in the units of the direct image.
     """
     pixel_index, operator = _bounce_operator(scene, tracer, spp, bounces, settings)
@@ -487,12 +609,15 @@ def _interreflections(scene, tracer, lighting, spp, rays, bounces, settings, bar
         return pixel_index, np.zeros((len(pixel_index), channels))
     origin, normal = operator.origins, operator.normals
     E0 = np.zeros((m, channels))
-    E0 += _source_irradiance(tracer, origin, normal, lighting, scene.name, bar)
+    E0 += _source_irradiance(tracer, origin, normal, sources, scene.name, bar)
+    slot = np.zeros(m, dtype=np.int64)  # one sample per cache point: the whole lattice
+    if len(sources.sampled):
+        shift = np.random.default_rng((settings.seed, 2)).random(m)
+        E0 += _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, max(1, rays // 2), 1, bar)
     if lighting.sh.shape[1] and np.any(lighting.sh != 0):
         sides, which = np.unique(normal, axis=0, return_inverse=True)  # E₀ of the sky once per normal
         unoccluded = _unoccluded_irradiance(sides.astype(np.float64), lighting.sh)[which.reshape(-1)]
         shift = np.random.default_rng((settings.seed, 1)).random((m, 2))
-        slot = np.zeros(m, dtype=np.int64)  # one sample per cache point: the whole lattice
         E0 += _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, lighting.sh, rays, 1, bar)
     return pixel_index, operator.indirect_channels(E0)
 
@@ -540,16 +665,20 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces
     cam = scene.camera
     shape = (cam.height, cam.width)
     tracer = EmbreeTracer(scene.triangles)
-    shift = np.random.default_rng(seed).random((cam.height * cam.width, 2))
-    image = np.zeros((cam.height * cam.width, lighting.channels), dtype=np.float32)
+    pixels = cam.height * cam.width
+    shift = np.column_stack(
+        [np.random.default_rng(seed).random((pixels, 2)), np.random.default_rng((seed, 2)).random(pixels)]
+    )
+    sources = _split_sources(lighting, rays // spp)
+    image = np.zeros((pixels, lighting.channels), dtype=np.float32)
     adaptive = edge_spp > spp
 
     from tqdm import tqdm
 
     with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
         parts = [
-            _shade(scene, tracer, lighting, spp, rays, shift, block, bar, stats=adaptive)
-            for block in _blocks(np.arange(cam.height * cam.width), spp)
+            _shade(scene, tracer, lighting, sources, spp, rays, shift, block, bar, stats=adaptive)
+            for block in _blocks(np.arange(pixels), spp)
         ]
         pixel_index = np.concatenate([p[0] for p in parts])
         if len(pixel_index) == 0:
@@ -562,12 +691,12 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces
             del parts, stats
             image[edges] = 0.0  # a pixel none of whose finer samples hits sees no geometry
             for block in _blocks(edges, edge_spp):
-                fine_index, fine, _ = _shade(scene, tracer, lighting, edge_spp, rays, shift, block, bar)
+                fine_index, fine, _ = _shade(scene, tracer, lighting, sources, edge_spp, rays, shift, block, bar)
                 image[fine_index] = fine
         if bounces > 1:  # smooth light: the base samples suffice, a cache point gets one sample's sky rays
             settings = BounceSettings(pixel_rays=QUALITY[quality]["bounce_rays"], seed=seed)
             bounce_index, indirect = _interreflections(
-                scene, tracer, lighting, spp, rays // spp, bounces, settings, bar
+                scene, tracer, lighting, sources, spp, rays // spp, bounces, settings, bar
             )
             image[bounce_index] += indirect.astype(np.float32)
     image = image.reshape(cam.height, cam.width, lighting.channels)
