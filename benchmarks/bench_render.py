@@ -1,9 +1,9 @@
 """Agreement of `sparselight.render.render_lighting` with Mitsuba 3 rendering the same Lighting, and its cost.
 
 For each builtin scene (teacup, table-chairs, chair1, couch, flagpole; 128² by default) and each
-lighting — a synthetic sun plus a degree-2 sky, and the lightings that ``sparse`` recovers (on the
-default transport, N = 977, spp 4) from Mitsuba images of the scene under bundled probes — the
-lighting is rendered
+lighting — a synthetic sun plus a degree-2 sky, and the lightings that ``sparse`` (or each of
+``--methods``) recovers (on the default transport, N = 977, spp 4) from Mitsuba images of the
+scene under bundled probes — the lighting is rendered
 
 - by us, `render_lighting` at each quality preset (and any ``--configs SPP:EDGE:RAYS``), with
   ``--seeds`` seeds: the RMS of seed 0 against the reference, the noise (RMS over pixels of the
@@ -108,12 +108,14 @@ def mitsuba_lighting(scene, lighting, spp, seed, cache, bounces=1):
     )
 
 
-def recovered(scene, probe, cache):
-    """``sparse`` on the default transport, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
+def recovered(scene, probe, cache, method="sparse"):
+    """``method`` on the default transport, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
     env = bundled_probe(probe)
     env_hash = hashlib.sha256(env.tobytes()).hexdigest()
     key = _key("fit", scene.content_hash, probe, env_hash, FIT_SPP, reference.mitsuba_variant())
-    light_path = Path(cache) / "lightings" / f"{key}.json" if cache else None
+    light_path = (
+        Path(cache) / "lightings" / f"{key}{'' if method == 'sparse' else '-' + method}.json" if cache else None
+    )
     if light_path is not None and light_path.exists():
         return Lighting.load(light_path)
     image = _cached(
@@ -121,7 +123,7 @@ def recovered(scene, probe, cache):
         lambda: reference.render_mitsuba(scene, envmap=env, spp=FIT_SPP, seed=0),
     )
     tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=cache or False)
-    lighting = get_method("sparse").fit(tr, tr.from_image(image))
+    lighting = get_method(method).fit(tr, tr.from_image(image))
     if light_path is not None:
         light_path.parent.mkdir(parents=True, exist_ok=True)
         lighting.save(light_path)
@@ -198,6 +200,12 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--scenes", nargs="+", default=list(SCENES))
     parser.add_argument("--probes", nargs="*", default=list(PROBES), help="bundled probes to recover lightings from")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=["sparse"],
+        help="methods whose recovered lightings are rendered (nnl, sdp, haar: hundreds of sources, the sampled path)",
+    )
     parser.add_argument("--mitsuba-spp", type=int, default=4096, help="per seed, power of 4 (default 4096)")
     parser.add_argument("--seeds", type=int, default=4, help="our renders per case, for the noise and best-of time")
     parser.add_argument(
@@ -231,7 +239,8 @@ def main(argv=None):
         mask = object_coverage(scene, 64).sum(axis=2) > 0
         lightings = {"sun+sky": sun_and_sky()}
         for probe in args.probes:
-            lightings[f"sparse({probe})"] = recovered(scene, probe, args.cache)
+            for method in args.methods:
+                lightings[f"{method}({probe})"] = recovered(scene, probe, args.cache, method)
         grid_tr = build_transport(
             scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces
         )
@@ -269,8 +278,8 @@ def main(argv=None):
             rows.append(row)
             cells = ", ".join(f"{k} {row[k]['rms']:.2f} ({row[k]['seconds']:.1f} s)" for k in cfgs)
             log(
-                f"{name:<13} {lname:<28} mitsuba {t_mitsuba:5.1f} s, noise {row['mitsuba_noise']:.2f}; "
-                f"grid {row['grid']:.2f}; {cells}"
+                f"{name:<13} {lname:<28} {lighting.n_sources:4d} sources; mitsuba {t_mitsuba:5.1f} s, "
+                f"noise {row['mitsuba_noise']:.2f}; grid {row['grid']:.2f}; {cells}"
             )
 
     timing = {}

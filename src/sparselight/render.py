@@ -126,8 +126,8 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from ._threads import one_blas_thread
 from .errors import InputError
 from .sphere import _legendre_norm, sh_count
 from .transport._bounce import BounceSettings, build_bounce, check_bounces
@@ -629,7 +629,7 @@ def _blocks(pixels, spp):
         yield pixels[start : start + per]
 
 
-@threadpool_limits.wrap(limits=1, user_api="blas")
+@one_blas_thread()
 def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces=1, progress=False):
     """The image of ``scene`` under ``lighting``: sources at their directions, the sky integrated with visibility.
 

@@ -12,8 +12,8 @@ from contextlib import contextmanager
 from numbers import Integral, Real
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from .._threads import one_blas_thread
 from ..errors import InputError
 from ..lighting import Lighting
 
@@ -133,7 +133,7 @@ class Method:
         self.validate_params()
         b = self._pixels(transport, image)
         self.timings_ = {"basis_s": 0.0, "solve_s": 0.0}
-        with threadpool_limits(limits=1, user_api="blas"):  # see sparselight.solvers._threads
+        with one_blas_thread():  # see sparselight._threads
             lighting = self._fit(transport, b)
         lighting = Lighting(
             lighting.sh,

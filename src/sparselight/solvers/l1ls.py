@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from ._threads import single_blas_thread
+from .._threads import one_blas_thread
 
 __all__ = ["L1LSResult", "l1ls_nonneg", "kkt_violation"]
 
@@ -450,7 +450,7 @@ class _Factor:
 # ---------------------------------------------------------------------------------------------
 
 
-@single_blas_thread
+@one_blas_thread()
 def l1ls_nonneg(
     A,
     y,

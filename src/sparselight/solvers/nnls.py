@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._threads import single_blas_thread
+from .._threads import one_blas_thread
 from .active_set import ActiveSet
 
 __all__ = ["NNLSResult", "nnls_gram", "nnls", "nonneg_ridge"]
@@ -95,7 +95,7 @@ def _kkt(G: np.ndarray, c: np.ndarray, x: np.ndarray) -> float:
     return float(viol.max(initial=0.0)) / _scale(c, gx)
 
 
-@single_blas_thread
+@one_blas_thread()
 def nnls_gram(G, c, *, max_iter=None, kkt_tol=_KKT_TOL) -> NNLSResult:
     """Minimise aᵀ G a − 2 cᵀ a subject to a ≥ 0 (NNLS in Gram form), exactly.
 

@@ -67,9 +67,9 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from .._arrays import readonly
+from .._threads import one_blas_thread
 from ..errors import InputError
 from ..sphere import fibonacci_hemisphere, real_sh
 from . import _edges, _memory
@@ -450,7 +450,7 @@ class Transport:
         return img * self.chroma if img.ndim == 2 and img.shape[1] == 3 else img
 
 
-@threadpool_limits.wrap(limits=1, user_api="blas")
+@one_blas_thread()
 def object_coverage(scene, spp=4):
     """Each object's share of each pixel: alpha mattes of the scene's objects as the camera sees them.
 

@@ -12,8 +12,8 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from .._threads import one_blas_thread
 from ..errors import InputError
 
 __all__ = ["EmbreeTracer", "THREADS", "primary_samples", "sample_rows", "trace_sources"]
@@ -87,7 +87,7 @@ class EmbreeTracer:
 
 # One BLAS thread: OpenBLAS threads on the (n, 3) @ (3, 3) products of the camera rays made this
 # step 3× slower on two busy cores (0.25 s against 0.09 s at 256², 4 samples per pixel).
-@threadpool_limits.wrap(limits=1, user_api="blas")
+@one_blas_thread()
 def primary_samples(scene, spp, *, shading=False, pixels=None, tracer=None):
     """Trace the camera rays of every sub-pixel sample; keep those of pixels that see geometry.
 
@@ -283,7 +283,7 @@ def trace_sources(tracer, samples, omega, n_pixels, spp, progress, name, *, disa
 
     from tqdm import tqdm
 
-    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(THREADS) as pool:
+    with one_blas_thread(), ThreadPoolExecutor(THREADS) as pool:
         out = pool.submit(_zeros, (n_pixels, len(omega)), np.float32)  # T, while the other thread traces
         jobs = pool.map(block, _direction_blocks(len(omega), THREADS, largest))
         with tqdm(total=len(omega), desc=f"transport {name}", unit="dir", disable=not progress, leave=False) as bar:
