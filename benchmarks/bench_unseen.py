@@ -20,7 +20,8 @@ benchmark draws new ones from a seed, so that nothing in it could have been tune
   rendered by sparselight (N directions, K bounces), is the floor of the model.
 - **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, and ``sparse`` with λ by
   cross-validation (``lambda_rule="cv"``, column "sparse cv"), N directions, 2×2 sub-pixels.
-  Recovered lightings are rendered by sparselight's transport (off-grid sources ray traced).
+  Recovered lightings are rendered by `sparselight.render` (`Lighting.render`, default quality), not
+  through the fitting grid; the "true light" column alone is the grid's image, the model's floor.
 
 Printed: per scene pair and probe, recovery RMS on the image's own scene and transfer RMS on the
 other (DESIGN.md §1: 255 = the truth's maximum over geometry pixels), each method and the true

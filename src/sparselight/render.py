@@ -19,10 +19,10 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-30 % of
   the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
-  ray per sample and source; no noise, no cell. A lighting with more sources above the horizon
-  than B = R/S (the sky rays per base sample: 16 at draft, 32 at default and final) would cost
-  more than its sky: its B/2 strongest sources are traced so, and the other K′ are *sampled by
-  importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with half the sky's rays, max(1, R/(2S′))
+  ray per sample and source; no noise, no cell. A lighting with more than 2B sources above the
+  horizon, B = R/S the sky rays per base sample (16 at draft, 32 at default and final), would cost
+  more than twice its sky: its B/2 strongest sources are traced so, and the other K′ are *sampled
+  by importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with half the sky's rays, max(1, R/(2S′))
   per sample at S′ samples, so R/2 per pixel in either pass:
 
       E_s ≈ (1/R′) Σ_r (E_{k_r}/p_{k_r}) max(0, n_s·ω_{k_r}) V(x_s, ω_{k_r}),    k_r = F⁻¹(u_r),
@@ -398,15 +398,16 @@ class _Sources(NamedTuple):
 def _split_sources(lighting, budget):
     """`_Sources` of ``lighting`` for ``budget`` shadow rays per point (a pixel's sky rays per sample).
 
-    K ≤ budget sources above the horizon are all exact. Otherwise the budget/2 strongest (by
-    Σ_c |E_k,c|) are exact and the other K − budget/2 are sampled by importance with the other half.
+    K ≤ 2·budget sources above the horizon are all exact (at most twice the cost of sampling them).
+    Otherwise the budget/2 strongest (by Σ_c |E_k,c|) are exact and the other K − budget/2 are
+    sampled by importance with the other half.
     """
     up = lighting.directions[:, 2] > 0
     directions, irradiance = lighting.directions[up], lighting.irradiance[up]
     strength = np.abs(irradiance).sum(axis=1)
     keep = np.flatnonzero(strength > 0)
     directions, irradiance, strength = directions[keep], irradiance[keep], strength[keep]
-    n_exact = len(directions) if len(directions) <= budget else budget // 2
+    n_exact = len(directions) if len(directions) <= 2 * budget else budget // 2
     order = np.argsort(-strength, kind="stable")
     exact, rest = order[:n_exact], _serpentine(directions, order[n_exact:])
     p = strength[rest] / strength[rest].sum() if len(rest) else strength[rest]
