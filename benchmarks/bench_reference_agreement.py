@@ -206,6 +206,13 @@ def best_build_times(scene, n, spp, bounces, repeats):
     return t1, tk, load
 
 
+def timed_build(scene, n, spp, **kwargs):
+    """One uncached `build_transport`: (transport, wall s, CPU s: user + system, all threads)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    transport = build_transport(scene, n, spp, cache=False, **kwargs)
+    return transport, time.perf_counter() - t0, time.process_time() - c0
+
+
 def best_adaptive_times(scene, n, spp, adaptive_spp, repeats):
     """Best of ``repeats`` uncached builds at spp, at adaptive_spp and adaptive spp → adaptive_spp, interleaved.
 
@@ -220,9 +227,7 @@ def best_adaptive_times(scene, n, spp, adaptive_spp, repeats):
     parts = None
     for r in range(repeats):
         for name in ("spp", "fine", "adaptive") if r % 2 == 0 else ("adaptive", "fine", "spp"):
-            t0, c0 = time.perf_counter(), time.process_time()
-            tr = build_transport(scene, n, adaptive_spp if name == "fine" else spp, cache=False, **steps.get(name, {}))
-            t, cpu = time.perf_counter() - t0, time.process_time() - c0
+            tr, t, cpu = timed_build(scene, n, adaptive_spp if name == "fine" else spp, **steps.get(name, {}))
             if name == "adaptive" and t < best[name]:
                 parts = tr.timings
             best[name] = min(best[name], t)
