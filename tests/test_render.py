@@ -148,7 +148,7 @@ def test_many_sources_are_sampled_without_bias():
     mean, err = images.mean(axis=0), images.std(axis=0, ddof=1) / np.sqrt(SEEDS)
     smooth = np.abs(exact_hi - exact_lo) < 1e-3 * exact_hi.max()
     sampled = err > 0
-    assert smooth.mean() > 0.8 and (smooth & sampled).mean() > 0.5  # noise, where sampled sources are occluded
+    assert smooth.mean() > 0.8 and (smooth & sampled).mean() > 0.5  # the estimate is random there
     gap = np.abs(mean - exact_lo)[smooth]
     assert np.mean(gap <= 4.0 * err[smooth] + 1e-5 * exact_lo.max()) > 0.99
     # over all those pixels together, the mean error is within 4 of its standard errors of zero

@@ -385,7 +385,7 @@ class _Sources(NamedTuple):
 
     ``exact`` (K₁, 3) unit directions and ``exact_irradiance`` (K₁, C): traced one shadow ray per
     point and source. ``sampled`` (K₂, 3), ``weight`` (K₂, C) = E_k / p_k and ``cdf`` (K₂,), the
-    cumulative p_k ∝ Σ_c |E_k,c| ending at 1: estimated by ``sampled_rays`` shadow rays per pixel.
+    cumulative p_k ∝ Σ_c |E_k,c| ending at 1: estimated by `_sampled_source_irradiance`.
     """
 
     exact: np.ndarray
