@@ -306,13 +306,16 @@ def local_cluster(n_workers=None):
 
     n = int(n_workers) if n_workers else cpu_count()
     # Local only; the scheduler's HTTP server on a free port (its default, 8787, may be taken by another cluster).
+    # Workers log below CRITICAL to nowhere: a heartbeat that races the scheduler's shutdown logs a traceback at
+    # ERROR (seen in bench_batch), while what matters reaches the client (a frame's error is a row of the table,
+    # a lost worker an exception of its task).
     with LocalCluster(
         n_workers=n,
         threads_per_worker=1,
         processes=True,
         host="127.0.0.1",
         dashboard_address="127.0.0.1:0",
-        silence_logs=logging.ERROR,
+        silence_logs=logging.CRITICAL,
     ) as cluster:
         yield cluster
 
