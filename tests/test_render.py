@@ -131,8 +131,8 @@ def test_a_directional_source_matches_the_transport_source_image():
 
 
 def test_many_sources_are_sampled_without_bias():
-    # 200 sources (one of them strong) at draft: the 8 strongest traced exactly, the other 192 by
-    # 8 importance-sampled shadow rays per sample. Where the pixel's 4 and 16 samples agree, the
+    # 200 sources (one of them strong) at draft: the 16 strongest traced exactly, the other 184 by
+    # 16 importance-sampled shadow rays per sample. Where the pixel's 4 and 16 samples agree, the
     # mean over seeds is the transport's exact image Σ_k E_k T[:, k] within 4 standard errors.
     scene = box_scene()
     rng = np.random.default_rng(7)

@@ -21,21 +21,21 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
   ray per sample and source; no noise, no cell. A lighting with more than 2B sources above the
   horizon, B = R/S the sky rays per base sample (16 at draft, 32 at default and final), would cost
-  more than twice its sky: its B/2 strongest sources are traced so, and the other K′ are *sampled
-  by importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with half the sky's rays, max(1, R/(2S′))
-  per sample at S′ samples, so R/2 per pixel in either pass:
+  more than twice its sky: its B strongest sources are traced so, and the other K′ are *sampled by
+  importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with as many rays as the sky, max(1, R/S′)
+  per sample at S′ samples, so R per pixel in either pass:
 
       E_s ≈ (1/R′) Σ_r (E_{k_r}/p_{k_r}) max(0, n_s·ω_{k_r}) V(x_s, ω_{k_r}),    k_r = F⁻¹(u_r),
 
   F the cumulative p over the K′ sources in a serpentine order over the hemisphere
-  (`_serpentine`), u_r the pixel's R/2 stratified points (1/(R/2) apart, a Cranley–Patterson
-  rotation per pixel from a third stream of ``seed``). A pixel's rays then visit runs of
-  neighbouring sources, so that the estimate is a stratified integral over the hemisphere, unbiased
+  (`_serpentine`), u_r the pixel's R stratified points (1/R apart, a Cranley–Patterson rotation
+  per pixel from a third stream of ``seed``). A pixel's rays then visit runs of neighbouring
+  sources, so that the estimate is a stratified integral over the hemisphere, unbiased
   (``tests/test_render.py``). The detector below sees the traced sources only. Measured on the
-  teacup at 128², default, the 977-cell grid lighting of pedestrian_overpass (961 sources sampled):
-  noise 0.28 RMS (0.72 with the sources in order of strength), 7.1 s against 339 s traced (load
-  average 1-4)
-  (`benchmarks/bench_render.py`'s many-source cases give the error against Mitsuba).
+  teacup at 128², default (load average 2-5, other jobs): the paper method's lighting of the demo
+  (175 sources, 71 % of the irradiance in the strongest 16) traced in 381 s; split, 0.22-0.40 RMS
+  from that image over two seeds (0.59-0.67 with B/2 traced and R/2 rays, the first version) in
+  38 s. `benchmarks/bench_render.py --methods nnl haar` gives the error against Mitsuba.
 - **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
   (DESIGN.md §1), is integrated per sample by R rays. In the frame (t, b, n_s) with b
   horizontal, ω = sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n_s is above the horizon for
@@ -99,7 +99,7 @@ the channel mean, as T_K does.
   and R₁) get different caches, hence different patterns.
 - *Cost*: the operator's rays, S·d·min(K − 1, 2) pilot, S·d·⌈``bounce_rays``/S⌉ final-gather and
   64·M cache-gather intersections (M = clip(d, 4096, 131072)); then M shadow rays per traced source,
-  M·R/(2S) for the sampled sources (at least M) and M·R/S sky rays for E₀; and per channel K − 2
+  M·R/S for the sampled sources and M·R/S sky rays for E₀; and per channel K − 2
   sparse products with G and one with P. The operator is kept in this process, for the last
   `_OPERATORS_KEPT` (scene, spp, K, settings), so that another lighting on the same scene reuses it;
   it is not written to the transport's disk cache.
@@ -398,16 +398,16 @@ class _Sources(NamedTuple):
 def _split_sources(lighting, budget):
     """`_Sources` of ``lighting`` for ``budget`` shadow rays per point (a pixel's sky rays per sample).
 
-    K ≤ 2·budget sources above the horizon are all exact (at most twice the cost of sampling them).
-    Otherwise the budget/2 strongest (by Σ_c |E_k,c|) are exact and the other K − budget/2 are
-    sampled by importance with the other half.
+    K ≤ 2·budget sources above the horizon are all exact: no more rays than the split's. Otherwise
+    the ``budget`` strongest (by Σ_c |E_k,c|) are exact and the other K − budget are sampled by
+    importance with another ``budget`` rays per point.
     """
     up = lighting.directions[:, 2] > 0
     directions, irradiance = lighting.directions[up], lighting.irradiance[up]
     strength = np.abs(irradiance).sum(axis=1)
     keep = np.flatnonzero(strength > 0)
     directions, irradiance, strength = directions[keep], irradiance[keep], strength[keep]
-    n_exact = len(directions) if len(directions) <= 2 * budget else budget // 2
+    n_exact = len(directions) if len(directions) <= 2 * budget else budget
     order = np.argsort(-strength, kind="stable")
     exact, rest = order[:n_exact], _serpentine(directions, order[n_exact:])
     p = strength[rest] / strength[rest].sum() if len(rest) else strength[rest]
@@ -532,8 +532,8 @@ def _edges(pixel_index, geometric, spread, features, shape, scale):
 def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stats=False):
     """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_pixel_stats` or None).
 
-    ``sources`` the lighting's `_Sources`; ``rays`` sky rays per pixel (spp divides it), and half as
-    many (at least one per sample) for the sampled sources; ``shift`` (H·W, 3) the rotations of every
+    ``sources`` the lighting's `_Sources`; ``rays`` sky rays per pixel (spp divides it), and as many
+    for the sampled sources; ``shift`` (H·W, 3) the rotations of every
     pixel, two coordinates for the sky and one for the sampled sources. pixel_index keeps those of
     ``pixels`` that some sample sees geometry in.
     """
@@ -548,7 +548,7 @@ def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stat
     radiance = direct.copy()
     if len(sources.sampled) and len(hit):
         pixel_shift = shift[pixel_index[hit // spp], 2]
-        source_rays = max(1, rays // (2 * spp))
+        source_rays = max(1, rays // spp)
         radiance[hit] += brdf * _sampled_source_irradiance(
             tracer, origin, normal, sources, pixel_shift, hit % spp, source_rays, spp, bar
         )
@@ -599,7 +599,7 @@ def _interreflections(scene, tracer, lighting, sources, spp, rays, bounces, sett
     """The light that reaches the surface seen after 1 to K − 1 diffuse reflections: (pixel_index (d,), (d, C)).
 
     The lighting's direct irradiance at the M cache points, E₀ (M, C) = its `_Sources` (exact ones
-    traced, `_source_irradiance`; sampled ones by max(1, ``rays``/2) rays per point) + the sky
+    traced, `_source_irradiance`; sampled ones by ``rays`` rays per point) + the sky
     integrated with visibility by ``rays`` lattice rays per point (`_sky_irradiance`), both rotated
     by further streams of ``settings.seed``, is bounced by the operator
     (`BounceOperator.indirect_channels`): radiance, in the units of the direct image.
@@ -614,7 +614,7 @@ def _interreflections(scene, tracer, lighting, sources, spp, rays, bounces, sett
     slot = np.zeros(m, dtype=np.int64)  # one sample per cache point: the whole lattice
     if len(sources.sampled):
         shift = np.random.default_rng((settings.seed, 2)).random(m)
-        E0 += _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, max(1, rays // 2), 1, bar)
+        E0 += _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, rays, 1, bar)
     if lighting.sh.shape[1] and np.any(lighting.sh != 0):
         sides, which = np.unique(normal, axis=0, return_inverse=True)  # E₀ of the sky once per normal
         unoccluded = _unoccluded_irradiance(sides.astype(np.float64), lighting.sh)[which.reshape(-1)]
