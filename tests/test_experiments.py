@@ -157,10 +157,11 @@ def test_quick_run_with_mitsuba(tmp_path, cache_dir):
     # The README's ordering, sparse < paper < SH, on the quick data against Mitsuba's truth. Bounds from
     # the quick run (llvm_ad_rgb, Mitsuba 3.9) with a margin of 15-25%: paper/SH at most 0.76 per image;
     # mean sparse/paper 0.75 in transfer and in recovery; RMS to the Mitsuba image at most 7.53 (sparse)
-    # and 12.05 (paper).
+    # and 12.05 (paper) through the grid, 14.8 (paper, table-chairs under interior) through the renderer
+    # at draft quality (2026-12-24; its many sources partly sampled: 14.9).
     for where, cells in _cells(doc):
         assert cells["paper"]["rms255"] < 0.9 * cells["SH"]["rms255"], where
-        assert cells["sparse"]["rms255"] < 10.0 and cells["paper"]["rms255"] < 15.0, where
+        assert cells["sparse"]["rms255"] < 10.0 and cells["paper"]["rms255"] < 17.5, where
     for what in ("transfer", "recovery"):
         assert doc["sparse_vs_paper"][what]["ratio"] < 0.9, doc["sparse_vs_paper"][what]
     # the modern peer (issue #5), where this Mitsuba can differentiate

@@ -19,11 +19,12 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-30 % of
   the pixels of the builtin scenes at 128²).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
-  ray per sample and source; no noise, no cell. A lighting with more than 2B sources above the
+  ray per sample and source; no noise, no cell. A lighting with more than 5B sources above the
   horizon, B = R/S the sky rays per base sample (16 at draft, 32 at default and final), would cost
-  more than twice its sky: its B strongest sources are traced so, and the other K′ are *sampled by
-  importance* (`_split_sources`), p_k ∝ Σ_c |E_k,c|, with as many rays as the sky, max(1, R/S′)
-  per sample at S′ samples, so R per pixel in either pass:
+  more than five times its sky. Its strongest sources are traced so until the rest hold at most
+  1/8 of Σ_k Σ_c |E_k,c| (at least B and at most 4B of them; `_split_sources`), and the other K′
+  are *sampled by importance*, p_k ∝ Σ_c |E_k,c|, with as many rays as the sky, max(1, R/S′) per
+  sample at S′ samples, so R per pixel in either pass:
 
       E_s ≈ (1/R′) Σ_r (E_{k_r}/p_{k_r}) max(0, n_s·ω_{k_r}) V(x_s, ω_{k_r}),    k_r = F⁻¹(u_r),
 
@@ -191,6 +192,10 @@ _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # 1/φ, the Fibonacci lattice's second coo
 _VERTICAL = 1e-7  # a normal this close to ±z has no horizontal direction of its own
 _TFAR = np.float32(1e37)  # sky rays run to infinity
 _RAYS_PER_BATCH = 1 << 18  # sky rays per Embree call: ~6 MB of float32 rays, large enough to amortise the call
+# Many sources (`_split_sources`): the traced ones hold all but this share of the light, within
+# `_EXACT_BUDGETS` sky budgets of rays per sample.
+_SAMPLED_SHARE = 1.0 / 8.0
+_EXACT_BUDGETS = 4
 _SOURCE_BYTES = 64 << 20  # float32 per-sample shadow terms of one block of sources
 _SAMPLES_PER_BLOCK = 1 << 20  # sub-pixel samples shaded at a time (~0.3 GB of them and their rays' temporaries)
 # Interreflections (bounces > 1): the operators of the last few scenes, kept in this process (not on
@@ -398,17 +403,22 @@ class _Sources(NamedTuple):
 def _split_sources(lighting, budget):
     """`_Sources` of ``lighting`` for ``budget`` shadow rays per point (a pixel's sky rays per sample).
 
-    K ≤ 2·budget sources above the horizon are all exact: no more rays than the split's. Otherwise
-    the ``budget`` strongest (by Σ_c |E_k,c|) are exact and the other K − budget are sampled by
-    importance with another ``budget`` rays per point.
+    The strongest sources (by Σ_c |E_k,c|) are exact until the rest hold at most `_SAMPLED_SHARE`
+    of the strength, with at least ``budget`` and at most `_EXACT_BUDGETS` · ``budget`` of them; the
+    rest are sampled by importance with another ``budget`` rays per point. K ≤ (`_EXACT_BUDGETS` +
+    1) · budget sources above the horizon are all exact: no more rays than the split could cost.
     """
     up = lighting.directions[:, 2] > 0
     directions, irradiance = lighting.directions[up], lighting.irradiance[up]
     strength = np.abs(irradiance).sum(axis=1)
     keep = np.flatnonzero(strength > 0)
     directions, irradiance, strength = directions[keep], irradiance[keep], strength[keep]
-    n_exact = len(directions) if len(directions) <= 2 * budget else budget
     order = np.argsort(-strength, kind="stable")
+    held = np.cumsum(strength[order]) / max(strength.sum(), 1e-300)
+    wanted = int(np.searchsorted(held, 1.0 - _SAMPLED_SHARE)) + 1  # the fewest holding 1 − share
+    n_exact = min(max(budget, wanted), _EXACT_BUDGETS * budget)
+    if len(directions) <= (_EXACT_BUDGETS + 1) * budget:
+        n_exact = len(directions)
     exact, rest = order[:n_exact], _serpentine(directions, order[n_exact:])
     p = strength[rest] / strength[rest].sum() if len(rest) else strength[rest]
     cdf = np.cumsum(p)
