@@ -32,11 +32,12 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   (`_serpentine`), u_r the pixel's R stratified points (1/R apart, a Cranley–Patterson rotation
   per pixel from a third stream of ``seed``). A pixel's rays then visit runs of neighbouring
   sources, so that the estimate is a stratified integral over the hemisphere, unbiased
-  (``tests/test_render.py``). The detector below sees the traced sources only. Measured on the
-  teacup at 128², default (load average 2-5, other jobs): the paper method's lighting of the demo
-  (175 sources, 71 % of the irradiance in the strongest 16) traced in 381 s; split, 0.22-0.40 RMS
-  from that image over two seeds (0.59-0.67 with B/2 traced and R/2 rays, the first version) in
-  38 s. `benchmarks/bench_render.py --methods nnl haar` gives the error against Mitsuba.
+  (``tests/test_render.py``). The detector below sees the traced sources only. Measured
+  2026-12-24 (load average 4-6, other jobs, so times are upper bounds), against the same lighting
+  with every source traced: the paper method's lighting of the demo (175 sources; 49 traced) on
+  the teacup at 128², default, 0.18 and 0.38 RMS for two seeds, 32-55 s against 92 s; its lighting
+  of table-chairs under interior (100 sources; 64 traced) at 64², draft, 14.9 RMS from Mitsuba
+  against 14.8 traced (results §11.1).
 - **The harmonic part** L_sh(ω) = Σ_j sh_j Y_j(ω), which lights only the upper hemisphere
   (DESIGN.md §1), is integrated per sample by R rays. In the frame (t, b, n_s) with b
   horizontal, ω = sin θ′ (cos φ′ t + sin φ′ b) + cos θ′ n_s is above the horizon for
