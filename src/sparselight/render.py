@@ -236,6 +236,16 @@ def _lattice(n):
     return np.stack([(i + 0.5) / n, np.mod(i * _GOLDEN, 1.0)], axis=1)
 
 
+def _sample_points(spp, rays):
+    """(spp, rays, 2) float32: the points of one pixel's spp·rays-point lattice that each of its samples takes.
+
+    Row s (sample s of the pixel) holds the points k = rank(s) + spp·r, r < rays (`_lattice`,
+    `_radical_inverse_ranks`).
+    """
+    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [k, r]: point k + spp·r
+    return points[_radical_inverse_ranks(spp)]
+
+
 def _radical_inverse_ranks(n):
     """(n,) int: the rank of each k < n by its base-2 radical inverse (the bit reversal of k when n is a power of 2).
 
@@ -353,8 +363,7 @@ def _sky_irradiance(tracer, origin, normal, unoccluded, shift, slot, sh, rays, s
     """
     n = len(origin)
     order = int(round(np.sqrt(sh.shape[1]))) - 1
-    points = _lattice(spp * rays).reshape(rays, spp, 2).transpose(1, 0, 2).astype(np.float32)  # [k, r]: point k + spp·r
-    points = points[_radical_inverse_ranks(spp)]  # sample s takes the points k = rank(s) + spp·r
+    points = _sample_points(spp, rays)
     shift = shift.astype(np.float32)
     out = np.zeros((n, sh.shape[0]))
 
@@ -478,7 +487,7 @@ def _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, ray
     out = np.zeros((n, sources.weight.shape[1]))
     if n == 0 or len(sources.sampled) == 0:
         return out
-    base = ((_radical_inverse_ranks(spp)[:, None] + spp * np.arange(rays)) + 0.5) / (spp * rays)  # (spp, R)
+    base = _sample_points(spp, rays)[..., 0]  # (spp, R): (rank(s) + spp·r + ½)/(spp·R)
     directions = sources.sampled.astype(np.float32)
 
     def batch(start, stop):
