@@ -4,8 +4,9 @@ For each builtin scene and probe: the "photo" is Mitsuba 3's render of the scene
 ``ldsampler``), a ball is added (on the plate beside the teacup; on the table top), and the truth
 is Mitsuba's render of the scene with the ball, same probe, same sampler seed (so that pixels the
 ball does not change carry the same noise in both). The lighting is recovered from the photo by
-each method (N directions, 2×2 sub-pixels) and the ball inserted by differential rendering. Printed
-per method, as the paper's RMS (255 = the truth's maximum, all channels):
+each method (on its default grid as 'recover' fits it, or ``--directions N`` for all; 2×2
+sub-pixels) and the ball inserted by differential rendering. Printed per method, as the paper's
+RMS (255 = the truth's maximum, all channels):
 
 - **changed**: over the pixels the ball changes in the truth (its own and those of its shadows:
   |truth − photo| above 1% of that maximum);
@@ -14,7 +15,7 @@ per method, as the paper's RMS (255 = the truth's maximum, all channels):
 Two references bracket the methods: the photo left as it is (no insertion), and the ball pasted
 with the sparse method's shading but without its shadows (α R₁ + (1 − α) I).
 
-    python benchmarks/bench_insertion.py [--size 128] [--directions 977] [--mitsuba-spp 1024] [--probes DIR]
+    python benchmarks/bench_insertion.py [--size 128] [--directions N] [--mitsuba-spp 1024] [--probes DIR]
 """
 
 import argparse
@@ -44,15 +45,15 @@ METHODS = ("sh", "paper", "sparse")
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--directions", type=int, default=977)
+    ap.add_argument("--directions", type=int, help="one grid N for every method (default: each method's, as 'recover')")
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
     ap.add_argument("--probes", type=Path, default=SHARED_PROBES)
     ap.add_argument("--cache", default=os.environ.get("SPARSELIGHT_CACHE_DIR") or True)
     args = ap.parse_args()
     probe_list, where = probes(args.probes)
-    print(
-        f"# Insertion against Mitsuba: {args.size}², N = {args.directions}, Mitsuba {args.mitsuba_spp} spp, {where}\n"
-    )
+    grids = {m: args.directions or get_method(m).default_directions for m in METHODS}
+    n_text = ", ".join(f"{m} {n}" for m, n in grids.items())
+    print(f"# Insertion against Mitsuba: {args.size}², N: {n_text}, Mitsuba {args.mitsuba_spp} spp, {where}\n")
     print(
         f"{'scene':<13} {'probe':<20} {'pixels':>6}  "
         + "  ".join(f"{m + ' changed/all':>20}" for m in ("no insertion", "no shadows") + METHODS)
@@ -62,13 +63,14 @@ def main():
         scene = builtin_scene(name, args.size, args.size)
         ball = SceneObject("ball", sphere(centre, radius, subdivisions=4), BALL_ALBEDO)
         augmented = Scene(scene.objects + (ball,), scene.camera, f"{name}+ball")
-        transport = build_transport(scene, args.directions, 4, cache=args.cache)
+        transports = {n: build_transport(scene, n, 4, cache=args.cache) for n in set(grids.values())}
         for probe, env in probe_list:
             photo = render_mitsuba(scene, envmap=env, spp=args.mitsuba_spp, seed=0)
             truth = render_mitsuba(augmented, envmap=env, spp=args.mitsuba_spp, seed=0)
             changed = changed_pixels(photo, truth)
             results = {}
             for method in METHODS:
+                transport = transports[grids[method]]
                 lighting = get_method(method).fit(transport, transport.from_image(photo))
                 out = insert_objects(photo, scene, lighting, [ball])
                 results[method] = out.composite

@@ -2,14 +2,14 @@
 
 For each builtin scene (teacup, table-chairs, chair1, couch, flagpole; 128² by default) and each
 lighting — a synthetic sun plus a degree-2 sky, and the lightings that ``sparse`` (or each of
-``--methods``) recovers (on the default transport, N = 977, spp 4) from Mitsuba images of the
+``--methods``) recovers (on its default grid as 'recover' fits it, spp 4) from Mitsuba images of the
 scene under bundled probes — the lighting is rendered
 
 - by us, `render_lighting` at each quality preset (and any ``--configs SPP:EDGE:RAYS``), with
   ``--seeds`` seeds: the RMS of seed 0 against the reference, the noise (RMS over pixels of the
   standard deviation over seeds) and the time (best of the seeds' renders);
-- through the fitting grid, `Lighting.render_on_grid` on that default transport (what every image
-  of a lighting was before DESIGN.md §9), for comparison;
+- through the fitting grid, `Lighting.render_on_grid` on the paper's N = 977, spp 4 (what every
+  image of a lighting was before DESIGN.md §9), for comparison;
 - by Mitsuba (`sparselight.reference.render_mitsuba_lighting`: sources as ``directional``
   emitters, the SH part as an envmap; direct light, ``ldsampler``), two seeds of ``--mitsuba-spp``
   each, whose mean is the reference; its noise (of the mean) is RMS(seed 0 − seed 1)/2.
@@ -26,6 +26,7 @@ timings on a shared machine are best-of, and comparable only within one run. Run
 
     python benchmarks/bench_render.py --cache /tmp/bench_render [--json out.json]
     python benchmarks/bench_render.py --quick            # one scene, 64², 1024 Mitsuba spp
+    python benchmarks/bench_render.py --time-only        # the presets' times only, no Mitsuba reference
     python benchmarks/bench_render.py --size 64 --scenes table-chairs --probes --time-size 0 \
         --mitsuba-spp 1024 --seeds 3 --bounces 3 --configs 16:256:512:64 16:256:512:1024
 
@@ -50,7 +51,7 @@ from sparselight.metrics import rms255
 from sparselight.render import QUALITY, render_lighting
 from sparselight.scene import builtin_scene
 from sparselight.sphere import real_sh
-from sparselight.transport import DEFAULT_DIRECTIONS, DEFAULT_SPP, build_transport, object_coverage
+from sparselight.transport import DEFAULT_SPP, PAPER_DIRECTIONS, build_transport, object_coverage
 
 SCENES = ("teacup", "table-chairs", "chair1", "couch", "flagpole")
 PROBES = ("pedestrian_overpass", "royal_esplanade")  # a sunny probe and a soft one
@@ -109,21 +110,20 @@ def mitsuba_lighting(scene, lighting, spp, seed, cache, bounces=1):
 
 
 def recovered(scene, probe, cache, method="sparse"):
-    """``method`` on the default transport, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
+    """``method`` on its default grid, fitted to a Mitsuba image of ``scene`` under the bundled ``probe``."""
     env = bundled_probe(probe)
     env_hash = hashlib.sha256(env.tobytes()).hexdigest()
     key = _key("fit", scene.content_hash, probe, env_hash, FIT_SPP, reference.mitsuba_variant())
-    light_path = (
-        Path(cache) / "lightings" / f"{key}{'' if method == 'sparse' else '-' + method}.json" if cache else None
-    )
+    fitter = get_method(method)
+    light_path = Path(cache) / "lightings" / f"{key}-{method}-{fitter.default_directions}.json" if cache else None
     if light_path is not None and light_path.exists():
         return Lighting.load(light_path)
     image = _cached(
         Path(cache) / "mitsuba" / f"{key}.npy" if cache else None,
         lambda: reference.render_mitsuba(scene, envmap=env, spp=FIT_SPP, seed=0),
     )
-    tr = build_transport(scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=cache or False)
-    lighting = get_method(method).fit(tr, tr.from_image(image))
+    tr = build_transport(scene, fitter.default_directions, DEFAULT_SPP, cache=cache or False)
+    lighting = fitter.fit(tr, tr.from_image(image))
     if light_path is not None:
         light_path.parent.mkdir(parents=True, exist_ok=True)
         lighting.save(light_path)
@@ -195,6 +195,28 @@ def tables(rows, cfgs, timing, args):
         )
 
 
+def time_table(rows, cfgs, timing, args):
+    """Print the time of each configuration (``--time-only``): per case, then mean (max) per kind of lighting."""
+    labels = list(cfgs)
+    print(f"\nseconds wall (CPU), best of {args.seeds}, {args.size}²")
+    head = f"{'scene':<13} {'lighting':<28} {'sources':>7} " + " ".join(f"{lab:>16}" for lab in labels)
+    print(head + "\n" + "-" * len(head))
+    for r in rows:
+        cells = " ".join(f"{r[lab]['seconds']:7.2f} ({r[lab]['cpu_seconds']:6.2f})" for lab in labels)
+        print(f"{r['scene']:<13} {r['lighting']:<28} {r['n_sources']:7d} {cells}")
+    groups = {"sun+sky": [r for r in rows if r["lighting"] == "sun+sky"]}
+    groups["recovered"] = [r for r in rows if r["lighting"] != "sun+sky"]
+    groups["all"] = rows
+    for what, group in groups.items():
+        if group:
+            walls = {lab: [r[lab]["seconds"] for r in group] for lab in labels}
+            cells = " ".join(f"{np.mean(walls[lab]):7.2f} ({np.max(walls[lab]):6.2f})" for lab in labels)
+            print(f"{'mean (max) ' + what:<50} {cells}")
+    for lab in labels:
+        for key, (wall, cpu) in timing.get(lab, {}).items():
+            print(f"  {lab:<9} {key}: {wall:.1f} s wall / {cpu:.1f} s CPU (best of {args.repeat})")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--size", type=int, default=128)
@@ -225,6 +247,11 @@ def main(argv=None):
     parser.add_argument(
         "--quick", action="store_true", help="teacup at 64², 1024 Mitsuba spp, one probe, no 512² timing"
     )
+    parser.add_argument(
+        "--time-only",
+        action="store_true",
+        help="no Mitsuba reference: only time each preset on each case (best of --seeds) and at --time-size",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.size, args.scenes, args.probes = 64, ["teacup"], ["pedestrian_overpass"]
@@ -241,10 +268,17 @@ def main(argv=None):
         for probe in args.probes:
             for method in args.methods:
                 lightings[f"{method}({probe})"] = recovered(scene, probe, args.cache, method)
-        grid_tr = build_transport(
-            scene, DEFAULT_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces
-        )
+        grid_tr = build_transport(scene, PAPER_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces)
         for lname, lighting in lightings.items():
+            if args.time_only:
+                row = {"scene": name, "lighting": lname, "n_sources": lighting.n_sources}
+                for label, cfg in cfgs.items():
+                    best, cpu = ours(scene, lighting, cfg, args.seeds, args.bounces)[1:]
+                    row[label] = {"seconds": best, "cpu_seconds": cpu}
+                rows.append(row)
+                cells = ", ".join(f"{k} {row[k]['seconds']:.2f} s ({row[k]['cpu_seconds']:.2f} CPU)" for k in cfgs)
+                log(f"{name:<13} {lname:<28} {lighting.n_sources:4d} sources; {cells}; {load()}")
+                continue
             t0 = time.perf_counter()
             a = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 0, args.cache, args.bounces)
             b = mitsuba_lighting(scene, lighting, args.mitsuba_spp, 1, args.cache, args.bounces)
@@ -298,7 +332,7 @@ def main(argv=None):
                     f"(best of {args.repeat}; {load()})"
                 )
 
-    tables(rows, cfgs, timing, args)
+    (time_table if args.time_only else tables)(rows, cfgs, timing, args)
     print(f"\nend: {load()}; total {time.perf_counter() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "timing": timing, "configs": cfgs}, indent=1))

@@ -17,22 +17,24 @@ benchmark draws new ones from a seed, so that nothing in it could have been tune
   interreflections; ``--model-bounces K [K ...]`` fits and renders with K-bounce transports
   (`build_transport`'s ``bounces``), one set of rows per K, so that ``--bounces 8 --model-bounces
   1 8`` shows what modelling them gains. The printed "true light" column, the probe itself
-  rendered by sparselight (N directions, K bounces), is the floor of the model.
+  rendered by sparselight (the paper's N = 977 directions, K bounces), is the floor of the model.
 - **Methods**: ``sh``, ``paper`` and ``sparse`` with their defaults, and ``sparse`` with λ by
-  cross-validation (``lambda_rule="cv"``, column "sparse cv"), N directions, 2×2 sub-pixels.
+  cross-validation (``lambda_rule="cv"``, column "sparse cv"), each on its default grid as
+  'recover' fits it (`Method.default_directions`: 977 for ``sh`` and ``paper``, 1500 for
+  ``sparse``) unless ``--directions`` sets one N for all, 2×2 sub-pixels.
   Recovered lightings are rendered by `sparselight.render` (`Lighting.render`, default quality), not
   through the fitting grid; the "true light" column alone is the grid's image, the model's floor.
 
 Printed: per scene pair and probe, recovery RMS on the image's own scene and transfer RMS on the
 other (DESIGN.md §1: 255 = the truth's maximum over geometry pixels), each method and the true
-light (the probe integrated into the N cells, rendered by sparselight on both scenes); the means;
+light (the probe integrated into the 977 cells, rendered by sparselight on both scenes); the means;
 and for probes with a sun (`bench_sparse.find_sun`) the angle between the sun and the strongest
 recovered source (issue #8's measure), and between the sun and the nearest source of at least half
 the strongest's irradiance: a probe can hold a second light as strong as its "sun" (the interior
 probe's two lamps), which the first measure then reports as a miss. ``--figures DIR`` also writes a
 truth/recovery panel per transfer.
 
-    python benchmarks/bench_unseen.py [--pairs 2] [--seed 2026] [--directions 977] [--mitsuba-spp 1024]
+    python benchmarks/bench_unseen.py [--pairs 2] [--seed 2026] [--directions N] [--mitsuba-spp 1024]
         [--bounces 1] [--model-bounces 1 [K ...]] [--probes DIR] [--figures DIR]
 """
 
@@ -57,7 +59,7 @@ from sparselight.methods import get_method  # noqa: E402
 from sparselight.reference import render_mitsuba  # noqa: E402
 from sparselight.scene import load_scene  # noqa: E402
 from sparselight.sphere import equirect_directions  # noqa: E402
-from sparselight.transport import build_transport  # noqa: E402
+from sparselight.transport import PAPER_DIRECTIONS, build_transport  # noqa: E402
 
 # column -> (method, hyper-parameters); "sparse cv" is sparse with its other λ rule
 METHODS = {
@@ -155,7 +157,7 @@ def main():
     )
     ap.add_argument("--skies", type=int, default=2, help="synthetic sun-sky probes")
     ap.add_argument("--seed", type=int, default=2026)
-    ap.add_argument("--directions", type=int, default=977)
+    ap.add_argument("--directions", type=int, help="one grid N for every method (default: each method's, as 'recover')")
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="a power of 4 (ldsampler)")
     ap.add_argument(
         "--bounces", type=int, default=1, help="Mitsuba light bounces (1: direct light, the methods' model)"
@@ -182,8 +184,13 @@ def main():
         from sparselight.plot import save_panels
 
         args.figures.mkdir(parents=True, exist_ok=True)
+    grids = {
+        m: args.directions or get_method(name, **params).default_directions for m, (name, params) in METHODS.items()
+    }
+    floor_grid = args.directions or PAPER_DIRECTIONS  # the grid of the "true light" column
+    n_text = ", ".join(f"{m} {n}" for m, n in grids.items())
     print(
-        f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N = {args.directions}, "
+        f"# Unseen scenes and probes against Mitsuba: seed {args.seed}, N: {n_text}, true light {floor_grid}, "
         f"Mitsuba {args.mitsuba_spp} spp and {args.bounces} bounce(s), {where}, {args.skies} synthetic skies\n"
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -192,8 +199,11 @@ def main():
         for name, sc in zip(names, scenes):
             kinds = ", ".join(o.name.split("_")[-1] for o in sc.objects[:-1])
             print(f"scene {name}: {sc.camera.width}×{sc.camera.height}, {kinds}")
-        models = {
-            k: [build_transport(sc, args.directions, SPP, cache=args.cache, bounces=k) for sc in scenes]
+        models = {  # K -> N -> a transport per scene
+            k: {
+                n: [build_transport(sc, n, SPP, cache=args.cache, bounces=k) for sc in scenes]
+                for n in sorted({*grids.values(), floor_grid})
+            }
             for k in args.model_bounces
         }
         print(
@@ -210,9 +220,9 @@ def main():
                     for i in (2 * p, 2 * p + 1)
                 ]
                 for (a, b), k in ((ab, k) for ab in ((0, 1), (1, 0)) for k in models):
-                    ta, tb = models[k][2 * p + a], models[k][2 * p + b]
                     row, case_angles, panels = {}, {}, []
                     for m, (name, params) in METHODS.items():
+                        ta, tb = models[k][grids[m]][2 * p + a], models[k][grids[m]][2 * p + b]
                         lighting = get_method(name, **params).fit(ta, ta.from_image(truths[a]))
                         # images of the lighting (DESIGN.md §9), with the model's K bounces
                         on_b = tb.from_image(lighting.render(tb, bounces=k))
@@ -221,6 +231,7 @@ def main():
                         panels.append((m, tb.to_image(on_b), row[m][1]))
                         if sun is not None and m != "sh" and lighting.n_sources:
                             case_angles[m] = sun_angles(lighting, sun[0])
+                    ta, tb = models[k][floor_grid][2 * p + a], models[k][floor_grid][2 * p + b]
                     probe_light = Lighting.from_weights(ta, envmap_to_weights(env, ta.omega))
                     row["true light"] = (
                         rms255(ta.from_image(truths[a]), probe_light.render_on_grid(ta)),

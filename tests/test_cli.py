@@ -164,6 +164,22 @@ def test_param_passes_hyper_parameters(tmp_path, capsys):
     assert code == 0 and json.loads(out)["n_sources"] <= 7
 
 
+def test_each_method_fits_its_own_default_grid(tmp_path, capsys):
+    """Without --directions, 'recover' fits sparse on the measured default N and the paper's methods on 977."""
+    from sparselight.transport import DEFAULT_DIRECTIONS, PAPER_DIRECTIONS
+
+    tiny = ["--size", "12", "12", "--spp", "1"]
+    img = tmp_path / "i.exr"
+    _run(capsys, "synth", "flagpole", "--envmap", "interior", "--out", img, "--quiet", *tiny)
+    for method, grid in (("sparse", DEFAULT_DIRECTIONS), ("paper", PAPER_DIRECTIONS), ("sh", PAPER_DIRECTIONS)):
+        argv = ("recover", "flagpole", img, "--method", method, "--out", tmp_path / f"{method}.json", "--json")
+        code, out, err = _run(capsys, *argv, *tiny)
+        assert code == 0, err
+        assert json.loads(out)["transport"]["directions"] == grid, method
+    code, out, err = _run(capsys, *argv, *tiny, "--directions", "64")
+    assert code == 0 and json.loads(out)["transport"]["directions"] == 64
+
+
 def test_scene_export_and_cache_commands(tmp_path, capsys, cache_dir):
     code, out, _ = _run(capsys, "scene", "couch", "--export", tmp_path / "couch", "--json")
     assert code == 0 and (tmp_path / "couch" / "scene.json").is_file()

@@ -404,7 +404,8 @@ def run_batch(
     params : dict, optional
         Its hyper-parameters.
     n_directions, spp : int, optional
-        The transport's grid and sub-pixel samples (defaults of `build_transport`).
+        The transport's grid (default the method's, `Method.default_directions`) and sub-pixel
+        samples (default `build_transport`'s).
     adaptive_spp : int, optional
         Adaptive sub-pixel sampling of the transport (`build_transport`); in core only: an
         out-of-core transport (``out_of_core`` or over ``memory_limit``) with it raises `InputError`.
@@ -436,7 +437,7 @@ def run_batch(
     """
     from .camera import Camera
     from .methods import get_method
-    from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP
+    from .transport import DEFAULT_SPP
     from .transport.blocked import default_memory_limit
 
     # Absolute paths: the workers need not share this process's working directory (a remote cluster
@@ -454,15 +455,16 @@ def run_batch(
     _check_names(frames)
     params = dict(params or {})
     try:
-        get_method(method, **params).validate_params()
+        fitter = get_method(method, **params)
     except TypeError as exc:
         raise InputError(f"--param: {exc}") from None
+    fitter.validate_params()
     spec = {
         "method": method,
         "params": params,
         "linear": bool(linear),
         "eight_bit": eight_bit,
-        "n_directions": int(n_directions or DEFAULT_DIRECTIONS),
+        "n_directions": int(n_directions or fitter.default_directions),
         "spp": int(spp or DEFAULT_SPP),
         "adaptive_spp": None if adaptive_spp is None else int(adaptive_spp),
     }

@@ -65,15 +65,18 @@ _EPILOG = {
 }
 
 
-def _add_transport_args(p):
-    from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP
+def _add_transport_args(p, *, fits=True):
+    from .transport import DEFAULT_DIRECTIONS, DEFAULT_SPP, PAPER_DIRECTIONS
 
     p.add_argument(
         "--directions",
         type=int,
-        default=DEFAULT_DIRECTIONS,
         metavar="N",
-        help=f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}, as in the paper)",
+        help=(
+            f"directional sources on the hemisphere (default {DEFAULT_DIRECTIONS}"
+            + (f" for sparse, the paper's {PAPER_DIRECTIONS} for its methods sh, nnl, sdp, haar, paper" if fits else "")
+            + "; the README's trade-off table)"
+        ),
     )
     p.add_argument(
         "--spp",
@@ -249,7 +252,7 @@ def _parser():
     p.add_argument(
         "--mitsuba-spp", type=int, default=1024, metavar="S", help="samples per pixel for --renderer mitsuba"
     )
-    _add_transport_args(p)
+    _add_transport_args(p, fits=False)
 
     p = add("scene", "describe a scene, or export its meshes and a resolved scene file")
     p.add_argument("scene", metavar="SCENE")
@@ -481,13 +484,18 @@ class _Context:
         size = getattr(self.args, "size", None)
         return load_scene(spec, *(size or (None, None)))
 
-    def transport(self, scene):
-        from .transport import build_transport
+    def transport(self, scene, method=None):
+        """The transport of ``scene`` on ``--directions``, by default ``method``'s (`Method.default_directions`)."""
+        from .transport import DEFAULT_DIRECTIONS, build_transport
 
         t = time.perf_counter()
+        if self.args.directions is not None:
+            n_directions = self.args.directions
+        else:
+            n_directions = DEFAULT_DIRECTIONS if method is None else method.default_directions
         tr = build_transport(
             scene,
-            self.args.directions,
+            n_directions,
             self.args.spp,
             cache=self.cache,
             progress=not self.quiet,
@@ -589,7 +597,7 @@ def cmd_recover(ctx):
     if a.robust:
         method = RobustMethod(method, loss=a.robust, n_iter=a.robust_iter)
     method.validate_params()  # before the (slow) transport
-    tr = ctx.transport(scene)
+    tr = ctx.transport(scene, method)
     eight_bit = False if a.no_clip_8bit else ("linear" if a.linear else None)
     prep = prepare_photo(tr, image, mask=a.mask, albedo_image=a.albedo, eight_bit=eight_bit)
     if prep.n_excluded:

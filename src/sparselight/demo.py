@@ -8,8 +8,8 @@ source coefficients and a table of RMS and times.
 
 The truth is rendered by Mitsuba 3's path tracer (direct light, the paper's model) when the
 optional extra is installed — an independent renderer, so discretisation and anti-aliasing cost the
-methods what they would cost against reality — and otherwise from a transport with 4× the
-directions of the one the methods fit. Last, a virtual ball is inserted into the teacup image under
+methods what they would cost against reality — and otherwise from a transport with 3908
+directions (4× the paper's grid; 2.6× sparse's). Last, a virtual ball is inserted into the teacup image under
 the recommended method's lighting (`sparselight.insertion`) and compared with the truth renderer's
 image of the scene with the ball.
 """
@@ -26,7 +26,7 @@ from .metrics import image_errors
 from .plot import save_coefficients, save_hemisphere_lights, save_observability, save_panels
 from .report import markdown_table, write_html
 from .scene import builtin_scene
-from .transport import build_transport
+from .transport import PAPER_DIRECTIONS, build_transport
 
 DEMO_PROBE = "pedestrian_overpass"
 DEMO_SCENE, TRANSFER_SCENE = "teacup", "table-chairs"
@@ -41,7 +41,7 @@ def truth_renderer():
     return "mitsuba" if find_spec("mitsuba") is not None else "transport"
 
 
-def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_truth, mitsuba_spp, cache, progress):
+def _insert_ball(scene, spp, photo, lighting, label, env, renderer, n_truth, mitsuba_spp, cache, progress):
     """Insert `DEMO_BALL` into ``photo`` (H, W, 3); score it against the truth renderer's image of the scene with it.
 
     Returns a dict: the truth image and the panels for `save_panels` (popped by the caller), and
@@ -61,7 +61,7 @@ def _insert_ball(scene, transport, photo, lighting, label, env, renderer, n_trut
             augmented, envmap=env, spp=mitsuba_spp, seed=0
         )  # the photo's seed: the same noise where the ball changes nothing
     else:
-        fine = build_transport(augmented, n_truth, transport.spp, cache=cache, progress=progress)
+        fine = build_transport(augmented, n_truth, spp, cache=cache, progress=progress)
         truth = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
     inserted = insert_objects(photo, scene, lighting, [ball], progress=progress)
     changed = changed_pixels(photo, truth)
@@ -90,7 +90,8 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     out : path-like
         Output folder (created).
     quick : bool
-        64² images and N = 300 (a smoke test), instead of 128² and N = 977.
+        64² images and N = 300 for every method (a smoke test), instead of 128² and each method's
+        grid (`Method.default_directions`: 977 for the paper's methods, 1500 for sparse).
     cache : bool or path-like
         Transport cache (see `build_transport`).
 
@@ -102,44 +103,49 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    size, n_dirs, n_truth, spp, mitsuba_spp = (64, 300, 1200, 4, 256) if quick else (128, 977, 3908, 4, 1024)
+    # quick: one small grid for every method; otherwise each method's own (`Method.default_directions`)
+    size, quick_dirs, n_truth, spp, mitsuba_spp = (64, 300, 1200, 4, 256) if quick else (128, None, 3908, 4, 1024)
+    paper_grid = quick_dirs or PAPER_DIRECTIONS
     env = bundled_probe(DEMO_PROBE)
     scenes = {name: builtin_scene(name, size, size) for name in (DEMO_SCENE, TRANSFER_SCENE)}
+    fits = {}  # (scene name, N) -> the fitting transport, built once
+
+    def fit_transport(name, n_dirs):
+        if (name, n_dirs) not in fits:
+            fits[name, n_dirs] = build_transport(scenes[name], n_dirs, spp, cache=cache, progress=progress)
+        return fits[name, n_dirs]
 
     renderer = truth_renderer()
-    truth, fit = {}, {}
+    truth = {}  # scene name -> the truth image (H, W, 3)
     for name, scene in scenes.items():
-        fit[name] = build_transport(scene, n_dirs, spp, cache=cache, progress=progress)
         if renderer == "mitsuba":
             from .reference import render_mitsuba
 
-            log(
-                f"[demo] {name}: truth by Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light), fit transport "
-                f"N={n_dirs}, spp {spp}, {size}x{size}"
-            )
-            truth[name] = fit[name].from_image(render_mitsuba(scene, envmap=env, spp=mitsuba_spp, seed=0))
+            log(f"[demo] {name}: truth by Mitsuba 3 path tracing ({mitsuba_spp} spp, direct light), {size}x{size}")
+            truth[name] = render_mitsuba(scene, envmap=env, spp=mitsuba_spp, seed=0)
         else:
-            log(
-                f"[demo] {name}: truth from a finer transport N={n_truth} (Mitsuba not available), fit N={n_dirs}, spp "
-                f"{spp}, {size}x{size}"
-            )
+            log(f"[demo] {name}: truth from a finer transport N={n_truth} (Mitsuba not available), {size}x{size}")
             fine = build_transport(scene, n_truth, spp, cache=cache, progress=progress)
-            assert np.array_equal(fine.pixel_index, fit[name].pixel_index)  # same camera rays, same pixels
-            truth[name] = fine.render_weights(envmap_to_weights(env, fine.omega))
+            truth[name] = fine.to_image(fine.render_weights(envmap_to_weights(env, fine.omega)))
 
-    src, dst = fit[DEMO_SCENE], fit[TRANSFER_SCENE]
-    rows, lightings, recovered, transferred = [], [], [], []
+    src = fit_transport(DEMO_SCENE, paper_grid)  # the paper's grid: the masks and the coefficient plot
+    rows, lightings, recovered, transferred, fitted_on = [], [], [], [], {}
     for label, name, params in comparison():
-        log(f"[demo] {label}: fitting ...")
         method = get_method(name, **params)
-        lighting = method.fit(src, truth[DEMO_SCENE])
+        n_dirs = quick_dirs or method.default_directions
+        on_src, on_dst = fit_transport(DEMO_SCENE, n_dirs), fit_transport(TRANSFER_SCENE, n_dirs)
+        log(f"[demo] {label}: fitting on N={n_dirs}, spp {spp} ...")
+        seen, target = on_src.from_image(truth[DEMO_SCENE]), on_dst.from_image(truth[TRANSFER_SCENE])
+        lighting = method.fit(on_src, seen)
         lighting.save(out / "lights" / f"{name}{params.get('max_sources', '')}.json")
-        rec, tra = src.from_image(lighting.render(src)), dst.from_image(lighting.render(dst))  # images (DESIGN.md §9)
-        e_rec, e_tra = image_errors(truth[DEMO_SCENE], rec), image_errors(truth[TRANSFER_SCENE], tra)
+        # images of the lighting (DESIGN.md §9)
+        rec, tra = on_src.from_image(lighting.render(on_src)), on_dst.from_image(lighting.render(on_dst))
+        e_rec, e_tra = image_errors(seen, rec), image_errors(target, tra)
         t_solve = lighting.timings.get("solve_s", 0.0) + lighting.timings.get("basis_s", 0.0)
         rows.append(
             {
                 "method": label,
+                "n_directions": n_dirs,
                 "recovery_rms255": e_rec["rms255"],
                 "recovery_rel_l2": e_rec["rel_l2"],
                 "transfer_rms255": e_tra["rms255"],
@@ -150,21 +156,25 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
             }
         )
         lightings.append((label, lighting))
-        recovered.append((label, src.to_image(rec), e_rec["rms255"]))
-        transferred.append((label, dst.to_image(tra), e_tra["rms255"]))
+        fitted_on[label] = on_src
+        recovered.append((label, on_src.to_image(rec), e_rec["rms255"]))
+        transferred.append((label, on_dst.to_image(tra), e_tra["rms255"]))
         log(f"[demo]   recovery RMS {e_rec['rms255']:.2f}, transfer RMS {e_tra['rms255']:.2f}, {t_solve:.2f} s")
+    dst = fit_transport(TRANSFER_SCENE, paper_grid)
+    seen_image = src.to_image(src.from_image(truth[DEMO_SCENE]))  # the geometry pixels, the rest 0
+    target_image = dst.to_image(dst.from_image(truth[TRANSFER_SCENE]))
 
     figs = {
         "recovery": save_panels(
             out / "recovery.png",
-            src.to_image(truth[DEMO_SCENE]),
+            seen_image,
             recovered,
             title=f"Recovery: {DEMO_SCENE} under {DEMO_PROBE}",
             mask=src.mask,
         ),
         "transfer": save_panels(
             out / "transfer.png",
-            dst.to_image(truth[TRANSFER_SCENE]),
+            target_image,
             transferred,
             title=f"Transfer: lighting from {DEMO_SCENE} rendered on {TRANSFER_SCENE}",
             mask=dst.mask,
@@ -184,7 +194,7 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     }
     sparse = next((g for lab, g in lightings if lab == "sparse"), None)
     if sparse is not None:
-        figs["observability"] = save_observability(out / "observability.png", src, sparse)
+        figs["observability"] = save_observability(out / "observability.png", fitted_on["sparse"], sparse)
     label, lighting = next(
         ((lab, g) for lab, g in lightings if lab == "sparse"),
         next((lab, g) for lab, g in lightings if lab == "paper"),
@@ -192,8 +202,8 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
     log(f"[demo] insertion: a ball on the plate under the {label} lighting")
     insertion = _insert_ball(
         scenes[DEMO_SCENE],
-        src,
-        src.to_image(truth[DEMO_SCENE]),
+        spp,
+        seen_image,
         lighting,
         label,
         env,
@@ -230,9 +240,13 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
         if renderer == "mitsuba"
         else f"a finer transport, N = {n_truth} (Mitsuba is not installed)"
     )
+    by_grid = {}
+    for r in rows:
+        by_grid.setdefault(r["n_directions"], []).append(r["method"])
+    grids = "; ".join(f"N = {n} directions ({', '.join(labels)})" for n, labels in by_grid.items())
     setup = (
         f"Scene {DEMO_SCENE} ({size}x{size}, {src.n_pixels} geometry pixels) under the bundled CC0 probe {DEMO_PROBE} "
-        f"(RGB). Methods fit a transport of N = {n_dirs} directions, spp {spp}; the truth comes from {truth_text}. "
+        f"(RGB). Methods fit a transport of {grids}, spp {spp}; the truth comes from {truth_text}. "
         f"Transfer: each recovered lighting rendered on {TRANSFER_SCENE}. RMS is the paper's metric on the scale where "
         "the truth's maximum over geometry pixels is 255; rel. L2 = ||I - I'|| / ||I||. Fit time excludes ray tracing."
     )
@@ -290,7 +304,7 @@ def run_demo(out, *, quick=False, cache=True, progress=True, log=print):
         "transfer_scene": TRANSFER_SCENE,
         "probe": DEMO_PROBE,
         "size": size,
-        "n_directions": n_dirs,
+        "n_directions": {r["method"]: r["n_directions"] for r in rows},
         "truth": renderer,
         "spp": spp,
         "methods": rows,

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..io import atomic_write, write_json, write_image
 from ._common import cache_folder, cached_render, cpu_count, loadavg
+from ..transport import DEFAULT_DIRECTIONS
 
 __all__ = ["TimelapseConfig", "config", "solar_position", "daylight_times", "run_timelapse"]
 
@@ -48,7 +49,8 @@ class TimelapseConfig:
     size : int
         Image side, pixels.
     n_directions, spp : int
-        The fitting transport's grid and sub-pixel samples.
+        The fitting transport's grid and sub-pixel samples (full run: sparse's default grid,
+        `sparselight.transport.DEFAULT_DIRECTIONS`).
     mitsuba_spp : int
         Samples per pixel of the renders.
     frames : int
@@ -80,7 +82,9 @@ def config(quick=False):
     """The small default run, or the smoke test (``quick``)."""
     if quick:
         return TimelapseConfig(quick=True, scene="teacup", size=32, n_directions=300, spp=1, mitsuba_spp=16, frames=4)
-    return TimelapseConfig(quick=False, scene="teacup", size=64, n_directions=977, spp=4, mitsuba_spp=256, frames=12)
+    return TimelapseConfig(
+        quick=False, scene="teacup", size=64, n_directions=DEFAULT_DIRECTIONS, spp=4, mitsuba_spp=256, frames=12
+    )
 
 
 # -- the sun ----------------------------------------------------------------------------------------------------

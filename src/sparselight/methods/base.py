@@ -16,6 +16,7 @@ import numpy as np
 from .._threads import one_blas_thread
 from ..errors import InputError
 from ..lighting import Lighting
+from ..transport import PAPER_DIRECTIONS
 
 __all__ = ["Method", "Interval", "Options", "top_k"]
 
@@ -61,10 +62,15 @@ class Method:
     Subclasses set ``name`` and ``_parameter_constraints`` (parameter → list of constraints, any of
     which may accept) and implement ``_fit(transport, b)``, where ``b`` is the (d, C) image divided
     by the pixels' albedo chroma, returning a `Lighting`.
+
+    ``default_directions`` is the grid N that 'recover', 'batch' and the demo fit the method on
+    when no N is given: the paper's 977 for the paper's method and its baselines (Sec. 6.1.2), a
+    measured default for our own (`sparselight.transport.DEFAULT_DIRECTIONS`).
     """
 
     name = "method"
     _parameter_constraints: dict = {}
+    default_directions = PAPER_DIRECTIONS
 
     @classmethod
     def _param_names(cls):

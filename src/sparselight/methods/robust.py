@@ -107,6 +107,11 @@ class RobustMethod(Method):
         self.scale = scale
         self.c = c
 
+    @property
+    def default_directions(self):
+        """The base method's grid N (`Method.default_directions`)."""
+        return self._make_base().default_directions
+
     def _make_base(self):
         if isinstance(self.base, str):
             from . import get_method

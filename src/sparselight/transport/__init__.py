@@ -83,6 +83,7 @@ __all__ = [
     "object_coverage",
     "default_cache_dir",
     "DEFAULT_DIRECTIONS",
+    "PAPER_DIRECTIONS",
     "DEFAULT_SPP",
     "DEFAULT_BOUNCES",
     "MAX_DIRECTIONS",
@@ -91,7 +92,11 @@ __all__ = [
     "BounceSettings",
 ]
 
-DEFAULT_DIRECTIONS = 977  # the paper's grid (Sec. 6.1.2: "about one thousand")
+# The default grid, chosen by measurement: of the N and sub-pixel samplings tried, the one with the lowest
+# error against Mitsuba for a transport build of at most 10 s at 128² on a 2-core machine
+# (benchmarks/bench_defaults.py, docs/results.md §12: 5.73 mean RMS against 6.63 for the paper's 977).
+DEFAULT_DIRECTIONS = 1500
+PAPER_DIRECTIONS = 977  # the paper's grid (Sec. 6.1.2: "about one thousand"), which its methods keep
 DEFAULT_SPP = 4  # 2 × 2 stratified sub-pixel samples
 DEFAULT_BOUNCES = 1  # direct light only: the paper's model (Eq. 2)
 MAX_DIRECTIONS = 20000
@@ -533,9 +538,9 @@ def build_transport(
     Parameters
     ----------
     scene : Scene
-    n_directions : int, default=977
+    n_directions : int, default=DEFAULT_DIRECTIONS (1500)
         N, the number of directional sources on the upper hemisphere (Fibonacci spiral, Ω_k = 2π/N);
-        the paper uses 977. Ignored when ``omega`` is given.
+        the paper uses 977 (`PAPER_DIRECTIONS`). Ignored when ``omega`` is given.
     spp : int, default=4
         Stratified sub-pixel samples per pixel, a square number (4 = 2 × 2).
     omega : (N, 3) array_like, optional

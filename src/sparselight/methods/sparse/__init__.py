@@ -43,6 +43,7 @@ import numpy as np
 from ..._arrays import readonly
 from ...errors import ConvergenceWarning
 from ...lighting import Lighting
+from ...transport import DEFAULT_DIRECTIONS
 from ...solvers.active_set import KKT_FAIL, KKT_TOL, ActiveSet
 from ..base import Interval, Method, Options
 from ._cone import nnls_with_lobes
@@ -210,6 +211,7 @@ class SparseMethod(Method):
     """
 
     name = "sparse"
+    default_directions = DEFAULT_DIRECTIONS  # measured (docs/results.md §12), not the paper's 977
     _parameter_constraints = {
         "lambda_rule": [Options("noise", "cv")],
         "cv_folds": [Interval(Integral, 2, None)],
