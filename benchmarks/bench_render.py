@@ -130,9 +130,13 @@ def recovered(scene, probe, cache, method="sparse"):
     return lighting
 
 
-def configs(names):
-    """{label: (spp, edge_spp, rays, bounce_rays)}: the presets, then any SPP:EDGE:RAYS[:GATHER] (GATHER 64)."""
-    out = {name: (q["spp"], q["edge_spp"], q["rays"], q["bounce_rays"]) for name, q in QUALITY.items()}
+def configs(names, presets=None):
+    """{label: (spp, edge_spp, rays, bounce_rays)}: the presets (or those named), then any SPP:EDGE:RAYS[:GATHER]."""
+    out = {
+        name: (q["spp"], q["edge_spp"], q["rays"], q["bounce_rays"])
+        for name, q in QUALITY.items()
+        if presets is None or name in presets
+    }
     for c in names or ():
         out[c] = (tuple(int(v) for v in c.split(":")) + (64,))[:4]
     return out
@@ -237,6 +241,9 @@ def main(argv=None):
         metavar="SPP:EDGE:RAYS",
         help="more (spp, edge_spp, rays per pixel) to evaluate",
     )
+    parser.add_argument(
+        "--presets", nargs="*", choices=list(QUALITY), help="the quality presets to evaluate (default all)"
+    )
     parser.add_argument("--time-size", type=int, default=512, help="also time the presets at this size (0: no)")
     parser.add_argument("--repeat", type=int, default=2, help="best of this many at --time-size")
     parser.add_argument(
@@ -257,7 +264,7 @@ def main(argv=None):
         args.size, args.scenes, args.probes = 64, ["teacup"], ["pedestrian_overpass"]
         args.mitsuba_spp, args.time_size = 1024, 0
 
-    cfgs = configs(args.configs)
+    cfgs = configs(args.configs, args.presets)
     log(f"Mitsuba variant: {reference.mitsuba_variant()}; start: {load()}")
     t_start = time.perf_counter()
     rows = []
