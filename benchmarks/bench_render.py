@@ -275,7 +275,11 @@ def main(argv=None):
         for probe in args.probes:
             for method in args.methods:
                 lightings[f"{method}({probe})"] = recovered(scene, probe, args.cache, method)
-        grid_tr = build_transport(scene, PAPER_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces)
+        grid_tr = (
+            None
+            if args.time_only
+            else build_transport(scene, PAPER_DIRECTIONS, DEFAULT_SPP, cache=args.cache or False, bounces=args.bounces)
+        )
         for lname, lighting in lightings.items():
             if args.time_only:
                 row = {"scene": name, "lighting": lname, "n_sources": lighting.n_sources}
