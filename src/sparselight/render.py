@@ -144,8 +144,10 @@ __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 # builtin scenes at 128², each under a sun and sky and the two lightings `sparse` recovers from the
 # bundled probes. ``error`` is the mean RMS (255 scale) against Mitsuba (2 × 4096 spp; its own noise
 # 0.08-0.74, which the RMS includes) and ``worst`` the largest, ``noise`` the mean RMS of the
-# std over 4 seeds, ``seconds`` the mean wall time at 128² (best of 4 seeds); ``seconds_512`` the
-# time at 512² on table-chairs, sun and sky / sparse's lighting of pedestrian_overpass (best of 2).
+# std over 4 seeds. ``seconds`` is the mean wall time at 128² over the same 15 cases and
+# ``seconds_512`` the time at 512² on table-chairs, sun and sky / sparse's lighting of
+# pedestrian_overpass, timed on an otherwise idle machine (2026-12-25, ``bench_render.py
+# --time-only``, best of 2 seeds; final: one at 512²; sparse's lightings fitted at N = 1500).
 # The grid (`Lighting.render_on_grid`, N = 977, spp 4) measured 2.95 mean, 5.64 worst. ``bounce_rays``:
 # final-gather rays per pixel of the interreflections (``BounceSettings.pixel_rays``; draft's is the
 # fitting transport's): on table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was
@@ -159,8 +161,8 @@ QUALITY = {
         "error": 1.63,
         "worst": 3.10,
         "noise": 1.06,
-        "seconds": 0.71,
-        "seconds_512": (4.8, 7.2),
+        "seconds": 0.36,
+        "seconds_512": (3.1, 3.4),
     },
     "default": {
         "spp": 16,
@@ -170,8 +172,8 @@ QUALITY = {
         "error": 0.49,
         "worst": 0.84,
         "noise": 0.26,
-        "seconds": 5.97,
-        "seconds_512": (36.2, 61.5),
+        "seconds": 2.64,
+        "seconds_512": (18.0, 26.6),
     },
     "final": {
         "spp": 64,
@@ -181,8 +183,8 @@ QUALITY = {
         "error": 0.39,
         "worst": 0.75,
         "noise": 0.10,
-        "seconds": 21.5,
-        "seconds_512": (177.1, 368.5),
+        "seconds": 11.94,
+        "seconds_512": (86.1, 139.1),
     },
 }
 DEFAULT_QUALITY = "default"
@@ -212,7 +214,7 @@ def quality_help():
     for name, q in QUALITY.items():
         measured = (
             f": {q['error']:.2f} RMS from Mitsuba (worst {q['worst']:.2f}), noise {q['noise']:.2f}, "
-            f"{q['seconds']:.1f} s at 128² on 2 loaded cores"
+            f"{q['seconds']:.1f} s at 128² on 2 idle cores"
         )
         parts.append(
             f"{name} ({q['spp']} spp, {q['edge_spp']} at edges, {q['rays']} sky rays per pixel, {q['bounce_rays']} "
