@@ -9,9 +9,9 @@ source coefficients and a table of RMS and times.
 The truth is rendered by Mitsuba 3's path tracer (direct light, the paper's model) when the
 optional extra is installed — an independent renderer, so discretisation and anti-aliasing cost the
 methods what they would cost against reality — and otherwise from a transport with 3908
-directions (4× the paper's grid; 2.6× sparse's). Last, a virtual ball is inserted into the teacup image under
-the recommended method's lighting (`sparselight.insertion`) and compared with the truth renderer's
-image of the scene with the ball.
+directions (4× the paper's grid; 2.6× sparse's). Last, a virtual ball is inserted into the teacup
+image under the recommended method's lighting (`sparselight.insertion`) and compared with the truth
+renderer's image of the scene with the ball.
 """
 
 import time

@@ -426,11 +426,12 @@ def _split_sources(lighting, budget):
     keep = np.flatnonzero(strength > 0)
     directions, irradiance, strength = directions[keep], irradiance[keep], strength[keep]
     order = np.argsort(-strength, kind="stable")
-    held = np.cumsum(strength[order]) / max(strength.sum(), 1e-300)
-    wanted = int(np.searchsorted(held, 1.0 - _SAMPLED_SHARE)) + 1  # the fewest holding 1 − share
-    n_exact = min(max(budget, wanted), _EXACT_BUDGETS * budget)
     if len(directions) <= (_EXACT_BUDGETS + 1) * budget:
         n_exact = len(directions)
+    else:
+        held = np.cumsum(strength[order]) / strength.sum()
+        wanted = int(np.searchsorted(held, 1.0 - _SAMPLED_SHARE)) + 1  # the fewest holding 1 − share
+        n_exact = min(max(budget, wanted), _EXACT_BUDGETS * budget)
     exact, rest = order[:n_exact], _serpentine(directions, order[n_exact:])
     p = strength[rest] / strength[rest].sum() if len(rest) else strength[rest]
     cdf = np.cumsum(p)

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write, write_json, write_image
-from ._common import cache_folder, cached_render, cpu_count, loadavg
 from ..transport import DEFAULT_DIRECTIONS
+from ._common import cache_folder, cached_render, cpu_count, loadavg
 
 __all__ = ["TimelapseConfig", "config", "solar_position", "daylight_times", "run_timelapse"]
 

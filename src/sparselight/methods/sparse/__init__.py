@@ -43,8 +43,8 @@ import numpy as np
 from ..._arrays import readonly
 from ...errors import ConvergenceWarning
 from ...lighting import Lighting
-from ...transport import DEFAULT_DIRECTIONS
 from ...solvers.active_set import KKT_FAIL, KKT_TOL, ActiveSet
+from ...transport import DEFAULT_DIRECTIONS
 from ..base import Interval, Method, Options
 from ._cone import nnls_with_lobes
 from ._lambda import choose, cross_validate, fold_layout, lambda_path, scaled_lasso
