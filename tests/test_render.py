@@ -13,6 +13,7 @@ from sparselight.camera import Camera
 from sparselight.errors import InputError
 from sparselight.lighting import Lighting
 from sparselight.metrics import rms255
+from sparselight import render
 from sparselight.render import QUALITY, _sh_radiance, render_lighting
 from sparselight.scene import Scene, SceneObject
 from sparselight.sphere import _legendre_norm, real_sh
@@ -128,6 +129,33 @@ def test_a_directional_source_matches_the_transport_source_image():
     assert aliased.sum() > 20 and refined[aliased].mean() > 0.9
     below = Lighting(np.zeros((1, 0)), [[0.0, 0.6, -0.8]], [[5.0]])  # light below the horizon is ignored
     assert not np.any(render_lighting(scene, below, quality="draft"))
+
+
+def test_refined_pixels_trace_only_the_sources_whose_shadow_crosses_them(monkeypatch):
+    # Six sources, all traced exactly. A refined pixel traces again only the sources whose
+    # visibility its base samples or its neighbours' disagree on, and keeps the others'; where that
+    # holds, every pixel is still the transport's image at spp or at edge_spp, to float32 rounding.
+    scene = box_scene(64, 64)
+    directions = np.array([[0.3, -0.5, 0.8], [0.35, -0.45, 0.8], [-0.6, 0.2, 0.7], [0.1, 0.7, 0.6], [-0.2, -0.3, 0.9]])
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    irradiance = np.array([[2.0], [1.0], [0.6], [0.8], [0.4]])
+    kept = []
+    known_visibility = render._known_visibility
+
+    def spy(*args):
+        visible, known = known_visibility(*args)
+        kept.append(np.unpackbits(known, axis=1, count=len(directions)).mean())
+        return visible, known
+
+    monkeypatch.setattr(render, "_known_visibility", spy)
+    image = render_lighting(scene, Lighting(np.zeros((1, 0)), directions, irradiance), quality="draft")
+    lo, hi = (build_transport(scene, 50, QUALITY["draft"][k], cache=False) for k in ("spp", "edge_spp"))
+    lo, hi = (tr.to_image(tr.source_images(directions) @ irradiance[:, 0]) for tr in (lo, hi))
+    assert 0.3 < kept[0] < 0.95  # most of the refined pixels' sources are not traced again
+    as_lo, as_hi = np.isclose(image, lo, rtol=1e-5, atol=1e-6), np.isclose(image, hi, rtol=1e-5, atol=1e-6)
+    assert np.all(as_lo | as_hi)
+    aliased = np.abs(hi - lo) > 0.05 * hi.max()
+    assert aliased.sum() > 20 and (as_hi & ~as_lo)[aliased].mean() > 0.9
 
 
 def test_many_sources_are_sampled_without_bias():

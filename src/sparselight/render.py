@@ -16,8 +16,21 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
   the pixel, or a step rather than a ramp in any of those between the pixel and its row or
   column neighbours (`_edges`; the detector is `transport._edges`, shared with the transport) —
-  the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-30 % of
-  the pixels of the builtin scenes at 128²).
+  the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-40 % of
+  the pixels of the builtin scenes at 128²), and only as far as it has to be:
+
+  - a pixel refined for its geometry, within it or across to a neighbour (`_geometric_edges`), is
+    rendered again under the whole lighting; one refined for its sources' light alone keeps the
+    sky and the sampled sources of its base samples, which are smooth over it and integrated there
+    as in any other pixel: its exact sources are rendered again, and its base value less theirs
+    is added;
+  - at either, an exact source k is traced again only where its shadow may cross the pixel. V_k
+    keeps the base samples' value, 1 or 0, where every base sample of the pixel that faces ω_k
+    agrees on it and no facing base sample of its four neighbours contradicts it
+    (`_known_visibility`); max(0, n·ω_k) is still evaluated at every finer sample, so a pixel's
+    value is exact wherever V_k is constant over it. A boundary narrower than the base samples'
+    spacing can pass unseen, as in a pixel that is not refined at all. The shadow rays left are
+    traced in batches of (sample, source) pairs (`_traced_pairs`).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
   ray per sample and source; no noise, no cell. A lighting with more than 5B sources above the
   horizon, B = R/S the sky rays per base sample (16 at draft, 32 at default and final), would cost
@@ -461,20 +474,63 @@ def _serpentine(directions, which):
     return which[np.lexsort((np.where(band % 2, -azimuth, azimuth), band))]
 
 
-def _source_irradiance(tracer, origin, normal, sources, name, progress_bar):
-    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per point (n, C) float64 over the exact `_Sources`, shadow rays in blocks."""
-    n = len(origin)
+def _source_irradiance(tracer, origin, normal, sources, name, progress_bar, *, lit=False, known=None):
+    """Σ_k E_k max(0, n·ω_k) V(x, ω_k) per point (n, C) float64 over the exact `_Sources`, shadow rays in blocks.
+
+    ``lit``: also return, per point and exact source, packed along the sources (`np.packbits`,
+    (n, ⌈K₁/8⌉) uint8 each), whether the point receives the source's light (n·ω_k > 0 and V = 1)
+    and whether it is not blocked from it (n·ω_k ≤ 0 or V = 1): V where the point faces the source.
+    ``known`` = (visible (d, K₁) bool, traced (d, K₁) bool, pixel (n,) int): per pixel, the sources
+    whose V is taken as ``visible`` (`_known_visibility`) and those ``traced``; only the latter's
+    points that face them get a shadow ray, batched over points and sources.
+    """
+    n, n_exact = len(origin), len(sources.exact)
     out = np.zeros((n, sources.exact_irradiance.shape[1]))
-    if n == 0:
-        return out
-    unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
-    block = max(1, _SOURCE_BYTES // (4 * n))
-    for start in range(0, len(sources.exact), block):
-        stop = min(start + block, len(sources.exact))
-        shade = trace_sources(tracer, unit, sources.exact[start:stop], n, 1, False, name)  # (n, k) float32
-        out += shade.astype(np.float64) @ sources.exact_irradiance[start:stop]
-        progress_bar.update(n * (stop - start))
-    return out
+    received = np.zeros((n, -(-n_exact // 8)), dtype=np.uint8)
+    unblocked = np.zeros_like(received)
+    block = max(8, _SOURCE_BYTES // (4 * max(n, 1)) // 8 * 8)  # whole bytes of the bits
+    for start in range(0, n_exact if n else 0, block):
+        stop = min(start + block, n_exact)
+        directions = sources.exact[start:stop].astype(np.float32)
+        cos = normal @ directions.T  # (n, k)
+        if known is None:
+            unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
+            shade = trace_sources(tracer, unit, directions, n, 1, False, name)  # (n, k): max(0, n·ω) V
+            progress_bar.update(n * (stop - start))
+        else:
+            visible, traced, pixel = known
+            shade = np.maximum(cos, 0.0)
+            shade *= visible[pixel, start:stop]  # a traced point's value is replaced below
+            point, source = _traced_pairs(traced[:, start:stop], pixel)
+
+            def batch(first, last, point=point, source=source, cos=cos, shade=shade):
+                p, k = point[first:last], source[first:last]
+                c = cos[p, k]
+                tfar = np.where(c > 0, _TFAR, -_TFAR).astype(np.float32)  # facing away: skipped
+                free = tracer.occlusion_mask(origin[p], directions[k], tfar) == -1
+                shade[p, k] = np.where(free, c, np.float32(0))
+
+            _in_batches(len(point), 1, batch, progress_bar)
+        out += shade @ sources.exact_irradiance[start:stop].astype(np.float32)  # float32: 7× faster, 1e-7
+        if lit:
+            bytes_ = slice(start // 8, -(-stop // 8))
+            received[:, bytes_] = np.packbits(shade > 0, axis=1)
+            unblocked[:, bytes_] = np.packbits((shade > 0) | (cos <= 0), axis=1)
+    return (out, received, unblocked) if lit else out
+
+
+def _traced_pairs(traced, pixel):
+    """The (point, source) pairs to trace: (point (m,), source (m,)) int, by source, then point.
+
+    ``traced`` (d, k) bool per pixel and source; ``pixel`` (n,) the pixel of each point, sorted.
+    """
+    counts = np.bincount(pixel, minlength=len(traced))
+    starts = np.cumsum(counts) - counts
+    source, row = np.nonzero(traced.T)  # by source: a batch's rays share few directions
+    lengths = counts[row]
+    first = np.cumsum(lengths) - lengths
+    point = np.arange(lengths.sum()) + np.repeat(starts[row] - first, lengths)
+    return point, np.repeat(source, lengths)
 
 
 def _sampled_source_irradiance(tracer, origin, normal, sources, shift, slot, rays, spp, progress_bar):
@@ -524,15 +580,36 @@ def _in_batches(n, rays, batch, progress_bar):
             progress_bar.update(done * rays)
 
 
-def _pixel_stats(samples, direct, spp, eye):
-    """What `_edges` needs of some pixels' samples: (geometric (d,) bool, spread (d,), features (d, 8 + C)).
+class _PixelStats(NamedTuple):
+    """What `_edges` and `_known_visibility` need of the d pixels seen at the base samples.
 
-    ``geometric`` and the first 8 features: `transport._edges.geometry_stats`. ``spread``: the span
-    of the samples' direct (source) radiance, largest over channels; the last C features its mean.
+    ``geometric`` (d,) bool and the first 8 ``features``: `transport._edges.geometry_stats`.
+    ``spread`` (d,): the span of the samples' direct (source) radiance, largest over channels; the
+    last C features (d, 8 + C) its mean. ``unblocked`` and ``receives`` (d, ⌈K₁/8⌉) uint8, per exact
+    source packed (`np.packbits`): no sample of the pixel that faces the source is blocked from it,
+    and some sample receives its light.
     """
+
+    geometric: np.ndarray
+    spread: np.ndarray
+    features: np.ndarray
+    unblocked: np.ndarray
+    receives: np.ndarray
+
+
+def _pixel_stats(samples, direct, hit, received, unblocked, spp, eye):
+    """`_PixelStats` of d pixels from their samples, direct radiance (d·spp, C), and the bits of the ``hit`` ones."""
     geometric, features = geometry_stats(samples, spp, eye)
     direct = direct.reshape(len(features), spp, -1)
-    return geometric, np.ptp(direct, axis=1).max(axis=1), np.concatenate([features, direct.mean(axis=1)], axis=1)
+    starts = np.flatnonzero(np.diff(hit // spp, prepend=-1))  # each pixel's first hit sample
+    some = received.shape[1] > 0  # (reduceat needs a column)
+    return _PixelStats(
+        geometric,
+        np.ptp(direct, axis=1).max(axis=1),
+        np.concatenate([features, direct.mean(axis=1)], axis=1),
+        np.bitwise_and.reduceat(unblocked, starts, axis=0) if some else unblocked[starts],
+        np.bitwise_or.reduceat(received, starts, axis=0) if some else received[starts],
+    )
 
 
 def _edges(pixel_index, geometric, spread, features, shape, scale):
@@ -552,23 +629,71 @@ def _edges(pixel_index, geometric, spread, features, shape, scale):
     return refine(pixel_index, geometric | (spread >= EDGE_SHADING * scale), features, tolerance, shape)
 
 
-def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stats=False):
-    """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_pixel_stats` or None).
+def _geometric_edges(pixel_index, stats, edges, shape):
+    """(e,) bool: which of the ``edges`` `_edges` refines for their geometry (within or across pixels).
+
+    The others are refined for the light of the exact sources alone: their geometry is smooth,
+    and so are the sky's and the sampled sources' light, which the base samples integrate.
+    """
+    geometry = stats.features[:, :GEOMETRY_FEATURES]
+    return np.isin(edges, refine(pixel_index, stats.geometric, geometry, geometry_tolerances(geometry), shape))
+
+
+def _known_visibility(pixel_index, stats, edges, shape):
+    """The exact sources each of the ``edges`` need not trace at finer samples: (visible, known), (e, ⌈K₁/8⌉) uint8.
+
+    The light of source k over pixel p is max(0, n·ω_k) V_k: the cosine is evaluated at every
+    finer sample, and V_k is traced there unless it is *known*: the same, 1 or 0, at every base
+    sample of p that faces ω_k, and contradicted by no facing base sample of p's four row and
+    column neighbours. Then no shadow boundary of k is seen within p or between p and its
+    neighbours, and V_k keeps the base samples' value (``visible``) over p; the samples that face
+    away carry no light of k whatever V_k is. A boundary narrower than the base samples' spacing
+    (1/√spp of a pixel) can still pass unseen, as it would in a pixel the detector does not
+    refine. Packed per source like ``stats.unblocked``; a neighbour beyond the image's border is
+    the pixel itself, one not seen contradicts both values.
+    """
+    height, width = shape
+    unblocked = np.zeros((height * width, stats.unblocked.shape[1]), dtype=np.uint8)
+    receives = np.full_like(unblocked, 0xFF)  # not seen: blocked and lit, against every value
+    unblocked[pixel_index], receives[pixel_index] = stats.unblocked, stats.receives
+    visible = receives[edges]
+    known = ~(unblocked[edges] ^ visible)  # all facing samples lit (1, 1) or all blocked (0, 0)
+    row, col = np.divmod(edges, width)
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        q = np.clip(row + dr, 0, height - 1) * width + np.clip(col + dc, 0, width - 1)
+        known &= (visible & unblocked[q]) | (~visible & ~receives[q])  # q lit where p is, dark where p is
+    return visible, known
+
+
+def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stats=False, known=None, whole=None):
+    """Render the flat ``pixels`` at ``spp`` samples each: (pixel_index (d,), values (d, C), `_PixelStats` or None).
 
     ``sources`` the lighting's `_Sources`; ``rays`` sky rays per pixel (spp divides it), and as many
     for the sampled sources; ``shift`` (H·W, 3) the rotations of every
     pixel, two coordinates for the sky and one for the sampled sources. pixel_index keeps those of
-    ``pixels`` that some sample sees geometry in.
+    ``pixels`` that some sample sees geometry in. ``known`` = (visible, traced), (len(pixels), K₁)
+    bool: the exact sources whose visibility each pixel takes as given (`_known_visibility`).
+    ``whole`` (len(pixels),) bool: the pixels rendered under the whole lighting; the others' values
+    are the light of the exact sources alone (default: all whole).
     """
     channels = lighting.channels
     _, pixel_index, _, samples = primary_samples(scene, spp, shading=True, pixels=pixels, tracer=tracer)
     hit = np.flatnonzero(np.any(samples["normal"] != 0, axis=1))
+    row = np.searchsorted(pixels, pixel_index)[hit // spp]  # each hit sample's place in ``pixels``
     origin, normal = samples["origin"][hit], samples["normal"][hit]
     albedo = samples["albedo"][hit] if channels == 3 else (np.pi * samples["weight"][hit])[:, None]
     brdf = albedo.astype(np.float64) / np.pi
     direct = np.zeros((len(samples["normal"]), channels))
-    direct[hit] = brdf * _source_irradiance(tracer, origin, normal, sources, scene.name, bar)
+    known = None if known is None else (*known, row)
+    irradiance = _source_irradiance(tracer, origin, normal, sources, scene.name, bar, lit=stats, known=known)
+    if stats:
+        irradiance, received, unblocked = irradiance
+    direct[hit] = brdf * irradiance
     radiance = direct.copy()
+    if stats:
+        stats = _pixel_stats(samples, direct, hit, received, unblocked, spp, scene.camera.center)
+    rest = np.arange(len(hit)) if whole is None else np.flatnonzero(whole[row])  # of the hit samples
+    origin, normal, brdf, hit = origin[rest], normal[rest], brdf[rest], hit[rest]
     if len(sources.sampled) and len(hit):
         pixel_shift = shift[pixel_index[hit // spp], 2]
         source_rays = max(1, rays // spp)
@@ -595,8 +720,7 @@ def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stat
             spp,
             bar,
         )
-    values = radiance.reshape(len(pixel_index), spp, channels).mean(axis=1)
-    return pixel_index, values, (_pixel_stats(samples, direct, spp, scene.camera.center) if stats else None)
+    return pixel_index, radiance.reshape(len(pixel_index), spp, channels).mean(axis=1), (stats or None)
 
 
 def _bounce_operator(scene, tracer, spp, bounces, settings):
@@ -646,11 +770,11 @@ def _interreflections(scene, tracer, lighting, sources, spp, rays, bounces, sett
     return pixel_index, operator.indirect_channels(E0)
 
 
-def _blocks(pixels, spp):
-    """Consecutive runs of ``pixels`` of at most `_SAMPLES_PER_BLOCK` samples each."""
+def _blocks(n, spp):
+    """Slices of [0, n): consecutive runs of pixels of at most `_SAMPLES_PER_BLOCK` samples each."""
     per = max(1, _SAMPLES_PER_BLOCK // spp)
-    for start in range(0, len(pixels), per):
-        yield pixels[start : start + per]
+    for start in range(0, n, per):
+        yield slice(start, start + per)
 
 
 @one_blas_thread()
@@ -701,8 +825,8 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces
 
     with tqdm(desc=f"render {scene.name}", unit="ray", unit_scale=True, disable=not progress, leave=False) as bar:
         parts = [
-            _shade(scene, tracer, lighting, sources, spp, rays, shift, block, bar, stats=adaptive)
-            for block in _blocks(np.arange(pixels), spp)
+            _shade(scene, tracer, lighting, sources, spp, rays, shift, np.arange(pixels)[block], bar, stats=adaptive)
+            for block in _blocks(pixels, spp)
         ]
         pixel_index = np.concatenate([p[0] for p in parts])
         if len(pixel_index) == 0:
@@ -710,13 +834,36 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces
         values = np.concatenate([p[1] for p in parts])
         image[pixel_index] = values
         if adaptive:
-            stats = [np.concatenate([p[2][k] for p in parts]) for k in range(3)]
-            edges = _edges(pixel_index, *stats, shape, max(float(values.max()), 1e-30))
+            stats = _PixelStats(*(np.concatenate([p[2][k] for p in parts]) for k in range(len(_PixelStats._fields))))
+            scale = max(float(values.max()), 1e-30)
+            edges = _edges(pixel_index, stats.geometric, stats.spread, stats.features, shape, scale)
+            visible, known = _known_visibility(pixel_index, stats, edges, shape)
+            whole = _geometric_edges(pixel_index, stats, edges, shape)
+            # the other edges keep their base samples' sky and sampled sources: their value less their exact sources'
+            smooth = np.zeros((pixels, lighting.channels))
+            smooth[pixel_index] = values - stats.features[:, GEOMETRY_FEATURES:]
+            smooth = np.where(whole[:, None], 0.0, smooth[edges])
             del parts, stats
             image[edges] = 0.0  # a pixel none of whose finer samples hits sees no geometry
-            for block in _blocks(edges, edge_spp):
-                fine_index, fine, _ = _shade(scene, tracer, lighting, sources, edge_spp, rays, shift, block, bar)
+            n_exact = len(sources.exact)
+            for block in _blocks(len(edges), edge_spp):
+                given = np.unpackbits(known[block], axis=1, count=n_exact).astype(bool)
+                lit = np.unpackbits(visible[block], axis=1, count=n_exact).astype(bool)
+                fine_index, fine, _ = _shade(
+                    scene,
+                    tracer,
+                    lighting,
+                    sources,
+                    edge_spp,
+                    rays,
+                    shift,
+                    edges[block],
+                    bar,
+                    known=(lit, ~given),
+                    whole=whole[block],
+                )
                 image[fine_index] = fine
+            image[edges] += smooth.astype(np.float32)
         if bounces > 1:  # smooth light: the base samples suffice, a cache point gets one sample's sky rays
             settings = BounceSettings(pixel_rays=QUALITY[quality]["bounce_rays"], seed=seed)
             bounce_index, indirect = _interreflections(
