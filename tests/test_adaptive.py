@@ -43,12 +43,6 @@ def test_infinite_tolerance_refines_none_and_gives_the_transport_at_spp(scene, p
     assert not adaptive.refined.any() and adaptive.refined_share == 0.0
 
 
-def _rows_at(ref, pixels):
-    at = np.searchsorted(ref.pixel_index, pixels)
-    assert np.array_equal(ref.pixel_index[at], pixels)
-    return at
-
-
 def test_refined_pixels_take_the_values_at_adaptive_spp_and_the_others_those_at_spp(scene, plain):
     """A refined pixel's entries are those of the transport at 16 samples (an edge: all of them; a shadow
     edge: where its samples disagreed, else those at 4), the others' those at 4; its samples are the 16."""
