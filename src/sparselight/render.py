@@ -508,7 +508,7 @@ def _source_irradiance(tracer, origin, normal, sources, name, progress_bar, *, l
                 c = cos[p, k]
                 tfar = np.where(c > 0, _TFAR, -_TFAR).astype(np.float32)  # facing away: skipped
                 free = tracer.occlusion_mask(origin[p], directions[k], tfar) == -1
-                shade[p, k] = np.where(free, c, np.float32(0))
+                shade[p, k] = np.where(free & (c > 0), c, np.float32(0))
 
             _in_batches(len(point), 1, batch, progress_bar)
         out += shade @ sources.exact_irradiance[start:stop].astype(np.float32)  # float32: 7× faster, 1e-7
@@ -720,7 +720,7 @@ def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stat
             spp,
             bar,
         )
-    return pixel_index, radiance.reshape(len(pixel_index), spp, channels).mean(axis=1), (stats or None)
+    return pixel_index, radiance.reshape(len(pixel_index), spp, channels).mean(axis=1), (stats if stats else None)
 
 
 def _bounce_operator(scene, tracer, spp, bounces, settings):
