@@ -16,8 +16,8 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   and a miss, normals, albedo, depth, or the sources' light (a shadow boundary) differing within
   the pixel, or a step rather than a ramp in any of those between the pixel and its row or
   column neighbours (`_edges`; the detector is `transport._edges`, shared with the transport) —
-  the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing; 15-40 % of
-  the pixels of the builtin scenes at 128²), and only as far as it has to be:
+  the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing), and only
+  as far as it has to be:
 
   - a pixel refined for its geometry, within it or across to a neighbour (`_geometric_edges`), is
     rendered again under the whole lighting; one refined for its sources' light alone keeps the
@@ -27,10 +27,10 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   - at either, an exact source k is traced again only where its shadow may cross the pixel. V_k
     keeps the base samples' value, 1 or 0, where every base sample of the pixel that faces ω_k
     agrees on it and no facing base sample of its four neighbours contradicts it
-    (`_known_visibility`); max(0, n·ω_k) is still evaluated at every finer sample, so a pixel's
-    value is exact wherever V_k is constant over it. A boundary narrower than the base samples'
-    spacing can pass unseen, as in a pixel that is not refined at all. The shadow rays left are
-    traced in batches of (sample, source) pairs (`_traced_pairs`).
+    (`_known_visibility`); max(0, n·ω_k) is still evaluated at every finer sample, so the pixel
+    is its value at ``edge_spp`` samples wherever V_k is constant over it. A boundary narrower
+    than the base samples' spacing can pass unseen, as in a pixel that is not refined at all. The
+    shadow rays left are traced in batches of (sample, source) pairs (`_traced_pairs`).
 - **Sources** are traced at their own directions (`transport._embree.trace_sources`): one shadow
   ray per sample and source; no noise, no cell. A lighting with more than 5B sources above the
   horizon, B = R/S the sky rays per base sample (16 at draft, 32 at default and final), would cost
@@ -152,15 +152,14 @@ from .transport._embree import THREADS, EmbreeTracer, primary_samples, trace_sou
 __all__ = ["render_lighting", "QUALITY", "DEFAULT_QUALITY", "quality_help"]
 
 # Presets (spp sub-pixel samples, R sky rays per pixel, edge_spp where a pixel's samples disagree).
-# Measured by ``benchmarks/bench_render.py --cache DIR`` (2026-12-21, llvm_ad_rgb; load average 4-7
-# on two cores shared with other jobs, so the times are upper bounds): the 15 cases are the five
-# builtin scenes at 128², each under a sun and sky and the two lightings `sparse` recovers from the
-# bundled probes. ``error`` is the mean RMS (255 scale) against Mitsuba (2 × 4096 spp; its own noise
-# 0.08-0.74, which the RMS includes) and ``worst`` the largest, ``noise`` the mean RMS of the
-# std over 4 seeds. ``seconds`` is the mean wall time at 128² over the same 15 cases and
-# ``seconds_512`` the time at 512² on table-chairs, sun and sky / sparse's lighting of
-# pedestrian_overpass, timed on an otherwise idle machine (2026-12-25, ``bench_render.py
-# --time-only``, best of 2 seeds; final: one at 512²; sparse's lightings fitted at N = 1500).
+# Measured by ``benchmarks/bench_render.py --cache DIR`` (2026-12-25, llvm_ad_rgb, load average
+# 0.6-2.8 on two cores): the 15 cases are the five builtin scenes at 128², each under a sun and sky
+# and the two lightings `sparse` recovers (at its default N = 1500) from the bundled probes.
+# ``error`` is the mean RMS (255 scale) against Mitsuba (2 × 4096 spp; its own noise 0.08-0.73,
+# which the RMS includes) and ``worst`` the largest, ``noise`` the mean RMS of the std over 4 seeds.
+# ``seconds`` is the mean wall time at 128² over the same 15 cases and ``seconds_512`` the time at
+# 512² on table-chairs, sun and sky / sparse's lighting of pedestrian_overpass, timed on an
+# otherwise idle machine (``bench_render.py --time-only --seeds 3 --repeat 2``, best of each).
 # The grid (`Lighting.render_on_grid`, N = 977, spp 4) measured 2.95 mean, 5.64 worst. ``bounce_rays``:
 # final-gather rays per pixel of the interreflections (``BounceSettings.pixel_rays``; draft's is the
 # fitting transport's): on table-chairs at 64², K = 3, sun and sky, 16/256 spp, the image's noise was
@@ -172,21 +171,21 @@ QUALITY = {
         "rays": 64,
         "bounce_rays": 64,
         "error": 1.63,
-        "worst": 3.10,
-        "noise": 1.06,
-        "seconds": 0.36,
-        "seconds_512": (3.1, 3.4),
+        "worst": 3.08,
+        "noise": 1.05,
+        "seconds": 0.32,
+        "seconds_512": (2.8, 3.8),
     },
     "default": {
         "spp": 16,
         "edge_spp": 256,
         "rays": 512,
         "bounce_rays": 256,
-        "error": 0.49,
+        "error": 0.50,
         "worst": 0.84,
         "noise": 0.26,
-        "seconds": 2.64,
-        "seconds_512": (18.0, 26.6),
+        "seconds": 2.11,
+        "seconds_512": (18.7, 26.7),
     },
     "final": {
         "spp": 64,
@@ -194,10 +193,10 @@ QUALITY = {
         "rays": 2048,
         "bounce_rays": 1024,
         "error": 0.39,
-        "worst": 0.75,
+        "worst": 0.76,
         "noise": 0.10,
-        "seconds": 11.94,
-        "seconds_512": (86.1, 139.1),
+        "seconds": 7.86,
+        "seconds_512": (70.6, 90.0),
     },
 }
 DEFAULT_QUALITY = "default"
