@@ -9,11 +9,11 @@ import pytest
 import trimesh
 
 from conftest import RHO, box_scene, plane_mesh
+from sparselight import render
 from sparselight.camera import Camera
 from sparselight.errors import InputError
 from sparselight.lighting import Lighting
 from sparselight.metrics import rms255
-from sparselight import render
 from sparselight.render import QUALITY, _sh_radiance, render_lighting
 from sparselight.scene import Scene, SceneObject
 from sparselight.sphere import _legendre_norm, real_sh
@@ -132,7 +132,7 @@ def test_a_directional_source_matches_the_transport_source_image():
 
 
 def test_refined_pixels_trace_only_the_sources_whose_shadow_crosses_them(monkeypatch):
-    # Six sources, all traced exactly. A refined pixel traces again only the sources whose
+    # Five sources, all traced exactly. A refined pixel traces again only the sources whose
     # visibility its base samples or its neighbours' disagree on, and keeps the others'; where that
     # holds, every pixel is still the transport's image at spp or at edge_spp, to float32 rounding.
     scene = box_scene(64, 64)
@@ -151,11 +151,32 @@ def test_refined_pixels_trace_only_the_sources_whose_shadow_crosses_them(monkeyp
     image = render_lighting(scene, Lighting(np.zeros((1, 0)), directions, irradiance), quality="draft")
     lo, hi = (build_transport(scene, 50, QUALITY["draft"][k], cache=False) for k in ("spp", "edge_spp"))
     lo, hi = (tr.to_image(tr.source_images(directions) @ irradiance[:, 0]) for tr in (lo, hi))
-    assert 0.3 < kept[0] < 0.95  # most of the refined pixels' sources are not traced again
+    assert 0.3 < kept[0] < 0.95  # many of the refined pixels' sources are not traced again
     as_lo, as_hi = np.isclose(image, lo, rtol=1e-5, atol=1e-6), np.isclose(image, hi, rtol=1e-5, atol=1e-6)
     assert np.all(as_lo | as_hi)
     aliased = np.abs(hi - lo) > 0.05 * hi.max()
     assert aliased.sum() > 20 and (as_hi & ~as_lo)[aliased].mean() > 0.9
+
+
+def test_a_pixel_refined_for_its_sources_keeps_its_base_sky():
+    # Under a sun and a sky, a pixel refined for the sun's shadow alone renders the sun again at
+    # edge_spp and keeps the sky of its base samples; one refined for its geometry renders both
+    # again. With the same seed the sky-only image has the same sky in every pixel (same samples,
+    # same rotations), so the difference is the sun's image at spp or at edge_spp, pixel by pixel.
+    scene = box_scene()
+    omega = np.array([0.3, -0.5, 0.8])
+    omega /= np.linalg.norm(omega)
+    coefficients = [0.8 / Y00, 0.1, 0.3, 0.0]
+    both = render_lighting(scene, Lighting(np.atleast_2d(coefficients), omega[None], [[2.5]]), quality="draft", seed=3)
+    alone = render_lighting(scene, sky(coefficients), quality="draft", seed=3)
+    lo, hi = (build_transport(scene, 50, QUALITY["draft"][k], cache=False) for k in ("spp", "edge_spp"))
+    lo, hi = (tr.to_image(2.5 * tr.source_images(omega[None])[:, 0]) for tr in (lo, hi))
+    sun = both - alone
+    tol = 1e-5 * float(both.max())
+    as_lo, as_hi = np.isclose(sun, lo, rtol=0, atol=tol), np.isclose(sun, hi, rtol=0, atol=tol)
+    assert np.all(as_lo | as_hi)
+    assert (as_hi & ~as_lo).mean() > 0.005  # some pixels are refined
+    assert np.ptp(alone) > 0  # the sky is not constant over the image
 
 
 def test_many_sources_are_sampled_without_bias():
