@@ -19,7 +19,7 @@ albedo (mean of RGB) for a one-channel lighting, as in the transport.
   the pixel is rendered again with S = ``edge_spp`` samples (adaptive anti-aliasing), and only
   as far as it has to be:
 
-  - a pixel refined for its geometry, within it or across to a neighbour (`_geometric_edges`), is
+  - a pixel refined for its geometry, within it or across to a neighbour (`_edges`), is
     rendered again under the whole lighting; one refined for its sources' light alone keeps the
     sky and the sampled sources of its base samples, which are smooth over it and integrated there
     as in any other pixel: its exact sources are rendered again, and its base value less theirs
@@ -488,12 +488,12 @@ def _source_irradiance(tracer, origin, normal, sources, name, progress_bar, *, l
     received = np.zeros((n, -(-n_exact // 8)), dtype=np.uint8)
     unblocked = np.zeros_like(received)
     block = max(8, _SOURCE_BYTES // (4 * max(n, 1)) // 8 * 8)  # whole bytes of the bits
+    unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
     for start in range(0, n_exact if n else 0, block):
         stop = min(start + block, n_exact)
         directions = sources.exact[start:stop].astype(np.float32)
-        cos = normal @ directions.T  # (n, k)
+        cos = normal @ directions.T if lit or known is not None else None  # (n, k)
         if known is None:
-            unit = {"origin": origin, "normal": normal, "weight": np.ones(n, dtype=np.float32)}
             shade = trace_sources(tracer, unit, directions, n, 1, False, name)  # (n, k): max(0, n·ω) V
             progress_bar.update(n * (stop - start))
         else:
@@ -612,30 +612,22 @@ def _pixel_stats(samples, direct, hit, received, unblocked, spp, eye):
 
 
 def _edges(pixel_index, geometric, spread, features, shape, scale):
-    """Flat indices of the pixels to sample again, finer, from `_pixel_stats` of every pixel seen.
+    """The pixels to sample again, finer, from `_PixelStats` of every pixel seen: (edges (e,), whole (e,) bool).
 
     Within a pixel: ``geometric``, or the direct radiance spanning `EDGE_SHADING` × ``scale`` (the
     image's largest value). Across pixels: a step between a pixel and its row or column neighbours
     in any feature (`transport._edges.refine`), the direct radiance's by the same tolerance. The
-    sky's part is noisy and is left out.
+    sky's part is noisy and is left out. ``edges``, flat indices sorted, are the union of the pixels
+    refined for their geometry (within or across pixels) and for the light of the exact sources;
+    ``whole`` marks the former. The others' geometry is smooth, and so are the sky's and the
+    sampled sources' light, which the base samples integrate.
     """
-    tolerance = np.concatenate(
-        [
-            geometry_tolerances(features[:, :GEOMETRY_FEATURES]),
-            np.full(features.shape[1] - GEOMETRY_FEATURES, EDGE_SHADING * scale),
-        ]
-    )
-    return refine(pixel_index, geometric | (spread >= EDGE_SHADING * scale), features, tolerance, shape)
-
-
-def _geometric_edges(pixel_index, stats, edges, shape):
-    """(e,) bool: which of the ``edges`` `_edges` refines for their geometry (within or across pixels).
-
-    The others are refined for the light of the exact sources alone: their geometry is smooth,
-    and so are the sky's and the sampled sources' light, which the base samples integrate.
-    """
-    geometry = stats.features[:, :GEOMETRY_FEATURES]
-    return np.isin(edges, refine(pixel_index, stats.geometric, geometry, geometry_tolerances(geometry), shape))
+    geometry, light = features[:, :GEOMETRY_FEATURES], features[:, GEOMETRY_FEATURES:]
+    for_geometry = refine(pixel_index, geometric, geometry, geometry_tolerances(geometry), shape)
+    light_tolerance = np.full(light.shape[1], EDGE_SHADING * scale)
+    for_light = refine(pixel_index, spread >= EDGE_SHADING * scale, light, light_tolerance, shape)
+    edges = np.union1d(for_geometry, for_light)
+    return edges, np.isin(edges, for_geometry)
 
 
 def _known_visibility(pixel_index, stats, edges, shape):
@@ -691,8 +683,9 @@ def _shade(scene, tracer, lighting, sources, spp, rays, shift, pixels, bar, stat
     radiance = direct.copy()
     if stats:
         stats = _pixel_stats(samples, direct, hit, received, unblocked, spp, scene.camera.center)
-    rest = np.arange(len(hit)) if whole is None else np.flatnonzero(whole[row])  # of the hit samples
-    origin, normal, brdf, hit = origin[rest], normal[rest], brdf[rest], hit[rest]
+    if whole is not None:  # the hit samples of the whole pixels
+        rest = np.flatnonzero(whole[row])
+        origin, normal, brdf, hit = origin[rest], normal[rest], brdf[rest], hit[rest]
     if len(sources.sampled) and len(hit):
         pixel_shift = shift[pixel_index[hit // spp], 2]
         source_rays = max(1, rays // spp)
@@ -835,9 +828,8 @@ def render_lighting(scene, lighting, *, quality=DEFAULT_QUALITY, seed=0, bounces
         if adaptive:
             stats = _PixelStats(*(np.concatenate([p[2][k] for p in parts]) for k in range(len(_PixelStats._fields))))
             scale = max(float(values.max()), 1e-30)
-            edges = _edges(pixel_index, stats.geometric, stats.spread, stats.features, shape, scale)
+            edges, whole = _edges(pixel_index, stats.geometric, stats.spread, stats.features, shape, scale)
             visible, known = _known_visibility(pixel_index, stats, edges, shape)
-            whole = _geometric_edges(pixel_index, stats, edges, shape)
             # the other edges keep their base samples' sky and sampled sources: their value less their exact sources'
             smooth = np.zeros((pixels, lighting.channels))
             smooth[pixel_index] = values - stats.features[:, GEOMETRY_FEATURES:]
